@@ -1,0 +1,403 @@
+"""The native sequence folder of FORMAT.md: reader (with full validation) and writer (round-trip exact)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from supportmap.datasets.errors import DataFormatError
+from supportmap.datasets.types import (
+    CameraIntrinsics,
+    ObjectInfo,
+    SceneAnnotations,
+    Sequence,
+    StructureClass,
+    SupportRelation,
+    View,
+)
+
+CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
+MAX_SIDE = 8192  # refuse absurd image sizes before allocating anything
+ORTHONORMAL_TOL = 1e-3
+
+
+# ---------------------------------------------------------------- images
+
+def read_png(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """Read a PNG (or JPEG) file, raising DataFormatError when it is missing, unreadable or truncated."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataFormatError(path, "file does not exist")
+    data = np.fromfile(str(path), dtype=np.uint8)
+    if data.size == 0:
+        raise DataFormatError(path, "file is empty")
+    if path.suffix.lower() == ".png" and not _png_complete(data):
+        raise DataFormatError(path, "PNG is truncated (no IEND chunk)")
+    img = cv2.imdecode(data, flags)
+    if img is None:
+        raise DataFormatError(path, "cannot decode image (corrupt or not an image)")
+    return img
+
+
+def _png_complete(data: np.ndarray) -> bool:
+    """True when the bytes start with the PNG signature and end with an IEND chunk."""
+    raw = data[:8].tobytes()
+    return raw == b"\x89PNG\r\n\x1a\n" and data[-12:].tobytes()[4:8] == b"IEND"
+
+
+def read_color(path: Path) -> np.ndarray:
+    """Read an 8-bit colour image as HxWx3 RGB uint8."""
+    img = read_png(path, cv2.IMREAD_UNCHANGED)
+    if img.dtype != np.uint8:
+        raise DataFormatError(path, f"colour must be 8-bit, got {img.dtype}")
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
+    elif img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+    else:
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return np.ascontiguousarray(img)
+
+
+def read_depth_u16(path: Path) -> np.ndarray:
+    """Read a single-channel 16-bit depth PNG as uint16."""
+    img = read_png(path, cv2.IMREAD_UNCHANGED)
+    if img.ndim != 2 or img.dtype != np.uint16:
+        raise DataFormatError(path, f"depth must be single-channel 16-bit, got {img.dtype} with shape {img.shape}")
+    return img
+
+
+def depth_to_metres(raw: np.ndarray, depth_scale: float) -> np.ndarray:
+    """uint16 depth to float32 metres; 0, NaN and negative values become 0 (no reading)."""
+    d = raw.astype(np.float32) / np.float32(depth_scale)
+    d[~np.isfinite(d) | (d < 0)] = 0.0
+    return d
+
+
+def metres_to_depth(depth: np.ndarray, depth_scale: float) -> np.ndarray:
+    """float32 metres to uint16 PNG values (rounded; no reading and overflow become 0)."""
+    d = np.nan_to_num(depth.astype(np.float64), nan=0.0) * depth_scale
+    d = np.rint(d)
+    d[(d < 0) | (d > 65535)] = 0
+    return d.astype(np.uint16)
+
+
+def write_png(path: Path, img: np.ndarray) -> None:
+    """Write an image (RGB uint8 HxWx3 or single-channel uint8/uint16) as PNG."""
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise DataFormatError(path, "cannot encode PNG")
+    Path(path).write_bytes(buf.tobytes())
+
+
+# ---------------------------------------------------------------- camera, poses, scene
+
+def read_camera(path: Path) -> tuple[CameraIntrinsics, bool]:
+    """Read camera.json: intrinsics and the circular flag."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataFormatError(path, "camera.json is missing")
+    try:
+        cam = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataFormatError(path, f"not valid JSON ({exc})") from None
+    if not isinstance(cam, dict):
+        raise DataFormatError(path, "must hold a JSON object")
+    for key in CAMERA_KEYS:
+        if key not in cam:
+            raise DataFormatError(path, f"missing key {key!r}")
+        if not isinstance(cam[key], (int, float)) or isinstance(cam[key], bool):
+            raise DataFormatError(path, f"key {key!r} must be a number, got {cam[key]!r}")
+    w, h = cam["width"], cam["height"]
+    if int(w) != w or int(h) != h or w <= 0 or h <= 0:
+        raise DataFormatError(path, f"width and height must be positive integers, got {w}x{h}")
+    if w > MAX_SIDE or h > MAX_SIDE:
+        raise DataFormatError(path, f"image size {w}x{h} is absurd (limit {MAX_SIDE} per side)")
+    if cam["fx"] <= 0 or cam["fy"] <= 0 or cam["depth_scale"] <= 0:
+        raise DataFormatError(path, "fx, fy and depth_scale must be positive")
+    intr = CameraIntrinsics(int(w), int(h), float(cam["fx"]), float(cam["fy"]), float(cam["cx"]),
+                            float(cam["cy"]), float(cam["depth_scale"]))
+    return intr, bool(cam.get("circular", False))
+
+
+def write_camera(path: Path, intr: CameraIntrinsics, circular: bool) -> None:
+    """Write camera.json."""
+    cam = {"width": intr.width, "height": intr.height, "fx": intr.fx, "fy": intr.fy, "cx": intr.cx,
+           "cy": intr.cy, "depth_scale": intr.depth_scale, "circular": bool(circular)}
+    Path(path).write_text(json.dumps(cam, indent=1) + "\n")
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion (qx, qy, qz, qw) to a 3x3 rotation."""
+    x, y, z, w = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def matrix_to_quat(r: np.ndarray) -> np.ndarray:
+    """3x3 rotation to a unit quaternion (qx, qy, qz, qw) with qw >= 0."""
+    m = np.asarray(r, dtype=np.float64)
+    tr = np.trace(m)
+    if tr > 0:
+        s = np.sqrt(tr + 1.0) * 2
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, 0.25 * s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = [0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = [(m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+    else:
+        s = np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s, (m[1, 0] - m[0, 1]) / s]
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return -q if q[3] < 0 else q
+
+
+def check_rigid(pose: np.ndarray, where: Path, what: str) -> None:
+    """Raise DataFormatError unless ``pose`` is a 4x4 rigid transform with an orthonormal rotation."""
+    if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+        raise DataFormatError(where, f"{what}: pose must be a finite 4x4 matrix")
+    r = pose[:3, :3]
+    if np.abs(r @ r.T - np.eye(3)).max() > ORTHONORMAL_TOL or np.linalg.det(r) < 0:
+        raise DataFormatError(where, f"{what}: rotation is not orthonormal")
+
+
+def read_poses(path: Path) -> dict[int, np.ndarray]:
+    """Read poses.txt (``index tx ty tz qx qy qz qw`` per line) into {view index: 4x4}."""
+    path = Path(path)
+    poses: dict[int, np.ndarray] = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 8:
+            raise DataFormatError(path, f"line {lineno}: expected 8 values, got {len(parts)}")
+        try:
+            idx = int(parts[0])
+            vals = np.array([float(p) for p in parts[1:]])
+        except ValueError:
+            raise DataFormatError(path, f"line {lineno}: not numbers") from None
+        q = vals[3:]
+        n = np.linalg.norm(q)
+        if not np.isfinite(n) or abs(n - 1.0) > ORTHONORMAL_TOL:
+            raise DataFormatError(path, f"line {lineno}: rotation is not orthonormal (quaternion norm {n:.4f})")
+        pose = np.eye(4)
+        pose[:3, :3] = quat_to_matrix(q)
+        pose[:3, 3] = vals[:3]
+        poses[idx] = pose
+    return poses
+
+
+def format_poses(poses: dict[int, np.ndarray] | list[np.ndarray | None]) -> str:
+    """The text of poses.txt for {index: 4x4} (or a list; None entries are skipped)."""
+    items = poses.items() if isinstance(poses, dict) else enumerate(poses)
+    lines = []
+    for idx, pose in sorted(items, key=lambda kv: kv[0]):
+        if pose is None:
+            continue
+        t = pose[:3, 3]
+        q = matrix_to_quat(pose[:3, :3])
+        lines.append(f"{idx} " + " ".join(f"{v:.9f}" for v in (*t, *q)))
+    return "\n".join(lines) + ("\n" if lines else "")
+
+
+def write_poses(path: Path, poses: dict[int, np.ndarray] | list[np.ndarray | None]) -> None:
+    """Write poses.txt."""
+    Path(path).write_text(format_poses(poses))
+
+
+def parse_scene(path: Path, data: dict) -> SceneAnnotations:
+    """Validate and convert a scene.json object."""
+    if not isinstance(data, dict):
+        raise DataFormatError(path, "must hold a JSON object")
+    objects = []
+    for i, o in enumerate(data.get("objects", [])):
+        try:
+            oid = int(o["id"])
+            cls = StructureClass(o.get("class", "prop"))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DataFormatError(path, f"objects[{i}] is invalid ({exc!r})") from None
+        if oid <= 0:
+            raise DataFormatError(path, f"objects[{i}]: ids must be positive, got {oid}")
+        objects.append(ObjectInfo(oid, str(o.get("name", f"object {oid}")), cls))
+    ids = {o.id for o in objects}
+    if len(ids) != len(objects):
+        raise DataFormatError(path, "object ids are not unique")
+
+    def known(i: int, where: str) -> int:
+        i = int(i)
+        if i not in ids:
+            raise DataFormatError(path, f"{where} refers to id {i}, which is not among the objects")
+        return i
+
+    support = []
+    for k, t in enumerate(data.get("support", [])):
+        if not isinstance(t, (list, tuple)) or len(t) != 3:
+            raise DataFormatError(path, f"support[{k}] must be [supported, supporter, type]")
+        try:
+            rel = SupportRelation.from_triplet(t)
+        except (ValueError, KeyError):
+            raise DataFormatError(path, f"support[{k}] has an unknown type {t[2]!r}") from None
+        known(rel.supported, f"support[{k}]")
+        known(rel.supporter, f"support[{k}]")
+        support.append(rel)
+    must_remove = {}
+    for key, lst in data.get("must_remove", {}).items():
+        tgt = known(int(key), f"must_remove[{key}]")
+        must_remove[tgt] = [known(i, f"must_remove[{key}]") for i in lst]
+    precedence = [(known(a, "precedence"), known(b, "precedence")) for a, b in data.get("precedence", [])]
+    extra = {k: v for k, v in data.items() if k not in ("objects", "support", "must_remove", "precedence")}
+    return SceneAnnotations(objects, support, must_remove, precedence, extra)
+
+
+def scene_to_json(ann: SceneAnnotations) -> dict:
+    """A SceneAnnotations as the scene.json object."""
+    out = {
+        "objects": [{"id": o.id, "name": o.name, "class": o.cls.value} for o in ann.objects],
+        "support": [r.as_triplet() for r in ann.support],
+        "must_remove": {str(k): [int(i) for i in v] for k, v in sorted(ann.must_remove.items())},
+        "precedence": [[int(a), int(b)] for a, b in ann.precedence],
+    }
+    out.update(ann.extra)
+    return out
+
+
+# ---------------------------------------------------------------- sequence
+
+def read_sequence(root: str | Path, load_labels: bool = True) -> Sequence:
+    """Read and validate a native sequence folder (FORMAT.md)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DataFormatError(root, "sequence folder does not exist")
+    intr, circular = read_camera(root / "camera.json")
+    color_files = sorted((root / "color").glob("*.png")) if (root / "color").is_dir() else []
+    depth_files = sorted((root / "depth").glob("*.png")) if (root / "depth").is_dir() else []
+    if not color_files:
+        raise DataFormatError(root / "color", "no colour images (color/*.png)")
+    if len(color_files) != len(depth_files):
+        raise DataFormatError(root, f"{len(color_files)} colour images but {len(depth_files)} depth images")
+    for c, d in zip(color_files, depth_files):
+        if c.stem != d.stem:
+            raise DataFormatError(d, f"depth file names do not match colour names ({c.name} vs {d.name})")
+    label_dir = root / "labels"
+    has_labels = load_labels and label_dir.is_dir()
+    poses = read_poses(root / "poses.txt") if (root / "poses.txt").is_file() else {}
+    for idx, pose in poses.items():
+        check_rigid(pose, root / "poses.txt", f"view {idx}")
+    views = []
+    for i, (cf, df) in enumerate(zip(color_files, depth_files)):
+        color = read_color(cf)
+        raw = read_depth_u16(df)
+        if color.shape[:2] != (intr.height, intr.width):
+            raise DataFormatError(cf, f"size {color.shape[1]}x{color.shape[0]} differs from camera.json "
+                                      f"{intr.width}x{intr.height}")
+        if raw.shape != color.shape[:2]:
+            raise DataFormatError(df, f"size {raw.shape[1]}x{raw.shape[0]} differs from its colour image "
+                                      f"{color.shape[1]}x{color.shape[0]}")
+        labels = None
+        if has_labels:
+            lf = label_dir / f"{cf.stem}.png"
+            lab = read_png(lf)
+            if lab.ndim != 2 or lab.dtype not in (np.uint8, np.uint16):
+                raise DataFormatError(lf, f"labels must be single-channel 8/16-bit, got {lab.dtype} {lab.shape}")
+            if lab.shape != raw.shape:
+                raise DataFormatError(lf, f"size {lab.shape[1]}x{lab.shape[0]} differs from the view "
+                                          f"{raw.shape[1]}x{raw.shape[0]}")
+            labels = lab.astype(np.int32)
+        views.append(View(color, depth_to_metres(raw, intr.depth_scale), intr, poses.get(i), labels, cf.stem))
+    if poses and (max(poses) >= len(views) or min(poses) < 0):
+        raise DataFormatError(root / "poses.txt", f"pose index out of range for {len(views)} views")
+    ann = None
+    if (root / "scene.json").is_file():
+        try:
+            data = json.loads((root / "scene.json").read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise DataFormatError(root / "scene.json", f"not valid JSON ({exc})") from None
+        ann = parse_scene(root / "scene.json", data)
+    templates = read_templates(root)
+    if ann is not None:
+        for tid in templates:
+            if tid not in ann.ids:
+                raise DataFormatError(root / "templates" / str(tid), f"template for id {tid}, which is not in scene.json")
+    return Sequence(views, intr, circular, ann, templates, root)
+
+
+def read_templates(root: Path) -> dict[int, list[Path]]:
+    """templates/<id>/*.png as {id: [paths]}; every path stays inside the sequence folder."""
+    tdir = root / "templates"
+    out: dict[int, list[Path]] = {}
+    if not tdir.is_dir():
+        return out
+    base = root.resolve()
+    for sub in sorted(tdir.iterdir()):
+        if not sub.is_dir():
+            continue
+        if not sub.name.isdigit():
+            raise DataFormatError(sub, "template folders must be named by a positive object id")
+        files = []
+        for f in sorted(sub.glob("*.png")):
+            if not f.resolve().is_relative_to(base):
+                raise DataFormatError(f, "template path escapes the sequence folder")
+            files.append(f)
+        out[int(sub.name)] = files
+    return out
+
+
+def write_sequence(seq: Sequence, root: str | Path, overwrite: bool = False) -> Path:
+    """Write ``seq`` as a native folder, atomically (temporary folder beside ``root``, then rename)."""
+    root = Path(root)
+    if root.exists() and not overwrite:
+        raise DataFormatError(root, "already exists (pass overwrite=True to replace it)")
+    root.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
+    try:
+        _write_into(seq, tmp)
+        if root.exists():
+            old = root.with_name(f".{root.name}.old-{os.getpid()}")
+            root.rename(old)
+            tmp.rename(root)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(root)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return root
+
+
+def _write_into(seq: Sequence, root: Path) -> None:
+    intr = seq.intrinsics
+    write_camera(root / "camera.json", intr, seq.circular)
+    for sub in ("color", "depth"):
+        (root / sub).mkdir()
+    if seq.has_labels:
+        (root / "labels").mkdir()
+    for i, v in enumerate(seq.views):
+        stem = f"{i:06d}"
+        write_png(root / "color" / f"{stem}.png", v.color)
+        write_png(root / "depth" / f"{stem}.png", metres_to_depth(v.depth, intr.depth_scale))
+        if seq.has_labels:
+            write_png(root / "labels" / f"{stem}.png", v.labels.astype(np.uint16))
+    if seq.has_poses:
+        write_poses(root / "poses.txt", [v.pose for v in seq.views])
+    if seq.annotations is not None:
+        (root / "scene.json").write_text(json.dumps(scene_to_json(seq.annotations), indent=1) + "\n")
+    for tid, files in seq.templates.items():
+        tdir = root / "templates" / str(tid)
+        tdir.mkdir(parents=True)
+        for f in files:
+            shutil.copyfile(f, tdir / Path(f).name)

@@ -1,0 +1,1 @@
+"""Physics-based synthetic clutter scenes (MuJoCo + Open3D ray casting)."""

@@ -1,0 +1,1 @@
+"""supportmap.inference stage."""
