@@ -1,0 +1,1 @@
+"""Evaluation metrics and batch evaluation (floor 5)."""

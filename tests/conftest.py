@@ -1,0 +1,35 @@
+"""Shared fixtures: paths to the real frames in ../shared/data and generated synthetic scenes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """The read-only folder of real captures (../shared/data)."""
+    assert SHARED_DATA.is_dir(), f"real test data not found at {SHARED_DATA}"
+    return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def circular_scene(tmp_path_factory) -> Path:
+    """One generated circular scene (6 views, fixed seed) in the native format, shared by the session."""
+    from supportmap.datasets.synthetic import generate_sequence
+
+    out = tmp_path_factory.mktemp("synthetic") / "circular"
+    return generate_sequence(out, seed=7, n_views=6)
+
+
+@pytest.fixture(scope="session")
+def frontal_scene(tmp_path_factory) -> Path:
+    """One generated frontal single-view scene (fixed seed) in the native format."""
+    from supportmap.datasets.synthetic import generate_sequence
+
+    out = tmp_path_factory.mktemp("synthetic") / "frontal"
+    return generate_sequence(out, seed=3, n_views=1, frontal=True)
