@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import logging
+import math
 import os
 import shutil
 import tempfile
@@ -22,6 +24,8 @@ from supportmap.datasets.types import (
     View,
 )
 
+log = logging.getLogger(__name__)
+
 CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
 MAX_SIDE = 8192  # refuse absurd image sizes before allocating anything
 ORTHONORMAL_TOL = 1e-3
@@ -37,18 +41,32 @@ def read_png(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     data = np.fromfile(str(path), dtype=np.uint8)
     if data.size == 0:
         raise DataFormatError(path, "file is empty")
-    if path.suffix.lower() == ".png" and not _png_complete(data):
-        raise DataFormatError(path, "PNG is truncated (no IEND chunk)")
+    if path.suffix.lower() == ".png":
+        if data[:8].tobytes() != PNG_SIGNATURE:
+            raise DataFormatError(path, "not a PNG file (bad signature)")
+        if not _png_complete(data):
+            raise DataFormatError(path, "PNG is truncated (no IEND chunk)")
+        w, h = _png_size(data)
+        if w > MAX_SIDE or h > MAX_SIDE or w == 0 or h == 0:
+            raise DataFormatError(path, f"PNG size {w}x{h} is absurd (limit {MAX_SIDE} per side)")
     img = cv2.imdecode(data, flags)
     if img is None:
         raise DataFormatError(path, "cannot decode image (corrupt or not an image)")
     return img
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
 def _png_complete(data: np.ndarray) -> bool:
     """True when the bytes start with the PNG signature and end with an IEND chunk."""
-    raw = data[:8].tobytes()
-    return raw == b"\x89PNG\r\n\x1a\n" and data[-12:].tobytes()[4:8] == b"IEND"
+    return data[:8].tobytes() == PNG_SIGNATURE and data.size >= 45 and data[-12:].tobytes()[4:8] == b"IEND"
+
+
+def _png_size(data: np.ndarray) -> tuple[int, int]:
+    """(width, height) from the IHDR chunk, read before decoding anything."""
+    w, h = np.frombuffer(data[16:24].tobytes(), dtype=">u4")
+    return int(w), int(h)
 
 
 def read_color(path: Path) -> np.ndarray:
@@ -114,8 +132,8 @@ def read_camera(path: Path) -> tuple[CameraIntrinsics, bool]:
     for key in CAMERA_KEYS:
         if key not in cam:
             raise DataFormatError(path, f"missing key {key!r}")
-        if not isinstance(cam[key], (int, float)) or isinstance(cam[key], bool):
-            raise DataFormatError(path, f"key {key!r} must be a number, got {cam[key]!r}")
+        if not isinstance(cam[key], (int, float)) or isinstance(cam[key], bool) or not math.isfinite(cam[key]):
+            raise DataFormatError(path, f"key {key!r} must be a finite number, got {cam[key]!r}")
     w, h = cam["width"], cam["height"]
     if int(w) != w or int(h) != h or w <= 0 or h <= 0:
         raise DataFormatError(path, f"width and height must be positive integers, got {w}x{h}")
@@ -191,6 +209,10 @@ def read_poses(path: Path) -> dict[int, np.ndarray]:
             vals = np.array([float(p) for p in parts[1:]])
         except ValueError:
             raise DataFormatError(path, f"line {lineno}: not numbers") from None
+        if idx in poses:
+            raise DataFormatError(path, f"line {lineno}: view index {idx} appears twice")
+        if not np.all(np.isfinite(vals[:3])):
+            raise DataFormatError(path, f"line {lineno}: translation is not finite")
         q = vals[3:]
         n = np.linalg.norm(q)
         if not np.isfinite(n) or abs(n - 1.0) > ORTHONORMAL_TOL:
@@ -229,7 +251,7 @@ def parse_scene(path: Path, data: dict) -> SceneAnnotations:
         try:
             oid = int(o["id"])
             cls = StructureClass(o.get("class", "prop"))
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise DataFormatError(path, f"objects[{i}] is invalid ({exc!r})") from None
         if oid <= 0:
             raise DataFormatError(path, f"objects[{i}]: ids must be positive, got {oid}")
@@ -239,7 +261,10 @@ def parse_scene(path: Path, data: dict) -> SceneAnnotations:
         raise DataFormatError(path, "object ids are not unique")
 
     def known(i: int, where: str) -> int:
-        i = int(i)
+        try:
+            i = int(i)
+        except (TypeError, ValueError):
+            raise DataFormatError(path, f"{where}: {i!r} is not an object id") from None
         if i not in ids:
             raise DataFormatError(path, f"{where} refers to id {i}, which is not among the objects")
         return i
@@ -256,12 +281,30 @@ def parse_scene(path: Path, data: dict) -> SceneAnnotations:
         known(rel.supporter, f"support[{k}]")
         support.append(rel)
     must_remove = {}
-    for key, lst in data.get("must_remove", {}).items():
-        tgt = known(int(key), f"must_remove[{key}]")
+    mr = data.get("must_remove", {})
+    if not isinstance(mr, dict):
+        raise DataFormatError(path, "must_remove must map a target id to a list of ids")
+    for key, lst in mr.items():
+        tgt = known(key, f"must_remove[{key}]")
+        if not isinstance(lst, list):
+            raise DataFormatError(path, f"must_remove[{key}] must be a list of ids")
         must_remove[tgt] = [known(i, f"must_remove[{key}]") for i in lst]
-    precedence = [(known(a, "precedence"), known(b, "precedence")) for a, b in data.get("precedence", [])]
+    precedence = []
+    for k, pair in enumerate(data.get("precedence", [])):
+        if not isinstance(pair, (list, tuple)) or len(pair) != 2:
+            raise DataFormatError(path, f"precedence[{k}] must be a pair [a, b]")
+        precedence.append((known(pair[0], f"precedence[{k}]"), known(pair[1], f"precedence[{k}]")))
     extra = {k: v for k, v in data.items() if k not in ("objects", "support", "must_remove", "precedence")}
     return SceneAnnotations(objects, support, must_remove, precedence, extra)
+
+
+def read_scene(path: Path) -> SceneAnnotations:
+    """Read and validate scene.json."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataFormatError(path, f"not valid JSON ({exc})") from None
+    return parse_scene(path, data)
 
 
 def scene_to_json(ann: SceneAnnotations) -> dict:
@@ -298,6 +341,9 @@ def read_sequence(root: str | Path, load_labels: bool = True) -> Sequence:
     poses = read_poses(root / "poses.txt") if (root / "poses.txt").is_file() else {}
     for idx, pose in poses.items():
         check_rigid(pose, root / "poses.txt", f"view {idx}")
+    if poses and (max(poses) >= len(color_files) or min(poses) < 0):
+        raise DataFormatError(root / "poses.txt", f"pose index out of range for {len(color_files)} views")
+    ann = read_scene(root / "scene.json") if (root / "scene.json").is_file() else None
     views = []
     for i, (cf, df) in enumerate(zip(color_files, depth_files)):
         color = read_color(cf)
@@ -319,15 +365,11 @@ def read_sequence(root: str | Path, load_labels: bool = True) -> Sequence:
                                           f"{raw.shape[1]}x{raw.shape[0]}")
             labels = lab.astype(np.int32)
         views.append(View(color, depth_to_metres(raw, intr.depth_scale), intr, poses.get(i), labels, cf.stem))
-    if poses and (max(poses) >= len(views) or min(poses) < 0):
-        raise DataFormatError(root / "poses.txt", f"pose index out of range for {len(views)} views")
-    ann = None
-    if (root / "scene.json").is_file():
-        try:
-            data = json.loads((root / "scene.json").read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise DataFormatError(root / "scene.json", f"not valid JSON ({exc})") from None
-        ann = parse_scene(root / "scene.json", data)
+    if ann is not None and ann.objects and has_labels:
+        seen = np.unique(np.concatenate([np.unique(v.labels) for v in views]))
+        unknown = sorted(set(seen.tolist()) - ann.ids - {0})
+        if unknown:
+            log.warning("%s: label ids %s are not among scene.json's objects", label_dir, unknown[:10])
     templates = read_templates(root)
     if ann is not None:
         for tid in templates:
@@ -386,13 +428,16 @@ def _write_into(seq: Sequence, root: Path) -> None:
         (root / sub).mkdir()
     if seq.has_labels:
         (root / "labels").mkdir()
+        for v in seq.views:
+            if v.labels.min() < 0 or v.labels.max() > 65535:
+                raise DataFormatError(root / "labels", f"view {v.name!r}: label ids must lie in 0..65535 for 16-bit PNG")
     for i, v in enumerate(seq.views):
         stem = f"{i:06d}"
         write_png(root / "color" / f"{stem}.png", v.color)
         write_png(root / "depth" / f"{stem}.png", metres_to_depth(v.depth, intr.depth_scale))
         if seq.has_labels:
             write_png(root / "labels" / f"{stem}.png", v.labels.astype(np.uint16))
-    if seq.has_poses:
+    if any(v.pose is not None for v in seq.views):
         write_poses(root / "poses.txt", [v.pose for v in seq.views])
     if seq.annotations is not None:
         (root / "scene.json").write_text(json.dumps(scene_to_json(seq.annotations), indent=1) + "\n")

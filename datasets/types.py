@@ -169,6 +169,7 @@ class Sequence:
     annotations: SceneAnnotations | None = None
     templates: dict[int, list[Path]] = field(default_factory=dict)
     root: Path | None = None
+    meta: dict = field(default_factory=dict)  # format-specific extras, e.g. "gravity_direction", "timestamps"
 
     def __len__(self) -> int:
         return len(self.views)

@@ -62,11 +62,21 @@ class FusionConfig(_Section):
                                           "top frequency are kept as partial support (thesis 4.4.2)")
 
 
+class PipelineConfig(_Section):
+    """Pipeline-level choices (supportmap/pipeline.py)."""
+
+    use_given_poses: bool = Field(False, description="take poses.txt as they are instead of registering "
+                                  "(off by default so that registration is always exercised and measured)")
+
+
 class OutputConfig(_Section):
     """What the result folder holds."""
 
     overlays: bool = True
     report: bool = True
+    map: bool = Field(True, description="write the fused map.ply (an empty cloud when off)")
+    map_stride: int = Field(2, ge=1, description="use every n-th pixel for map.ply: at 1 m a Kinect pixel "
+                            "covers ~2 mm, so 2 still fills the 5 mm voxels of registration.map_voxel_size")
 
 
 class Config(_Section):
@@ -77,12 +87,13 @@ class Config(_Section):
     inference: InferenceConfig = InferenceConfig()
     mapping: MappingConfig = MappingConfig()
     fusion: FusionConfig = FusionConfig()
+    pipeline: PipelineConfig = PipelineConfig()
     output: OutputConfig = OutputConfig()
     seed: int = 0
 
 
 def load_config(path: str | Path | None = None, **overrides: dict) -> Config:
-    """Load a YAML config (missing keys take their defaults); ``overrides`` are section dicts."""
+    """Load a YAML config (missing keys take their defaults); ``overrides`` are section dicts (or top-level scalars)."""
     data: dict = {}
     if path is not None:
         path = Path(path)
@@ -95,12 +106,20 @@ def load_config(path: str | Path | None = None, **overrides: dict) -> Config:
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: must hold a mapping of sections")
     for section, values in overrides.items():
-        data.setdefault(section, {}).update(values)
+        if isinstance(values, dict):
+            current = data.get(section)
+            data[section] = {**(current if isinstance(current, dict) else {}), **values}
+        else:  # a top-level scalar such as ``seed``
+            data[section] = values
+    for section, values in list(data.items()):
+        if values is None and section in Config.model_fields:
+            data[section] = {}  # "registration:" with nothing under it means the defaults
     try:
         return Config.model_validate(data)
     except ValidationError as exc:
         where = f"{path}: " if path else ""
-        raise ConfigError(f"{where}invalid config: {exc}") from None
+        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+        raise ConfigError(f"{where}invalid config: {problems}") from None
 
 
 def dump_config(config: Config, path: str | Path) -> None:

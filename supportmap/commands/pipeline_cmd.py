@@ -2,18 +2,137 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Optional
+
 import typer
 
-from supportmap.commands.common import not_built
+from supportmap.commands.common import progress_bar, state
+from supportmap.datasets.errors import ConfigError
+
+
+def cache_dir_for(out: Path) -> Path:
+    """The per-view cache of a result folder: a hidden sibling, so replacing OUT never loses it."""
+    out = Path(out)
+    return out.parent / f".{out.name}.cache"
+
+
+def parse_views(text: str | None) -> list[int] | None:
+    """'0,3,5' -> [0, 3, 5]; ranges like '0-4' are allowed."""
+    if not text:
+        return None
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            part = part.strip()
+            if "-" in part:
+                a, b = part.split("-", 1)
+                out += list(range(int(a), int(b) + 1))
+            elif part:
+                out.append(int(part))
+    except ValueError:
+        raise ConfigError(f"--views: expected view indices like 0,3,5 or 0-4, got {text!r}") from None
+    return out
+
+
+def parse_targets(target: int | None, pixel: str | None, template: Path | None) -> list | None:
+    """The one target option given, as pipeline target specs."""
+    from supportmap.pipeline import PixelTarget, TemplateTarget
+
+    given = [x for x in (target, pixel, template) if x is not None]
+    if len(given) > 1:
+        raise ConfigError("give at most one of --target, --target-pixel and --target-template")
+    if target is not None:
+        return [int(target)]
+    if pixel is not None:
+        try:
+            v, x, y = (int(p) for p in pixel.split(","))
+        except ValueError:
+            raise ConfigError(f"--target-pixel: expected VIEW,X,Y, got {pixel!r}") from None
+        return [PixelTarget(v, x, y)]
+    if template is not None:
+        return [TemplateTarget(Path(template))]
+    return None
+
+
+def run_and_write(seq_path: Path, out: Path, config, targets=None, views=None, resume: bool = False,
+                  fmt: str | None = None) -> Path:
+    """Load, run, write atomically; an interrupt leaves an earlier OUT untouched. Returns OUT."""
+    import time
+
+    from supportmap.datasets.registry import load_sequence
+    from supportmap.pipeline import n_steps, run_pipeline
+    from supportmap.results import interrupt_guard, write_results
+
+    existed = Path(out).exists()
+    try:
+        with interrupt_guard():
+            seq = load_sequence(seq_path, fmt)
+            n = len(seq) if views is None else len(views)
+            cache = cache_dir_for(out)
+            with progress_bar(f"supportmap run {seq_path}", n_steps(n)) as advance:
+                res = run_pipeline(seq, config, targets=targets, views=views, progress=lambda label: advance(),
+                                   cache_dir=cache, resume=resume)
+            t = time.perf_counter()
+            write_results(out, res)
+    except KeyboardInterrupt:
+        where = f"the earlier {out} is untouched" if existed else f"nothing was written to {out}"
+        typer.secho(f"interrupted: {where}; finished views are cached in {cache_dir_for(out)} "
+                    f"(rerun with --resume)", err=True, fg="red")
+        raise typer.Exit(130) from None
+    if not state.quiet:
+        typer.echo(f"{len(res.view_ids)} views, {len(res.region_ids)} regions, "
+                   f"{len(res.support['global'])} support relations, {len(res.orders)} orders; "
+                   f"cache {res.cache['hits']} hits / {res.cache['misses']} misses; "
+                   f"{res.timings.get('total', 0.0):.2f} s + {time.perf_counter() - t:.2f} s writing")
+        for w in res.warnings:
+            typer.secho(f"warning: {w}", fg="yellow", err=True)
+    typer.echo(f"report: {Path(out) / 'report.html'}")
+    return Path(out)
 
 
 def add_commands(app: typer.Typer) -> None:
     @app.command()
-    def run() -> None:
-        """Run the full pipeline on a sequence."""
-        not_built("run", "Many views")
+    def run(
+        seq: Path = typer.Argument(..., help="Sequence folder (native, TUM, Redwood, ...)."),
+        out: Path = typer.Option(..., "--out", "-o", help="Result folder (replaced atomically)."),
+        regions: Optional[str] = typer.Option(None, "--regions", help="segment | labels (labels/ of each view)."),
+        method: Optional[str] = typer.Option(None, "--method", help="rules | hierarchical | map."),
+        target: Optional[int] = typer.Option(None, "--target", help="Global region id of the target."),
+        target_pixel: Optional[str] = typer.Option(None, "--target-pixel", help="VIEW,X,Y: the region there."),
+        target_template: Optional[Path] = typer.Option(None, "--target-template",
+                                                       help="Folder of template images of the target."),
+        views: Optional[str] = typer.Option(None, "--views", help="Only these views, e.g. 0,3,5 (one = single view)."),
+        config: Optional[Path] = typer.Option(None, "--config", help="YAML config file."),
+        resume: bool = typer.Option(False, "--resume", help="Reuse finished stages from the cache of OUT."),
+        fmt: Optional[str] = typer.Option(None, "--format", help="Input format (detected when omitted)."),
+    ) -> None:
+        """Run the full pipeline on a sequence and write the result folder."""
+        from supportmap.config import load_config
+
+        overrides: dict = {}
+        if regions is not None:
+            overrides["segmentation"] = {"regions": regions}
+        if method is not None:
+            overrides["inference"] = {"method": method}
+        cfg = load_config(config, **overrides)
+        run_and_write(seq, out, cfg, parse_targets(target, target_pixel, target_template), parse_views(views),
+                      resume, fmt)
 
     @app.command()
-    def demo() -> None:
-        """Generate a small scene and run the pipeline on it."""
-        not_built("demo", "Many views")
+    def demo(
+        out: Path = typer.Option(Path("results/demo"), "--out", "-o", help="Result folder."),
+        n_views: int = typer.Option(6, "--views", help="Views around the generated pile."),
+        seed: int = typer.Option(0, "--seed", help="Scene seed."),
+        regions: str = typer.Option("labels", "--regions", help="segment | labels."),
+    ) -> None:
+        """Generate a small circular scene and run the full pipeline on it."""
+        from supportmap.config import load_config
+        from supportmap.datasets.synthetic import generate_sequence
+
+        if n_views < 1:
+            raise ConfigError("--views must be at least 1")
+        scene = Path(out).parent / f"{Path(out).name}-scene"
+        generate_sequence(scene, seed=seed, n_views=n_views)
+        typer.echo(f"scene: {scene}")
+        run_and_write(scene, out, load_config(segmentation={"regions": regions}))

@@ -1,0 +1,185 @@
+"""LabelMe annotations (the thesis annotated its scenes with LabelMe): JSON polygons rasterised to label masks."""
+
+from __future__ import annotations
+
+import base64
+import json
+import logging
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from supportmap.datasets.errors import DataFormatError
+from supportmap.datasets.loaders.common import check_same_size, read_depth_metres, select
+from supportmap.datasets.native import read_camera, read_color
+from supportmap.datasets.types import CameraIntrinsics, Sequence, View
+
+log = logging.getLogger(__name__)
+
+name = "labelme"
+NOT_ANNOTATIONS = ("camera.json", "scene.json", "intrinsic.json", "camera_intrinsic.json")
+_SUFFIX = re.compile(r"^(.*?)[_\-\s#](\d+)$")  # "cup_3" / "cup-3" / "cup 3" / "cup#3" → name "cup", id 3
+
+
+def _annotation_files(root: Path) -> list[Path]:
+    return sorted(f for f in root.glob("*.json") if f.name not in NOT_ANNOTATIONS)
+
+
+def detect(path: str | Path) -> bool:
+    """True when ``path`` is a folder whose first annotation JSON has LabelMe's ``shapes`` list."""
+    path = Path(path)
+    files = _annotation_files(path) if path.is_dir() else []
+    if not files:
+        return False
+    try:
+        data = json.loads(files[0].read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(data, dict) and isinstance(data.get("shapes"), list)
+
+
+def read_labelme_json(path: Path) -> dict:
+    """Read and check one LabelMe JSON file (``shapes``, ``imageHeight``, ``imageWidth``)."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataFormatError(path, f"not valid JSON ({exc})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("shapes"), list):
+        raise DataFormatError(path, "not a LabelMe file (no 'shapes' list)")
+    for key in ("imageHeight", "imageWidth"):
+        if not isinstance(data.get(key), int) or data[key] <= 0:
+            raise DataFormatError(path, f"missing or invalid {key!r}")
+    for i, sh in enumerate(data["shapes"]):
+        if not isinstance(sh, dict) or not isinstance(sh.get("label"), str) or not isinstance(sh.get("points"), list):
+            raise DataFormatError(path, f"shapes[{i}] needs a 'label' string and a 'points' list")
+    return data
+
+
+def split_label(label: str) -> tuple[str, int | None]:
+    """A shape label as (object name, explicit id or None): "cup_3" → ("cup", 3), "cup" → ("cup", None)."""
+    label = label.strip()
+    m = _SUFFIX.match(label)
+    if m and int(m.group(2)) > 0:
+        return m.group(1), int(m.group(2))
+    return label, None
+
+
+def assign_ids(labels: list[str]) -> dict[str, int]:
+    """Shape label → object id: explicit ``name_id`` suffixes kept, other names numbered by sorted name after them."""
+    out: dict[str, int] = {}
+    used: set[int] = set()
+    for lab in labels:
+        _, explicit = split_label(lab)
+        if explicit is not None:
+            out[lab] = explicit
+            used.add(explicit)
+    nxt = 1
+    for lab in sorted({lab for lab in labels if lab not in out}, key=lambda s: split_label(s)[0]):
+        while nxt in used:
+            nxt += 1
+        out[lab] = nxt
+        used.add(nxt)
+    return out
+
+
+def rasterize(data: dict, ids: dict[str, int], where: Path) -> np.ndarray:
+    """A LabelMe file's shapes as an int32 label image (later shapes drawn over earlier ones, 0 = none)."""
+    h, w = data["imageHeight"], data["imageWidth"]
+    mask = np.zeros((h, w), dtype=np.int32)
+    for i, sh in enumerate(data["shapes"]):
+        kind = sh.get("shape_type") or "polygon"
+        try:
+            pts = np.asarray(sh["points"], dtype=np.float64).reshape(-1, 2)
+        except ValueError:
+            raise DataFormatError(where, f"shapes[{i}]: points must be [x, y] pairs") from None
+        oid = ids[sh["label"]]
+        if kind == "polygon" and len(pts) >= 3:
+            cv2.fillPoly(mask, [np.rint(pts).astype(np.int32)], int(oid))
+        elif kind == "rectangle" and len(pts) == 2:
+            (x0, y0), (x1, y1) = np.rint(pts).astype(int)
+            cv2.rectangle(mask, (x0, y0), (x1, y1), int(oid), thickness=-1)
+        elif kind == "circle" and len(pts) == 2:
+            c = np.rint(pts[0]).astype(int)
+            cv2.circle(mask, (int(c[0]), int(c[1])), int(round(np.linalg.norm(pts[1] - pts[0]))), int(oid), -1)
+        else:
+            log.warning("%s: shapes[%d] (%s with %d points) has no area; skipped", where, i, kind, len(pts))
+    return mask
+
+
+def _image_of(js: Path, data: dict) -> np.ndarray:
+    """The colour image a LabelMe file annotates: ``imagePath`` beside it, else the embedded ``imageData``."""
+    rel = data.get("imagePath")
+    if rel:
+        img = js.parent / Path(str(rel).replace("\\", "/"))
+        if img.is_file():
+            return read_color(img)
+    for ext in (".png", ".jpg", ".jpeg"):
+        if js.with_suffix(ext).is_file():
+            return read_color(js.with_suffix(ext))
+    if data.get("imageData"):
+        try:
+            buf = np.frombuffer(base64.b64decode(data["imageData"]), dtype=np.uint8)
+        except ValueError:
+            buf = np.zeros(0, np.uint8)
+        img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+        if img is None:
+            raise DataFormatError(js, "embedded imageData cannot be decoded")
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    raise DataFormatError(js, f"annotated image {rel!r} not found")
+
+
+def _depth_file(js: Path) -> Path:
+    """Where the depth image of annotation ``js`` is: depth/<stem>.png, <stem>.depth.png or <stem>_depth.png."""
+    cands = [js.parent / "depth" / f"{js.stem}.png", js.with_name(f"{js.stem}.depth.png"),
+             js.with_name(f"{js.stem}_depth.png")]
+    for c in cands:
+        if c.is_file():
+            return c
+    raise DataFormatError(cands[0], f"depth image for {js.name} is missing (looked for {', '.join(c.name for c in cands)})")
+
+
+def load_labelme(root: str | Path, stride: int = 1, max_views: int | None = None) -> Sequence:
+    """A folder of LabelMe JSONs with their colour and 16-bit depth images (camera.json optional: Kinect v1 default)."""
+    root = Path(root)
+    files = _annotation_files(root) if root.is_dir() else []
+    if not files:
+        raise DataFormatError(root, "no LabelMe .json files")
+    files = select(files, stride, max_views)
+    docs = [read_labelme_json(f) for f in files]
+    ids = assign_ids([sh["label"] for d in docs for sh in d["shapes"]])
+    if (root / "camera.json").is_file():
+        intr, circular = read_camera(root / "camera.json")
+    else:
+        intr, circular = None, False
+    views: list[View] = []
+    for js, data in zip(files, docs):
+        color = _image_of(js, data)
+        if color.shape[:2] != (data["imageHeight"], data["imageWidth"]):
+            raise DataFormatError(js, f"imageWidth x imageHeight {data['imageWidth']}x{data['imageHeight']} differs "
+                                      f"from the image ({color.shape[1]}x{color.shape[0]})")
+        df = _depth_file(js)
+        if intr is None:
+            k = CameraIntrinsics.kinect_v1()
+            h, w = color.shape[:2]
+            intr = CameraIntrinsics(w, h, k.fx, k.fy, (w - 1) / 2.0, (h - 1) / 2.0, k.depth_scale)
+        depth = read_depth_metres(df, intr.depth_scale, invalid=())
+        check_same_size(color, depth, df, js)
+        if depth.shape != (intr.height, intr.width):
+            raise DataFormatError(df, f"size {depth.shape[1]}x{depth.shape[0]} differs from the camera "
+                                      f"{intr.width}x{intr.height}")
+        views.append(View(color, depth, intr, None, rasterize(data, ids, js), js.stem))
+    seq = Sequence(views, intr, circular=circular, root=root)
+    seq.meta["label_names"] = {oid: split_label(lab)[0] for lab, oid in sorted(ids.items(), key=lambda kv: kv[1])}
+    return seq
+
+
+def write_labelme(path: str | Path, image_name: str, shapes: list[tuple[str, list[list[float]]]],
+                  height: int, width: int) -> None:
+    """Write a LabelMe JSON file annotating ``image_name`` with polygons ``[(label, [[x, y], ...]), ...]``."""
+    doc = {"version": "5.2.1", "flags": {}, "imagePath": image_name, "imageData": None,
+           "imageHeight": int(height), "imageWidth": int(width),
+           "shapes": [{"label": lab, "points": [[float(x), float(y)] for x, y in pts], "group_id": None,
+                       "shape_type": "polygon", "flags": {}} for lab, pts in shapes]}
+    Path(path).write_text(json.dumps(doc, indent=1) + "\n")

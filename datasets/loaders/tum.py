@@ -1,0 +1,195 @@
+"""TUM RGB-D layout: rgb/<t>.png, depth/<t>.png (value / 5000 m), *groundtruth*.txt (t tx ty tz qx qy qz qw)."""
+
+from __future__ import annotations
+
+import logging
+import re
+from pathlib import Path
+
+import numpy as np
+
+from supportmap.datasets.errors import DataFormatError
+from supportmap.datasets.loaders.common import check_same_size, clean_pose, read_depth_metres, select
+from supportmap.datasets.native import quat_to_matrix, read_color
+from supportmap.datasets.types import CameraIntrinsics, Sequence, View
+
+log = logging.getLogger(__name__)
+
+name = "tum"
+DEPTH_SCALE = 5000.0  # TUM RGB-D: depth PNG value / 5000 = metres
+MAX_DIFFERENCE = 0.02  # seconds; TUM's associate.py default for colour/depth association
+MAX_GT_GAP = 0.1  # seconds; mocap runs at 100 Hz, a wider gap around a frame means no ground truth there
+# Per-camera intrinsics from the TUM RGB-D "file formats" page (fx, fy, cx, cy).
+TUM_INTRINSICS = {
+    "fr1": (517.3, 516.5, 318.6, 255.3),
+    "fr2": (520.9, 521.0, 325.1, 249.7),
+    "fr3": (535.4, 539.2, 320.1, 247.6),
+}
+
+
+def detect(path: str | Path) -> bool:
+    """True when ``path`` has rgb/ and depth/ folders of timestamp-named PNGs."""
+    path = Path(path)
+    return ((path / "rgb").is_dir() and (path / "depth").is_dir()
+            and bool(_stamped(path / "rgb")) and bool(_stamped(path / "depth")))
+
+
+def _stamped(folder: Path) -> list[tuple[float, Path]]:
+    """(timestamp, file) for every <float>.png in ``folder``, sorted by time."""
+    out = []
+    for f in folder.glob("*.png"):
+        try:
+            out.append((float(f.stem), f))
+        except ValueError:
+            continue
+    return sorted(out)
+
+
+def camera_of(root: Path) -> str:
+    """Which TUM camera ("fr1", "fr2", "fr3") a folder comes from, from its name or its groundtruth file; fr1 if unknown."""
+    names = [root.resolve().name] + [g.name for g in root.glob("*groundtruth*.txt")]
+    for n in names:
+        m = re.search(r"(?:freiburg|fr)_?([123])", n.lower())
+        if m:
+            return f"fr{m.group(1)}"
+    return "fr1"
+
+
+def associate(a: np.ndarray, b: np.ndarray, max_difference: float = MAX_DIFFERENCE) -> list[tuple[int, int]]:
+    """Greedy nearest-timestamp matching of two stamp lists, as TUM's associate.py; index pairs sorted by ``a``."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.size == 0 or b.size == 0:
+        return []
+    diff = np.abs(a[:, None] - b[None, :])
+    ia, ib = np.nonzero(diff < max_difference)
+    order = np.argsort(diff[ia, ib], kind="stable")
+    used_a, used_b, pairs = set(), set(), []
+    for i, j in zip(ia[order], ib[order]):
+        if i not in used_a and j not in used_b:
+            used_a.add(i)
+            used_b.add(j)
+            pairs.append((int(i), int(j)))
+    return sorted(pairs)
+
+
+def read_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A TUM trajectory file as (timestamps N, rows N x 7 of tx ty tz qx qy qz qw), sorted by time."""
+    rows = []
+    for lineno, line in enumerate(Path(path).read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").split()
+        if len(parts) != 8:
+            raise DataFormatError(path, f"line {lineno}: expected 8 values (timestamp tx ty tz qx qy qz qw), "
+                                        f"got {len(parts)}")
+        try:
+            rows.append([float(p) for p in parts])
+        except ValueError:
+            raise DataFormatError(path, f"line {lineno}: not numbers") from None
+    if not rows:
+        raise DataFormatError(path, "no poses")
+    arr = np.array(rows)
+    if not np.all(np.isfinite(arr)):
+        raise DataFormatError(path, "contains non-finite values")
+    norms = np.linalg.norm(arr[:, 4:], axis=1)
+    bad = np.nonzero(np.abs(norms - 1.0) > 1e-2)[0]
+    if bad.size:
+        raise DataFormatError(path, f"rotation is not orthonormal (quaternion norm {norms[bad[0]]:.4f} "
+                                    f"at t={arr[bad[0], 0]:.6f})")
+    arr = arr[np.argsort(arr[:, 0], kind="stable")]
+    arr[:, 4:] /= np.linalg.norm(arr[:, 4:], axis=1)[:, None]
+    return arr[:, 0], arr[:, 1:]
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Spherical linear interpolation between unit quaternions (rows), weight ``w`` in [0, 1] per row."""
+    q0 = np.atleast_2d(q0)
+    q1 = np.atleast_2d(q1).copy()
+    w = np.asarray(w, dtype=np.float64).reshape(-1, 1)
+    dot = np.sum(q0 * q1, axis=1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)  # take the short way round
+    dot = np.clip(np.abs(dot), -1.0, 1.0)
+    theta = np.arccos(dot)
+    sin = np.sin(theta)
+    small = sin < 1e-9
+    safe = np.where(small, 1.0, sin)
+    a = np.where(small, 1.0 - w, np.sin((1.0 - w) * theta) / safe)
+    b = np.where(small, w, np.sin(w * theta) / safe)
+    q = a * q0 + b * q1
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def interpolate_poses(gt_t: np.ndarray, gt: np.ndarray, t: np.ndarray,
+                      max_gap: float = MAX_GT_GAP) -> list[np.ndarray | None]:
+    """Camera-to-world 4x4 poses at times ``t``: linear in translation, slerp in rotation; None outside the track."""
+    t = np.asarray(t, dtype=np.float64)
+    hi = np.clip(np.searchsorted(gt_t, t, side="left"), 1, len(gt_t) - 1) if len(gt_t) > 1 else np.zeros(len(t), int)
+    lo = np.maximum(hi - 1, 0)
+    exact = np.isclose(gt_t[np.minimum(hi, len(gt_t) - 1)], t, rtol=0, atol=1e-9)
+    span = gt_t[hi] - gt_t[lo]
+    inside = (t >= gt_t[lo]) & (t <= gt_t[hi]) & (span <= max_gap)
+    w = np.where(span > 0, (t - gt_t[lo]) / np.where(span > 0, span, 1.0), 0.0)
+    trans = gt[lo, :3] + w[:, None] * (gt[hi, :3] - gt[lo, :3])
+    quats = slerp(gt[lo, 3:], gt[hi, 3:], w)
+    out: list[np.ndarray | None] = []
+    for k in range(len(t)):
+        if not (inside[k] or exact[k]):
+            out.append(None)
+            continue
+        pose = np.eye(4)
+        pose[:3, :3] = quat_to_matrix(quats[k])
+        pose[:3, 3] = trans[k]
+        out.append(pose)
+    return out
+
+
+def load_tum(root: str | Path, camera: str | None = None, stride: int = 1, max_views: int | None = None,
+             max_difference: float = MAX_DIFFERENCE, max_gt_gap: float = MAX_GT_GAP) -> Sequence:
+    """Read a TUM RGB-D folder: colour/depth associated by nearest timestamp, ground truth interpolated to colour times."""
+    root = Path(root)
+    if not detect(root):
+        raise DataFormatError(root, "not a TUM RGB-D folder (needs rgb/ and depth/ with <timestamp>.png files)")
+    rgb, dep = _stamped(root / "rgb"), _stamped(root / "depth")
+    pairs = associate(np.array([s for s, _ in rgb]), np.array([s for s, _ in dep]), max_difference)
+    if not pairs:
+        raise DataFormatError(root, f"no colour/depth pairs within {max_difference} s of each other")
+    if len(pairs) < min(len(rgb), len(dep)):
+        log.warning("%s: %d colour and %d depth images, %d associated pairs", root, len(rgb), len(dep), len(pairs))
+    pairs = select(pairs, stride, max_views)
+    camera = camera or camera_of(root)
+    if camera not in TUM_INTRINSICS:
+        raise DataFormatError(root, f"unknown TUM camera {camera!r}; known: {sorted(TUM_INTRINSICS)}")
+    stamps = np.array([rgb[i][0] for i, _ in pairs])
+    poses: list[np.ndarray | None] = [None] * len(pairs)
+    gt_files = sorted(root.glob("*groundtruth*.txt"))
+    if gt_files:
+        gt_t, gt = read_groundtruth(gt_files[0])
+        poses = [None if p is None else clean_pose(p, gt_files[0], f"t={s:.6f}")
+                 for p, s in zip(interpolate_poses(gt_t, gt, stamps, max_gt_gap), stamps)]
+        missing = sum(p is None for p in poses)
+        if missing:
+            log.warning("%s: %d of %d frames lie outside the ground truth track", gt_files[0], missing, len(poses))
+    views: list[View] = []
+    intr: CameraIntrinsics | None = None
+    for (i, j), pose in zip(pairs, poses):
+        cf, df = rgb[i][1], dep[j][1]
+        color = read_color(cf)
+        depth = read_depth_metres(df, DEPTH_SCALE, invalid=())
+        check_same_size(color, depth, df, cf)
+        if intr is None:
+            h, w = depth.shape
+            intr = CameraIntrinsics(w, h, *TUM_INTRINSICS[camera], DEPTH_SCALE)
+        elif depth.shape != (intr.height, intr.width):
+            raise DataFormatError(df, f"size {depth.shape[1]}x{depth.shape[0]} differs from the first frame "
+                                      f"{intr.width}x{intr.height}")
+        views.append(View(color, depth, intr, pose, None, cf.stem))
+    seq = Sequence(views, intr, circular=False, root=root)
+    seq.meta["timestamps"] = stamps
+    seq.meta["depth_timestamps"] = np.array([dep[j][0] for _, j in pairs])
+    seq.meta["camera"] = camera
+    return seq
+
+
+load = load_tum

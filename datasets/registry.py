@@ -1,0 +1,104 @@
+"""The explicit registry of sequence formats: a Protocol for a loader and one dict naming them all."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Protocol, runtime_checkable
+
+from supportmap.datasets import native
+from supportmap.datasets.errors import DataFormatError
+from supportmap.datasets.loaders import labelme, nyu, osd, redwood, sevenscenes, tum
+from supportmap.datasets.types import Sequence
+
+
+@runtime_checkable
+class SequenceLoader(Protocol):
+    """What a sequence format provides: a name, a cheap content check, and a reader."""
+
+    name: str
+
+    def detect(self, path: Path) -> bool:
+        """True when ``path`` looks like this format (cheap: file names only, no image decoding)."""
+        ...
+
+    def load(self, path: Path, **kw) -> Sequence:
+        """Read ``path`` into a Sequence (raises DataFormatError on bad input)."""
+        ...
+
+
+@dataclass(frozen=True)
+class FormatLoader:
+    """A SequenceLoader built from two functions."""
+
+    name: str
+    description: str
+    detect_fn: Callable[[Path], bool]
+    load_fn: Callable[..., Sequence]
+
+    def detect(self, path: Path) -> bool:
+        """True when ``path`` looks like this format."""
+        return bool(self.detect_fn(Path(path)))
+
+    def load(self, path: Path, **kw) -> Sequence:
+        """Read ``path`` into a Sequence."""
+        return self.load_fn(Path(path), **kw)
+
+
+def _native_detect(path: Path) -> bool:
+    """camera.json beside color/; an Open3D intrinsic file (``intrinsic_matrix``) means Redwood instead."""
+    cam = path / "camera.json"
+    if not (path.is_dir() and cam.is_file() and (path / "color").is_dir()):
+        return False
+    try:
+        return "intrinsic_matrix" not in cam.read_text()[:100000]
+    except (OSError, UnicodeDecodeError):
+        return True  # let the native reader report the unreadable file
+
+
+LOADERS: dict[str, SequenceLoader] = {
+    "native": FormatLoader("native", "supportmap folder: camera.json, color/, depth/, [poses.txt, labels/, scene.json]",
+                           _native_detect, native.read_sequence),
+    "7scenes": FormatLoader("7scenes", "Microsoft 7-Scenes: frame-XXXXXX.color/.depth/.pose + camera-intrinsics.txt",
+                            sevenscenes.detect, sevenscenes.load_sevenscenes),
+    "tum": FormatLoader("tum", "TUM RGB-D: rgb/ depth/ by timestamp + *groundtruth*.txt",
+                        tum.detect, tum.load_tum),
+    "redwood": FormatLoader("redwood", "Redwood / Open3D reconstruction: color/ depth/ + .log trajectory",
+                            redwood.detect, redwood.load_redwood),
+    "osd": FormatLoader("osd", "Object Segmentation Database: organized PCD files with a label field",
+                        osd.detect, osd.load_osd),
+    "labelme": FormatLoader("labelme", "LabelMe JSON polygons beside colour (and depth) images",
+                            labelme.detect, labelme.load_labelme),
+    "nyu": FormatLoader("nyu", "NYU Depth v2 labelled set: nyu_depth_v2_labeled.mat [+ support_labels.mat]",
+                        nyu.detect, nyu.load_nyu),
+}
+
+
+# Detection tries the most specific layouts first (a LabelMe folder may also hold color/ and depth/,
+# a Redwood folder a .pcd map); formats not named here are tried afterwards in LOADERS order.
+DETECT_ORDER = ("native", "7scenes", "tum", "labelme", "redwood", "osd")
+
+
+def known_formats() -> list[str]:
+    """The registered format names, in detection order."""
+    return [f for f in DETECT_ORDER if f in LOADERS] + [f for f in LOADERS if f not in DETECT_ORDER]
+
+
+def detect_format(path: str | Path) -> str:
+    """The name of the format of ``path`` (first match in LOADERS order); DataFormatError when none matches."""
+    path = Path(path)
+    if not path.exists():
+        raise DataFormatError(path, "does not exist")
+    for fmt in known_formats():
+        if LOADERS[fmt].detect(path):
+            return fmt
+    raise DataFormatError(path, f"unknown sequence format; known formats: {', '.join(known_formats())}")
+
+
+def load_sequence(path: str | Path, format: str | None = None, **kw) -> Sequence:
+    """Read a sequence in any registered format (detected from the folder's contents unless ``format`` is given)."""
+    path = Path(path)
+    fmt = format or detect_format(path)
+    if fmt not in LOADERS:
+        raise DataFormatError(path, f"unknown format {fmt!r}; known formats: {', '.join(known_formats())}")
+    return LOADERS[fmt].load(path, **kw)

@@ -1,0 +1,184 @@
+"""Rendering by ray casting (Open3D RaycastingScene): z-depth, global labels, textured Lambert colour."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import open3d as o3d
+
+from supportmap.datasets.synthetic.bodies import Body, quat_to_rot
+from supportmap.datasets.synthetic.textures import make_texture
+from supportmap.datasets.types import CameraIntrinsics
+
+LIGHT = np.array([0.35, -0.45, 1.0]) / np.linalg.norm([0.35, -0.45, 1.0])  # overhead key light, world frame
+AMBIENT, KEY, HEAD = 0.3, 0.45, 0.35  # shading weights: ambient, key light, light at the camera
+
+
+def geom_mesh(kind: str, size: tuple[float, ...]) -> o3d.geometry.TriangleMesh:
+    """A closed triangle mesh of one primitive, centred at its origin (cylinders along z)."""
+    if kind == "box":
+        hx, hy, hz = size
+        m = o3d.geometry.TriangleMesh.create_box(2 * hx, 2 * hy, 2 * hz)
+        m.translate((-hx, -hy, -hz))
+    elif kind == "cylinder":
+        m = o3d.geometry.TriangleMesh.create_cylinder(size[0], 2 * size[1], resolution=32, split=1)
+    elif kind == "sphere":
+        m = o3d.geometry.TriangleMesh.create_sphere(size[0], resolution=16)
+    else:
+        raise ValueError(f"unknown primitive {kind!r}")
+    return m
+
+
+def body_mesh(body: Body) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices (body frame) and triangles of all geoms of ``body`` merged."""
+    verts, tris, n = [], [], 0
+    for g in body.geoms:
+        m = geom_mesh(g.kind, g.size)
+        v = np.asarray(m.vertices) @ quat_to_rot(g.quat).T + np.asarray(g.pos)
+        verts.append(v)
+        tris.append(np.asarray(m.triangles) + n)
+        n += len(v)
+    return np.concatenate(verts), np.concatenate(tris)
+
+
+@dataclass
+class Renderer:
+    """A ray-casting scene of bodies at fixed poses, with one texture per body."""
+
+    scene: o3d.t.geometry.RaycastingScene
+    ids: np.ndarray  # geometry index -> global id
+    rot: np.ndarray  # geometry index -> 3x3 body-to-world rotation
+    trans: np.ndarray  # geometry index -> body position
+    atlas: np.ndarray  # geometry index -> texture (T x T x 3)
+    texel: np.ndarray  # metres per texel
+    specular: np.ndarray  # bool per geometry
+
+
+def make_renderer(bodies: list[Body], poses: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+                  textures: dict[int, np.ndarray] | None = None) -> Renderer:
+    """Build the ray-casting scene of ``bodies`` (poses {id: (pos, quat)} override the bodies' own)."""
+    scene = o3d.t.geometry.RaycastingScene()
+    ids, rots, trans, atlas = [], [], [], []
+    for b in bodies:
+        pos, quat = (poses or {}).get(b.id, (np.asarray(b.pos), np.asarray(b.quat)))
+        r = quat_to_rot(quat)
+        v, t = body_mesh(b)
+        v = v @ r.T + np.asarray(pos)
+        mesh = o3d.t.geometry.TriangleMesh()
+        mesh.vertex.positions = o3d.core.Tensor(v.astype(np.float32))
+        mesh.triangle.indices = o3d.core.Tensor(t.astype(np.int32))
+        scene.add_triangles(mesh)
+        ids.append(b.id)
+        rots.append(r)
+        trans.append(np.asarray(pos, dtype=np.float64))
+        atlas.append(textures[b.id] if textures and b.id in textures else make_texture(b))
+    return Renderer(scene, np.asarray(ids, np.int32), np.asarray(rots), np.asarray(trans), np.stack(atlas),
+                    np.asarray([b.texel for b in bodies]), np.asarray([b.specular for b in bodies]))
+
+
+@lru_cache(maxsize=8)
+def _pixel_dirs(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """Camera-frame ray directions (z = 1) of every pixel, row-major, float32."""
+    u, v = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
+    d = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1)
+    return d.reshape(-1, 3)
+
+
+def camera_rays(intr: CameraIntrinsics, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ray origins and world directions of every pixel; directions have camera-frame z = 1, so t = z-depth."""
+    d = _pixel_dirs(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy) @ pose[:3, :3].T.astype(np.float32)
+    o = np.broadcast_to(pose[:3, 3].astype(np.float32), d.shape)
+    return o, d
+
+
+@dataclass
+class Frame:
+    """One rendered view before sensor noise."""
+
+    color: np.ndarray  # HxWx3 float32 0..1
+    depth: np.ndarray  # HxW float32 metres, 0 = no surface
+    labels: np.ndarray  # HxW int32 global ids, 0 = nothing
+    cos_view: np.ndarray  # HxW cosine between the surface normal and the ray back to the camera
+    specular: np.ndarray  # HxW bool, surface is glossy
+
+
+def render(r: Renderer, intr: CameraIntrinsics, pose: np.ndarray) -> Frame:
+    """Cast one ray per pixel from camera-to-world ``pose`` and shade the hits."""
+    o, d = camera_rays(intr, pose)
+    ans = r.scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], axis=1)))
+    t = ans["t_hit"].numpy()
+    gidx = ans["geometry_ids"].numpy()
+    hit = np.flatnonzero(np.isfinite(t) & (gidx != o3d.t.geometry.RaycastingScene.INVALID_ID))
+    n_pix = intr.width * intr.height
+    g = gidx[hit].astype(np.int64)
+    th = t[hit]
+    dh = d[hit]
+    n_w = ans["primitive_normals"].numpy()[hit]
+    p = pose[:3, 3].astype(np.float32) + dh * th[:, None]
+    tex = np.empty((hit.size, 3), np.float32)
+    size = r.atlas.shape[1]
+    for k in np.unique(g):
+        sel = g == k
+        rot = r.rot[k].astype(np.float32)
+        local = (p[sel] - r.trans[k].astype(np.float32)) @ rot
+        n_l = n_w[sel] @ rot
+        # triplanar projection: the two body-frame coordinates across the dominant normal axis
+        ax = np.argmax(np.abs(n_l), axis=1)
+        a = np.where(ax == 0, local[:, 1], local[:, 0])
+        b = np.where(ax == 2, local[:, 1], local[:, 2])
+        tu = np.floor(a / r.texel[k]).astype(np.int64) % size
+        tv = np.floor(b / r.texel[k]).astype(np.int64) % size
+        tex[sel] = r.atlas[k][tv, tu]
+    cos_h = np.abs(np.einsum("ni,ni->n", n_w, dh)) / np.linalg.norm(dh, axis=1)
+    shade = AMBIENT + KEY * np.clip(n_w @ LIGHT.astype(np.float32), 0.0, 1.0) + HEAD * cos_h
+    col = tex * shade[:, None]
+    spec_h = r.specular[g]
+    col += np.where(spec_h, 0.6 * cos_h ** 40, 0.0)[:, None]  # Phong highlight facing the camera
+    color = np.full((n_pix, 3), 0.12, np.float32)
+    color[hit] = np.clip(col, 0.0, 1.0)
+    depth = np.zeros(n_pix, np.float32)
+    depth[hit] = th
+    labels = np.zeros(n_pix, np.int32)
+    labels[hit] = r.ids[g]
+    cos_view = np.zeros(n_pix, np.float32)
+    cos_view[hit] = cos_h
+    spec = np.zeros(n_pix, bool)
+    spec[hit] = spec_h
+    h, w = intr.height, intr.width
+    return Frame(color.reshape(h, w, 3), depth.reshape(h, w), labels.reshape(h, w), cos_view.reshape(h, w),
+                 spec.reshape(h, w))
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+    """Camera-to-world pose (x right, y down, z forward) of a camera at ``eye`` looking at ``target``."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, z, eye
+    return pose
+
+
+def circle_poses(centre: np.ndarray, n_views: int, rng: np.random.Generator, radius: float = 1.05,
+                 height: float = 0.6, jitter: float = 0.03, start: float | None = None) -> list[np.ndarray]:
+    """Views ordered around a circle about ``centre`` at ``height`` above it, each looking at the pile."""
+    start = float(rng.uniform(0, 2 * np.pi)) if start is None else start
+    out = []
+    for k in range(n_views):
+        ang = start + 2 * np.pi * k / n_views + float(rng.normal(0, jitter))
+        rad = radius + float(rng.normal(0, jitter))
+        eye = np.asarray(centre) + np.array([rad * np.cos(ang), rad * np.sin(ang), height + float(rng.normal(0, jitter))])
+        target = np.asarray(centre) + rng.normal(0, jitter, 3) * np.array([1, 1, 0.5])
+        out.append(look_at(eye, target))
+    return out
+
+
+def frontal_pose(centre: np.ndarray, rng: np.random.Generator, distance: float = 0.95, height: float = 0.55,
+                 jitter: float = 0.03) -> np.ndarray:
+    """One view from the front (-y side) of the table, looking down at the pile (the thesis' first dataset)."""
+    eye = np.asarray(centre) + np.array([float(rng.normal(0, jitter)), -distance, height + float(rng.normal(0, jitter))])
+    return look_at(eye, np.asarray(centre) + np.array([0.0, 0.0, -0.05]))

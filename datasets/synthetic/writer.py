@@ -1,0 +1,220 @@
+"""Generate a synthetic scene end to end (layout, physics, ground truth, capture) and write it natively."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from supportmap.datasets.errors import DataFormatError, SupportMapError
+from supportmap.datasets.native import metres_to_depth, scene_to_json, write_camera, write_png, write_poses
+from supportmap.datasets.synthetic.bodies import SceneLayout, layout_to_dict
+from supportmap.datasets.synthetic.handbuilt import hand_built_layout
+from supportmap.datasets.synthetic.layout import random_layout
+from supportmap.datasets.synthetic.noise import color_noise, kinect_noise
+from supportmap.datasets.synthetic.physics import build_sim, free_poses, scene_xml, set_state
+from supportmap.datasets.synthetic.render import (
+    Frame, circle_poses, frontal_pose, look_at, make_renderer, render,
+)
+from supportmap.datasets.synthetic.textures import make_texture
+from supportmap.datasets.synthetic.truth import Truth, UnstableSceneError, physics_truth, settle
+from supportmap.datasets.types import CameraIntrinsics, ObjectInfo, SceneAnnotations, StructureClass
+
+log = logging.getLogger(__name__)
+
+MAX_ATTEMPTS = 12  # layouts redrawn when the props do not come to rest
+TEMPLATE_SIZE = 160  # template images are rendered in a 160x160 window with the Kinect focal length
+
+
+@dataclass
+class BuiltScene:
+    """A layout settled by physics with its ground truth."""
+
+    layout: SceneLayout
+    xml: str
+    qpos: np.ndarray
+    truth: Truth
+    attempts: int
+
+
+def build_scene(seed: int, n_props: tuple[int, int] | int | None = None, settle_seconds: float = 1.0,
+                truth_seconds: float = 1.5, max_attempts: int = MAX_ATTEMPTS) -> BuiltScene:
+    """Draw a random layout, settle it and compute its physics ground truth (redrawn while unstable)."""
+    last = None
+    for attempt in range(max_attempts):
+        rng = np.random.default_rng([seed, attempt])
+        layout = random_layout(rng, n_props)
+        try:
+            return settle_layout(layout, settle_seconds, truth_seconds, attempt + 1)
+        except UnstableSceneError as exc:
+            log.debug("seed %d attempt %d redrawn: %s", seed, attempt, exc)
+            last = exc
+    raise UnstableSceneError(f"seed {seed}: no stable layout in {max_attempts} attempts (last: {last})")
+
+
+def settle_layout(layout: SceneLayout, settle_seconds: float = 1.0, truth_seconds: float = 1.5,
+                  attempts: int = 1) -> BuiltScene:
+    """Settle a given layout and compute its ground truth."""
+    xml = scene_xml(layout)
+    sim = build_sim(xml)
+    qpos = settle(sim, settle_seconds)
+    truth = physics_truth(sim, layout, qpos, truth_seconds)
+    return BuiltScene(layout, xml, qpos, truth, attempts)
+
+
+def annotations(scene: BuiltScene) -> SceneAnnotations:
+    """scene.json content: every body as an object, physics support, must_remove for every prop, precedence."""
+    objects = [ObjectInfo(b.id, b.name, StructureClass(b.cls)) for b in sorted(scene.layout.bodies, key=lambda b: b.id)]
+    return SceneAnnotations(objects, list(scene.truth.support), dict(scene.truth.must_remove),
+                            [tuple(p) for p in scene.truth.precedence],
+                            {"arrangements": list(scene.layout.arrangements)})
+
+
+def _settled_poses(scene: BuiltScene) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    sim = build_sim(scene.xml)
+    set_state(sim, scene.qpos)
+    return free_poses(sim)
+
+
+def capture_poses(scene: BuiltScene, n_views: int, frontal: bool, rng: np.random.Generator, radius: float = 1.05,
+                  height: float = 0.6, jitter: float = 0.03) -> list[np.ndarray]:
+    """Camera-to-world poses: ordered around a circle, or (frontal) one view or a short arc from the front."""
+    centre = np.asarray(scene.layout.centre)
+    if not frontal:
+        return circle_poses(centre, n_views, rng, radius, height, jitter)
+    if n_views == 1:
+        return [frontal_pose(centre, rng, jitter=jitter)]
+    angles = np.linspace(-np.pi / 2 - 0.35, -np.pi / 2 + 0.35, n_views)
+    return [look_at(centre + np.array([0.95 * np.cos(a), 0.95 * np.sin(a), 0.55]), centre) for a in angles]
+
+
+def _templates(scene: BuiltScene, poses: dict, textures: dict, intr: CameraIntrinsics, root: Path,
+               n: int = 4) -> None:
+    """templates/<id>/NN.png: each prop rendered alone from ``n`` viewpoints around it, cropped to the object."""
+    for b in scene.layout.props:
+        r = make_renderer([b], poses, textures)
+        half = TEMPLATE_SIZE / 2 - 0.5
+        intr = CameraIntrinsics(TEMPLATE_SIZE, TEMPLATE_SIZE, intr.fx, intr.fy, half, half, intr.depth_scale)
+        pos = poses[b.id][0]
+        extent = max(max(g.size) + float(np.linalg.norm(g.pos)) for g in b.geoms)
+        dist = max(0.5, intr.fx * 2.6 * extent / TEMPLATE_SIZE)
+        tdir = root / "templates" / str(b.id)
+        tdir.mkdir(parents=True)
+        for k in range(n):
+            ang = 2 * np.pi * k / n + 0.3
+            eye = pos + dist * np.array([np.cos(ang) * 0.82, np.sin(ang) * 0.82, 0.57])
+            frame = render(r, intr, look_at(eye, pos))
+            v, u = np.nonzero(frame.labels)
+            if v.size == 0:
+                continue
+            m = 4
+            crop = frame.color[max(0, v.min() - m):v.max() + m + 1, max(0, u.min() - m):u.max() + m + 1]
+            write_png(tdir / f"{k:02d}.png", np.clip(np.rint(crop * 255), 0, 255).astype(np.uint8))
+
+
+def write_scene(scene: BuiltScene, out: Path, seed: int, n_views: int = 10, frontal: bool = False,
+                radius: float = 1.05, height: float = 0.6, jitter: float = 0.03, noise: bool = True,
+                templates: int = 4) -> Path:
+    """Render ``scene`` from the capture path and write the native folder ``out`` (replaced atomically)."""
+    out = Path(out)
+    if n_views < 1:
+        raise SupportMapError(f"{out}: n_views must be at least 1, got {n_views}")
+    rng = np.random.default_rng([seed, 7919])
+    intr = CameraIntrinsics.kinect_v1()
+    poses = _settled_poses(scene)
+    textures = {b.id: make_texture(b) for b in scene.layout.bodies}
+    renderer = make_renderer(scene.layout.bodies, poses, textures)
+    cams = capture_poses(scene, n_views, frontal, rng, radius, height, jitter)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        for sub in ("color", "depth", "labels"):
+            (tmp / sub).mkdir()
+        for i, pose in enumerate(cams):
+            frame: Frame = render(renderer, intr, pose)
+            depth = (kinect_noise(frame.depth, frame.cos_view, frame.color, frame.specular, rng) if noise
+                     else frame.depth)
+            color = color_noise(frame.color, rng) if noise else np.clip(np.rint(frame.color * 255), 0, 255).astype(np.uint8)
+            write_png(tmp / "color" / f"{i:06d}.png", color)
+            write_png(tmp / "depth" / f"{i:06d}.png", metres_to_depth(depth, intr.depth_scale))
+            write_png(tmp / "labels" / f"{i:06d}.png", frame.labels.astype(np.uint16))
+        write_camera(tmp / "camera.json", intr, circular=(not frontal and n_views > 2))
+        write_poses(tmp / "poses.txt", cams)
+        (tmp / "scene.json").write_text(json.dumps(scene_to_json(annotations(scene)), indent=1) + "\n")
+        (tmp / "simulation.xml").write_text(scene.xml)
+        sim_state = {"layout": layout_to_dict(scene.layout), "qpos": [float(v) for v in scene.qpos],
+                     "seed": int(seed), "attempts": scene.attempts,
+                     "moved": {str(k): v for k, v in scene.truth.moved.items()},
+                     "contained": {str(k): v for k, v in scene.truth.contained.items() if v}}
+        (tmp / "simulation.json").write_text(json.dumps(sim_state, indent=1) + "\n")
+        if templates:
+            _templates(scene, poses, textures, intr, tmp, templates)
+        if out.exists():
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def generate_sequence(out: Path, seed: int, n_views: int = 10, frontal: bool = False,
+                      n_props: tuple[int, int] | int | None = None, radius: float = 1.05, height: float = 0.6,
+                      jitter: float = 0.03, noise: bool = True, templates: int = 4) -> Path:
+    """Generate one physics-settled clutter scene and write it as a native folder at ``out``."""
+    scene = build_scene(seed, n_props)
+    return write_scene(scene, out, seed, n_views, frontal, radius, height, jitter, noise, templates)
+
+
+def hand_built(name: str, out: Path, n_views: int = 1, seed: int = 0, noise: bool = True) -> Path:
+    """Write hand-built scene ``name`` (see handbuilt.py) with ``n_views`` views (1 = frontal)."""
+    try:
+        layout = hand_built_layout(name, seed)
+    except KeyError:
+        raise DataFormatError(out, f"unknown hand-built scene {name!r}") from None
+    scene = settle_layout(layout)
+    return write_scene(scene, out, seed, n_views, frontal=(n_views == 1), noise=noise)
+
+
+def scene_seed(seed: int, index: int) -> int:
+    """The seed of scene ``index`` of a dataset generated with ``seed``."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
+def _one(args: tuple) -> str:
+    out, seed, n_views, frontal = args
+    return str(generate_sequence(Path(out), seed, n_views, frontal))
+
+
+def generate_dataset(out: Path, n_scenes: int, n_views: int, seed: int, frontal: bool = False, workers: int = 2,
+                     on_done: Callable[[Path], None] | None = None) -> list[Path]:
+    """Generate scenes out/scene_000 ... in ``workers`` processes; scene i uses scene_seed(seed, i)."""
+    out = Path(out)
+    jobs = [(str(out / f"scene_{i:03d}"), scene_seed(seed, i), n_views, frontal) for i in range(n_scenes)]
+    if workers <= 1:
+        paths = []
+        for job in jobs:
+            paths.append(Path(_one(job)))
+            if on_done:
+                on_done(paths[-1])
+        return paths
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(_one, job) for job in jobs]
+        for fut in as_completed(futures):
+            p = Path(fut.result())
+            if on_done:
+                on_done(p)
+    return [Path(j[0]) for j in jobs]

@@ -1,0 +1,160 @@
+"""Target detection from template images (thesis 2.4, Procedure 1).
+
+SIFT features of each template of the object of interest are matched against
+the view, outliers are removed by RANSAC, and the segments holding the inliers
+are merged into one target region: segments contributing under TH_CONTRI of
+the inliers are dropped, fewer than TH_INLIERS inliers means "not found",
+connected blobs farther than TH_DISTANCE pixels from the blob with the most
+inliers are dropped, and the rest is merged. The template with the most
+inliers wins.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from supportmap.datasets.errors import DataFormatError
+from supportmap.datasets.native import read_color
+from supportmap.datasets.types import Sequence, View
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class Detection:
+    """The target region found in a view (``found`` False when Procedure 1 exits with "no match")."""
+
+    found: bool
+    regions: list[int] = field(default_factory=list)  # local label ids merged into the target
+    mask: np.ndarray | None = None  # HxW bool, the merged target region
+    inliers: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # kept inlier pixels (u, v) in the view
+    template_index: int = -1
+    score: float = 0.0  # number of kept inliers
+
+
+def load_templates(seq: Sequence, obj_id: int) -> list[np.ndarray]:
+    """The template images (RGB uint8) of object ``obj_id`` of a sequence (templates/<id>/*.png)."""
+    paths = seq.templates.get(int(obj_id))
+    if not paths:
+        where = (seq.root or Path(".")) / "templates" / str(obj_id)
+        raise DataFormatError(where, f"no template images for object {obj_id}")
+    return [read_color(p) for p in paths]
+
+
+def _gray(img: np.ndarray) -> np.ndarray:
+    return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+def sift_features(image: np.ndarray, n_features: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT keypoint positions (N x 2, u v) and descriptors (N x 128 float32) of an RGB or grey image."""
+    sift = cv2.SIFT_create(nfeatures=n_features)
+    kps, desc = sift.detectAndCompute(_gray(image), None)
+    if desc is None:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
+    return np.array([k.pt for k in kps], np.float32), desc.astype(np.float32)
+
+
+def match_template(t_pts: np.ndarray, t_desc: np.ndarray, v_pts: np.ndarray, v_desc: np.ndarray,
+                   ratio: float = 0.75, geometry: str = "homography", ransac_px: float = 5.0,
+                   seed: int = 0) -> np.ndarray:
+    """View positions (n x 2) of the RANSAC inliers among ratio-tested template-to-view SIFT matches.
+
+    ``ratio`` is Lowe's test (Lowe 2004: 0.8; 0.75 is stricter against clutter);
+    ``geometry`` is "homography" (planar faces), "fundamental" or "both" (the one with more inliers).
+    """
+    if t_desc.shape[0] < 2 or v_desc.shape[0] < 2:
+        return np.zeros((0, 2), np.float32)
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(t_desc, v_desc, k=2)
+    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance]
+    if len(good) < 4:
+        return np.zeros((0, 2), np.float32)
+    src = t_pts[[m.queryIdx for m in good]]
+    dst = v_pts[[m.trainIdx for m in good]]
+    best = np.zeros(0, bool)
+    cv2.setRNGSeed(seed)
+    if geometry in ("homography", "both"):
+        _, inl = cv2.findHomography(src, dst, cv2.RANSAC, ransac_px, maxIters=2000, confidence=0.995)
+        if inl is not None:
+            best = inl.ravel().astype(bool)
+    if geometry in ("fundamental", "both") and len(good) >= 8:
+        _, inl = cv2.findFundamentalMat(src, dst, cv2.FM_RANSAC, ransac_px / 2, 0.995)
+        if inl is not None and inl.ravel().astype(bool).sum() > best.sum():
+            best = inl.ravel().astype(bool)
+    if geometry not in ("homography", "fundamental", "both"):
+        raise ValueError(f"unknown geometry {geometry!r} (homography, fundamental or both)")
+    dst = dst[best] if best.size else dst[:0]
+    # several template points may land on one view point: count each view point once
+    return np.unique(np.round(dst, 1), axis=0) if dst.size else dst
+
+
+def merge_inlier_segments(labels: np.ndarray, inliers: np.ndarray, th_contri: float = 0.1,
+                          th_inliers: int = 10, th_distance: float = 100.0) -> Detection:
+    """Procedure 1: the target region from the inliers (u, v) of one template and a segmented image.
+
+    Thesis defaults: TH_CONTRI 10 %, TH_DISTANCE 100 pixels (at 640 x 480); TH_INLIERS
+    is 7 in the text, 10 here (fewer false detections of absent objects).
+    """
+    n = int(inliers.shape[0])
+    if n < th_inliers:
+        return Detection(False, score=float(n), inliers=inliers)
+    h, w = labels.shape
+    u = np.clip(np.round(inliers[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.round(inliers[:, 1]).astype(int), 0, h - 1)
+    seg_of = labels[v, u]
+    # {S_k}: segments containing inliers; contri{S_k} = ns_k / n; discard under TH_CONTRI
+    ids, ns = np.unique(seg_of[seg_of > 0], return_counts=True)
+    keep = ids[ns / n >= th_contri]
+    if keep.size == 0:
+        return Detection(False, score=0.0, inliers=inliers[:0])
+    mask = np.isin(labels, keep)
+    # {CC_k}: connected blobs of the remaining segments; CC_max holds the most inliers
+    n_cc, cc = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    in_mask = mask[v, u]
+    cc_of = cc[v, u][in_mask]
+    counts = np.bincount(cc_of, minlength=n_cc)
+    counts[0] = 0
+    cmax = int(np.argmax(counts))
+    # d_k: minimum pixel distance of each blob to CC_max; discard blobs with d_k > TH_DISTANCE
+    dist = cv2.distanceTransform((cc != cmax).astype(np.uint8), cv2.DIST_L2, 5)
+    from scipy import ndimage
+
+    d_k = np.asarray(ndimage.minimum(dist, cc, index=np.arange(n_cc)))
+    blobs = np.flatnonzero(d_k <= th_distance)
+    blobs = blobs[blobs > 0]
+    mask = np.isin(cc, blobs)
+    regions = sorted(int(s) for s in np.unique(labels[mask]) if s > 0)
+    kept = in_mask.copy()
+    kept[in_mask] = np.isin(cc_of, blobs)
+    final = inliers[kept]
+    # "Update n": the merged region must still hold TH_INLIERS inliers
+    if final.shape[0] < th_inliers:
+        return Detection(False, score=float(final.shape[0]), inliers=final)
+    return Detection(True, regions, mask, final, -1, float(final.shape[0]))
+
+
+def detect_target(view: View, labels: np.ndarray, templates: list[np.ndarray], th_contri: float = 0.1,
+                  th_inliers: int = 10, th_distance: float = 100.0, *, ratio: float = 0.75,
+                  geometry: str = "homography", ransac_px: float = 5.0, seed: int = 0) -> Detection:
+    """Detect the object of ``templates`` in ``view`` over the segmentation ``labels`` (Procedure 1).
+
+    Every template is tried; the one whose merged region keeps the most inliers wins.
+    ``th_distance`` is in pixels of the view.
+    """
+    if labels.shape != view.shape:
+        raise DataFormatError(view.name or "view", f"labels {labels.shape} do not match the view {view.shape}")
+    v_pts, v_desc = sift_features(view.color)
+    best = Detection(False)
+    for i, tpl in enumerate(templates):
+        t_pts, t_desc = sift_features(tpl)
+        inl = match_template(t_pts, t_desc, v_pts, v_desc, ratio=ratio, geometry=geometry,
+                             ransac_px=ransac_px, seed=seed)
+        det = merge_inlier_segments(labels, inl, th_contri, th_inliers, th_distance)
+        det.template_index = i
+        if (det.found, det.score) > (best.found, best.score):
+            best = det
+    return best

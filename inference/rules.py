@@ -1,0 +1,97 @@
+"""Multiple Object Support Inference: the thesis' Procedure 2 (3.1.2), step by step, on the features of 2.5."""
+
+from __future__ import annotations
+
+from supportmap.datasets.types import StructureClass, SupportRelation, SupportType
+from supportmap.inference import features as F
+from supportmap.inference.hierarchical import _floor_id
+from supportmap.inference.regions import Region
+
+
+def rules_support(regions: dict[int, Region], classes: dict[int, StructureClass], *,
+                  overlap_min: float = 0.1, gap_tol: float = 0.03, prox_max: float = 1.5,
+                  br_keep: float = 0.35, cnt_min: float = 0.25, depth_min: float = 0.5,
+                  beta1: float = -150.0, beta2: float = 4.5) -> list[SupportRelation]:
+    """Support relations of every region by Procedure 2 (local ids; supporter 0 = the unseen floor).
+
+    overlap_min: share of the supported footprint over the supporter for "horzSupport";
+    gap_tol: 3 cm vertical slack for resting contact (Kinect noise plus the hidden contact strip);
+    prox_max: f_p < 1 means close (2.5.1), 1.5 leaves room for large supporters' radii;
+    br_keep: supporters below keep if their f_br is at least this share of the best f_br
+    (several supporters are allowed: support by multiple objects);
+    cnt_min: f_cnt above which support is containment (a quarter: one view sees mostly the part
+    of a contained object that sticks out of its container); depth_min: f_depth above which two
+    regions are in contact.
+    """
+    floor = _floor_id(classes, regions)  # CanSeeFloor / findFloorRegion
+    rels: list[SupportRelation] = []
+    below_of: dict[int, list[int]] = {}
+    for i in sorted(regions):
+        m = classes.get(i, StructureClass.PROP)
+        if m == StructureClass.FLOOR:
+            continue
+        if m in (StructureClass.STRUCTURE, StructureClass.FURNITURE):
+            rels.append(SupportRelation(i, floor, SupportType.BELOW))
+            continue
+        below_of[i] = _support_from_below(regions, classes, i, floor, overlap_min, gap_tol, prox_max,
+                                          br_keep, cnt_min)
+    for i, below in below_of.items():
+        for j in below:
+            t = SupportType.CONTAINMENT if j != F.FLOOR and F.containment(regions[i], regions[j]) >= cnt_min \
+                else SupportType.BELOW  # findContainment
+            rels.append(SupportRelation(i, j, t))
+        for j in _support_from_side(regions, classes, i, below, below_of, depth_min, beta1, beta2):
+            rels.append(SupportRelation(i, j, SupportType.SIDE))
+    return rels
+
+
+def _support_from_below(regions: dict[int, Region], classes: dict[int, StructureClass], i: int, floor: int,
+                        overlap_min: float, gap_tol: float, prox_max: float, br_keep: float,
+                        cnt_min: float) -> list[int]:
+    """findSupportFromBelow over horzSupport, then findClosestSupport (f_p), then findBestSupport (f_br)."""
+    a = regions[i]
+    cands = []
+    for j, b in regions.items():
+        if j == i or classes.get(j) == StructureClass.STRUCTURE:
+            continue
+        if F.proximity(a, b) > F.FAR and j != floor:
+            continue
+        contained = F.containment(a, b) >= cnt_min
+        # footprints overlap either way: one view may see only the front face of the lower region
+        overlap = max(F.horizontal_overlap(a, b), F.horizontal_overlap(b, a))
+        resting = abs(F.vertical_gap(a, b)) <= gap_tol and overlap >= overlap_min
+        if contained or resting:
+            cands.append(j)
+    if not cands:
+        # nothing visible below: the floor if i is at floor height, else the closest lower region
+        if floor == F.FLOOR and a.z_min - a.ground_z <= gap_tol:
+            return [F.FLOOR]
+        lower = [j for j, b in regions.items() if j != i and classes.get(j) != StructureClass.STRUCTURE
+                 and F.vertical_gap(a, b) >= -gap_tol and F.horizontal_overlap(a, b) > 0]
+        if not lower:
+            return [floor]
+        return [min(lower, key=lambda j: F.vertical_gap(a, regions[j]))]
+    close = [j for j in cands if F.proximity(a, regions[j]) <= prox_max] or cands
+    br = {j: F.boundary_ratio(a, regions[j]) for j in close}
+    best = max(br.values())
+    if best <= 0:
+        return [min(close, key=lambda j: F.proximity(a, regions[j]))]
+    return sorted((j for j in close if br[j] >= br_keep * best), key=lambda j: -br[j])
+
+
+def _support_from_side(regions: dict[int, Region], classes: dict[int, StructureClass], i: int, below: list[int],
+                       below_of: dict[int, list[int]], depth_min: float, beta1: float, beta2: float) -> list[int]:
+    """findRegionsInContact (f_depth), minus regions below and regions i supports, kept if stable (f_stab)."""
+    a = regions[i]
+    out = []
+    for j in sorted(a.boundary_length):
+        if j not in regions or j in below or classes.get(j) == StructureClass.FLOOR:
+            continue
+        if i in below_of.get(j, []):  # discardRegionsSupported: j rests on i
+            continue
+        b = regions[j]
+        if F.depth_boundary(a, b, beta1=beta1, beta2=beta2) < depth_min:
+            continue
+        if F.relative_stability(a, b) == 1:  # chooseStableRegions: i unstable, j stable
+            out.append(j)
+    return out

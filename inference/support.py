@@ -1,0 +1,84 @@
+"""Single-view support inference: one entry point over the three methods (rules, hierarchical, map)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from supportmap.datasets.errors import ConfigError, NotBuiltError
+from supportmap.datasets.types import StructureClass, SupportRelation, View
+from supportmap.inference.hierarchical import hierarchical_support, pairwise_support
+from supportmap.inference.map_lp import map_support
+from supportmap.inference.regions import Region, compute_regions
+from supportmap.inference.rules import rules_support
+from supportmap.inference.structure import classify_structure, load_model, structure_probabilities
+
+METHODS = ("rules", "hierarchical", "map")
+
+
+@dataclass
+class ViewSupport:
+    """Everything single-view inference produced for one view (local region ids)."""
+
+    regions: dict[int, Region]
+    classes: dict[int, StructureClass]
+    relations: list[SupportRelation]
+    classifier_calls: int = 0
+
+
+def _support_model(model: dict | None) -> dict:
+    """The given support model, or the shipped models/support_mlp.npz."""
+    return load_model("support_mlp") if model is None else model
+
+
+def rules_params(model: dict | None) -> dict:
+    """The learned f_depth logistic (beta_1, beta_2 of eq. 2.2) from the support model, when it has them."""
+    try:
+        m = _support_model(model)
+    except NotBuiltError:  # no trained model: the documented defaults of features.depth_boundary
+        return {}
+    return {"beta1": float(m["beta1"]), "beta2": float(m["beta2"])} if "beta1" in m else {}
+
+
+def infer_support_calls(regions: dict[int, Region], classes: dict[int, StructureClass], method: str = "rules",
+                        target: int | None = None, model: dict | None = None,
+                        structure_model: dict | None = None) -> tuple[list[SupportRelation], int]:
+    """Like ``infer_support`` but also returns the number of support-classifier calls."""
+    if method == "rules":
+        return rules_support(regions, classes, **rules_params(model)), 0
+    if method == "hierarchical":
+        m = _support_model(model)
+        if target is not None:
+            return hierarchical_support(regions, classes, target, m)
+        return pairwise_support(regions, classes, m)
+    if method == "map":
+        m = _support_model(model)
+        try:
+            ids, prob = structure_probabilities(regions, structure_model)
+        except NotBuiltError:  # no structure model: trust the given classes
+            prob = None
+        rels, _ = map_support(regions, classes, m, class_prob=prob)
+        n = len(regions)
+        return rels, n * n
+    raise ConfigError(f"unknown support inference method {method!r}; choose one of {', '.join(METHODS)}")
+
+
+def infer_support(regions: dict[int, Region], classes: dict[int, StructureClass], method: str = "rules",
+                  target: int | None = None, model: dict | None = None) -> list[SupportRelation]:
+    """Support relations [R_i, S_i, T_i] among ``regions`` (local ids; supporter 0 = the unseen floor).
+
+    method: "rules" (Procedure 2), "hierarchical" (3.1.3; breadth-first from ``target``, or the
+    classifier over all pairs when target is None) or "map" (3.1.1, one supporter per region).
+    """
+    return infer_support_calls(regions, classes, method, target, model)[0]
+
+
+def infer_view_support(view: View, labels: np.ndarray, method: str = "rules", up: np.ndarray | None = None,
+                       target: int | None = None, model: dict | None = None,
+                       structure_model: dict | None = None) -> ViewSupport:
+    """Regions, structure classes and support relations of one view from its label image."""
+    regions = compute_regions(view, labels, up=up)
+    classes = classify_structure(regions, structure_model)
+    relations, calls = infer_support_calls(regions, classes, method, target, model, structure_model)
+    return ViewSupport(regions, classes, relations, calls)

@@ -1,0 +1,161 @@
+"""Global support matrix (thesis 4.4.2): per-view relations merged with frequency f_o, conflicts resolved.
+
+Input relations are already in global region ids. Each view counts a relation
+once; f_o is the number of views that infer it. Conflicts, in the thesis' order:
+
+1. one pair with different types -> the type of highest f_o; ties side > below > containment;
+2. one region with rival supporters of one type -> highest f_o, except that supporters
+   whose f_o is within ``margin`` of the best are partial support and are all kept;
+3. loops (R by S and S by R, or longer cycles) -> the weakest relation on a cycle is
+   dropped (lowest f_o, then side < below < containment, then ids) until none is left.
+
+Every resolution is logged (rule, kept, dropped, reason) for support.json. The
+result does not depend on the order in which views or relations arrive.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+from supportmap.datasets.errors import ConfigError
+from supportmap.datasets.types import SupportRelation, SupportType
+from supportmap.inference.order import TYPE_PREFERENCE, break_cycles
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, order=True)
+class FusedRelation:
+    """One relation of the global support matrix with its frequency of occurrence f_o."""
+
+    supported: int
+    supporter: int
+    type: SupportType
+    frequency: int
+    partial: bool = False
+
+    @property
+    def relation(self) -> SupportRelation:
+        """The plain [R, S, T] relation."""
+        return SupportRelation(self.supported, self.supporter, self.type)
+
+    def as_dict(self) -> dict:
+        """support.json "global" entry."""
+        return {"supported": int(self.supported), "supporter": int(self.supporter), "type": self.type.label,
+                "frequency": int(self.frequency), "partial": bool(self.partial)}
+
+
+@dataclass
+class FusedSupport:
+    """The fused, acyclic global support graph and the log of every conflict resolution."""
+
+    relations: list[FusedRelation] = field(default_factory=list)
+    log: list[dict] = field(default_factory=list)
+    n_views: int = 0
+
+    @property
+    def support(self) -> list[SupportRelation]:
+        """The kept relations as plain SupportRelations."""
+        return [r.relation for r in self.relations]
+
+    @property
+    def weights(self) -> dict[SupportRelation, int]:
+        """f_o of every kept relation (for ``support_order(..., weights=...)``)."""
+        return {r.relation: r.frequency for r in self.relations}
+
+    def as_dict(self) -> dict:
+        """JSON-ready form: global relations and the resolution log."""
+        return {"global": [r.as_dict() for r in self.relations], "resolutions": self.log}
+
+
+def _entry(rule: str, kept: Iterable[SupportRelation], dropped: Iterable[SupportRelation], reason: str) -> dict:
+    return {"rule": rule, "kept": [r.as_triplet() for r in sorted(kept)],
+            "dropped": [r.as_triplet() for r in sorted(dropped)], "reason": reason}
+
+
+def count_frequencies(per_view: Iterable[Iterable[SupportRelation]],
+                      known_ids: set[int] | None = None) -> tuple[Counter, list[dict]]:
+    """f_o of each relation (views that infer it, each view counted once); self-loops and unknown ids dropped."""
+    freq: Counter = Counter()
+    dropped: dict[str, set[SupportRelation]] = {"self_loop": set(), "unknown_id": set()}
+    for rels in per_view:
+        for rel in set(rels):
+            if rel.supported == rel.supporter:
+                dropped["self_loop"].add(rel)
+            elif known_ids is not None and not {rel.supported, rel.supporter} <= known_ids:
+                dropped["unknown_id"].add(rel)
+            else:
+                freq[rel] += 1
+    reasons = {"self_loop": "a region cannot support itself",
+               "unknown_id": "a region id that is not in the region-mapping table"}
+    entries = [_entry(rule, [], rels, reasons[rule]) for rule, rels in dropped.items() if rels]
+    return freq, entries
+
+
+def _resolve_types(freq: Counter) -> tuple[dict[tuple[int, int], SupportRelation], list[dict]]:
+    """Rule 1: one type per (supported, supporter) pair, by f_o then side > below > containment."""
+    by_pair: dict[tuple[int, int], list[SupportRelation]] = {}
+    for rel in sorted(freq):
+        by_pair.setdefault((rel.supported, rel.supporter), []).append(rel)
+    chosen, entries = {}, []
+    for pair, rels in sorted(by_pair.items()):
+        best = max(rels, key=lambda r: (freq[r], TYPE_PREFERENCE[r.type]))
+        chosen[pair] = best
+        if len(rels) > 1:
+            tie = sum(freq[r] == freq[best] for r in rels) > 1
+            why = (f"same pair inferred as {', '.join(f'{r.type.label} (f_o={freq[r]})' for r in rels)}; "
+                   + ("tie broken side > below > containment" if tie else "highest f_o kept"))
+            entries.append(_entry("type_conflict", [best], [r for r in rels if r != best], why))
+    return chosen, entries
+
+
+def _resolve_rivals(chosen: dict[tuple[int, int], SupportRelation], freq: Counter,
+                    margin: float) -> tuple[dict[SupportRelation, bool], list[dict]]:
+    """Rule 2: rival supporters of one type -> highest f_o; near-equal ones kept as partial support."""
+    groups: dict[tuple[int, SupportType], list[SupportRelation]] = {}
+    for rel in chosen.values():
+        groups.setdefault((rel.supported, rel.type), []).append(rel)
+    kept, entries = {}, []
+    for (region, stype), rels in sorted(groups.items()):
+        if len(rels) == 1:
+            kept[rels[0]] = False
+            continue
+        top = max(freq[r] for r in rels)
+        near = [r for r in rels if freq[r] >= (1.0 - margin) * top]  # margin: thesis "nearly equal"
+        far = [r for r in rels if r not in near]
+        for r in near:
+            kept[r] = len(near) > 1
+        desc = ", ".join(f"{r.supporter} (f_o={freq[r]})" for r in sorted(rels, key=lambda r: (-freq[r], r)))
+        if far:
+            entries.append(_entry("rival_supporters", near, far,
+                                  f"region {region} supported from {stype.label} by {desc}; highest f_o kept"
+                                  + (", near-equal ones as partial support" if len(near) > 1 else "")))
+        else:
+            entries.append(_entry("partial_support", near, [],
+                                  f"region {region} supported from {stype.label} by {desc}; frequencies "
+                                  f"within {margin:.0%} of each other: all kept as partial support"))
+    return kept, entries
+
+
+def fuse_support(per_view: list[list[SupportRelation]], margin: float = 0.2,
+                 known_ids: set[int] | None = None) -> FusedSupport:
+    """Merge per-view relations (global ids) into one acyclic global support graph (thesis 4.4.2)."""
+    if not 0.0 <= margin < 1.0:
+        raise ConfigError(f"partial-support margin must be in [0, 1), got {margin}")
+    freq, entries = count_frequencies(per_view, known_ids)
+    chosen, more = _resolve_types(freq)
+    entries += more
+    partial, more = _resolve_rivals(chosen, freq, margin)
+    entries += more
+    kept, broken = break_cycles(list(partial), weights=freq)
+    for rel in broken:
+        entries.append(_entry("loop", [], [rel],
+                              f"relation closes a support loop; weakest on the loop (f_o={freq[rel]}, "
+                              f"{rel.type.label}) dropped"))
+    fused = sorted(FusedRelation(r.supported, r.supporter, r.type, freq[r], partial[r]) for r in kept)
+    for e in entries:
+        log.debug("fusion %s: kept %s dropped %s (%s)", e["rule"], e["kept"], e["dropped"], e["reason"])
+    return FusedSupport(relations=fused, log=entries, n_views=len(per_view))

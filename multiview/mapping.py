@@ -1,0 +1,256 @@
+"""Region mapping between two views (thesis 4.3.1), with SIFT and 3D-overlap evidence.
+
+For a pair (A, B): each region of A is matched into B (SIFT matches of its
+keypoints, outliers removed by RANSAC or, for registered views, by the poses;
+filtered by match count and share), and each region of B into A. Registered
+views add geometric evidence the thesis did not have: the overlap of the
+regions' 3D points, voxelised in the common (world) frame. The two directions
+are then reconciled as in 4.3.1: mutual matches kept, a one-directional match
+trusted when the other direction is silent, a region of A that B maps back to a
+neighbouring region of A merged with it (a region split in one view), otherwise
+the pairing with the larger evidence kept. Unmatched regions of A are omitted
+in B; unmatched regions of B are new.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from supportmap.datasets.errors import ConfigError
+from supportmap.datasets.types import View
+from supportmap.registration.features import ViewFeatures, extract_features, match_features
+from supportmap.registration.ransac import ransac_rigid
+
+EVIDENCE = ("sift", "geometric", "both")
+DEFAULT_EVIDENCE = "both"  # chosen by tools/bench_mapping.py on generated circular scenes
+_OFF = 1 << 15  # voxel index offset so that keys are non-negative (16 bits per axis: +-650 m at 2 cm)
+_LABEL_BITS = 15  # local ids below 32768 share one int64 with the voxel key
+
+
+@dataclass
+class RegionCues:
+    """What region mapping needs from one view, computed once and reused for every pair."""
+
+    labels: np.ndarray
+    ids: np.ndarray  # local region ids present (sorted, no 0)
+    pose: np.ndarray | None
+    features: ViewFeatures | None = None
+    kp_labels: np.ndarray | None = None  # local region id under each keypoint (0 = none)
+    voxels: np.ndarray | None = None  # Kx2 int64 unique (world voxel key, local id incl. 0)
+    neighbours: set[tuple[int, int]] = field(default_factory=set)
+
+
+@dataclass
+class RegionMatch:
+    """Correspondence of two views' regions: ``pairs`` (local A, local B), ``omitted`` in B, ``new`` in B."""
+
+    pairs: list[tuple[int, int]]
+    omitted: list[int]
+    new: list[int]
+    scores: dict[tuple[int, int], float] = field(default_factory=dict)
+    log: list[str] = field(default_factory=list)
+
+    def b_of(self, a: int) -> list[int]:
+        """Regions of B matched to region ``a`` of A."""
+        return [j for i, j in self.pairs if i == a]
+
+    def a_of(self, b: int) -> list[int]:
+        """Regions of A matched to region ``b`` of B."""
+        return [i for i, j in self.pairs if j == b]
+
+
+def _check_evidence(evidence: str) -> None:
+    if evidence not in EVIDENCE:
+        raise ConfigError(f"region-mapping evidence must be one of {EVIDENCE}, got {evidence!r}")
+
+
+def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """One int64 key per point for the voxel (edge ``voxel_size``) that holds it."""
+    idx = np.clip(np.floor(points / voxel_size).astype(np.int64) + _OFF, 0, (1 << 16) - 1)
+    return (idx[:, 0] << 32) | (idx[:, 1] << 16) | idx[:, 2]
+
+
+def region_neighbours(labels: np.ndarray) -> set[tuple[int, int]]:
+    """Pairs (i, j), i < j, of regions that touch (4-connectivity, one pixel apart)."""
+    pairs = []
+    for a, b in ((labels[:, :-1], labels[:, 1:]), (labels[:-1, :], labels[1:, :])):
+        m = (a != b) & (a > 0) & (b > 0)
+        pairs.append(np.stack([np.minimum(a[m], b[m]), np.maximum(a[m], b[m])], axis=1))
+    allp = np.unique(np.concatenate(pairs), axis=0) if pairs else np.zeros((0, 2), int)
+    return {(int(i), int(j)) for i, j in allp}
+
+
+def region_cues(view: View, labels: np.ndarray, evidence: str = DEFAULT_EVIDENCE, voxel_size: float = 0.02,
+                stride: int = 2, n_features: int = 1500, features: ViewFeatures | None = None) -> RegionCues:
+    """Per-view cache: SIFT keypoints with their region, world voxels with their region, neighbours."""
+    _check_evidence(evidence)
+    labels = np.asarray(labels).astype(np.int32)
+    if labels.shape != view.depth.shape:
+        raise ConfigError(f"view {view.name!r}: label image {labels.shape} does not match depth {view.depth.shape}")
+    ids = np.nonzero(np.bincount(labels.ravel()))[0] if labels.size else np.zeros(0, int)
+    small = labels[::stride, ::stride]  # every other pixel: ~1 cm apart at 1 m, well under the voxel
+    cues = RegionCues(labels=labels, ids=ids[ids > 0], pose=view.pose, neighbours=region_neighbours(small))
+    if evidence in ("sift", "both"):
+        f = features if features is not None else extract_features(view, n_features=n_features)
+        u = np.clip(np.rint(f.uv[:, 0]).astype(int), 0, labels.shape[1] - 1)
+        v = np.clip(np.rint(f.uv[:, 1]).astype(int), 0, labels.shape[0] - 1)
+        cues.features, cues.kp_labels = f, labels[v, u]
+    if evidence in ("geometric", "both") and view.pose is not None:
+        z = view.depth[::stride, ::stride].astype(np.float64)
+        rows, cols = np.nonzero(z > 0)
+        zz = z[rows, cols]
+        k = view.intrinsics
+        pts = np.stack([(cols * stride - k.cx) * zz / k.fx, (rows * stride - k.cy) * zz / k.fy, zz], axis=1)
+        pts = pts @ view.pose[:3, :3].T + view.pose[:3, 3]
+        lab = np.minimum(small[rows, cols].astype(np.int64), (1 << _LABEL_BITS) - 1)
+        packed = np.unique((voxel_keys(pts, voxel_size) << _LABEL_BITS) | lab)
+        cues.voxels = np.stack([packed >> _LABEL_BITS, packed & ((1 << _LABEL_BITS) - 1)], axis=1)
+    return cues
+
+
+def _dense(ids: np.ndarray) -> dict[int, int]:
+    """Row/column index of each local id; index 0 is kept for label 0 (no region)."""
+    return {0: 0} | {int(i): k + 1 for k, i in enumerate(ids)}
+
+
+def _index(values: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Dense row/column index (``_dense``) of each local id in ``values``; unknown ids go to 0."""
+    lut = np.zeros(max(int(values.max(initial=0)), int(ids.max(initial=0))) + 1, dtype=np.int64)
+    lut[ids.astype(np.int64)] = np.arange(1, len(ids) + 1)
+    return lut[values.astype(np.int64)]
+
+
+def sift_counts(a: RegionCues, b: RegionCues, ratio: float = 0.75, inlier_threshold: float = 0.03,
+                ransac_iterations: int = 300, seed: int = 0) -> np.ndarray:
+    """(1+nA)x(1+nB) counts of verified SIFT matches from A's keypoints into B's, by region."""
+    ia, ib = _dense(a.ids), _dense(b.ids)
+    counts = np.zeros((len(ia), len(ib)), dtype=np.int64)
+    if a.features is None or b.features is None:
+        return counts
+    m = match_features(b.features, a.features, ratio=ratio)[:, ::-1]  # query A, one match per A keypoint
+    if len(m) == 0:
+        return counts
+    pa, pb = a.features.points[m[:, 0]], b.features.points[m[:, 1]]
+    if a.pose is not None and b.pose is not None:  # registered: the poses are the geometric check
+        wa = pa @ a.pose[:3, :3].T + a.pose[:3, 3]
+        wb = pb @ b.pose[:3, :3].T + b.pose[:3, 3]
+        ok = np.linalg.norm(wa - wb, axis=1) < inlier_threshold
+    else:
+        _, ok = ransac_rigid(pa, pb, iterations=ransac_iterations, threshold=inlier_threshold, seed=seed)
+    la, lb = a.kp_labels[m[ok, 0]], b.kp_labels[m[ok, 1]]
+    np.add.at(counts, (_index(la, a.ids), _index(lb, b.ids)), 1)
+    return counts
+
+
+def overlap_counts(a: RegionCues, b: RegionCues) -> np.ndarray:
+    """(1+nA)x(1+nB) counts of world voxels shared by region i of A and region j of B."""
+    ia, ib = _dense(a.ids), _dense(b.ids)
+    counts = np.zeros((len(ia), len(ib)), dtype=np.int64)
+    if a.voxels is None or b.voxels is None:
+        return counts
+    ka, la = a.voxels[:, 0], a.voxels[:, 1]
+    order = np.argsort(b.voxels[:, 0], kind="stable")
+    kb, lb = b.voxels[order, 0], b.voxels[order, 1]
+    lo, hi = np.searchsorted(kb, ka, "left"), np.searchsorted(kb, ka, "right")
+    n = hi - lo
+    rows = np.repeat(np.arange(len(ka)), n)
+    cols = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n) + np.repeat(lo, n)
+    np.add.at(counts, (_index(la[rows], a.ids), _index(lb[cols], b.ids)), 1)
+    return counts
+
+
+def _direction(mats: list[tuple[np.ndarray, int]], src_ids: np.ndarray, dst_ids: np.ndarray,
+               min_share: float) -> dict[int, tuple[int, float]]:
+    """Best destination region of each source region: mean share over the evidences that are not silent."""
+    total = np.zeros((len(src_ids) + 1, len(dst_ids) + 1))
+    voters = np.zeros(len(src_ids) + 1)
+    for counts, min_count in mats:
+        rowsum = counts.sum(axis=1)
+        live = rowsum >= min_count  # a region with too little evidence is silent, not a non-match
+        total[live] += counts[live] / rowsum[live, None]
+        voters += live
+    out = {}
+    for r in np.nonzero(voters[1:] > 0)[0] + 1:
+        share = total[r, 1:] / voters[r]
+        k = int(np.argmax(share))
+        if share[k] >= min_share:
+            out[int(src_ids[r - 1])] = (int(dst_ids[k]), float(share[k]))
+    return out
+
+
+def map_two_views(view_a: View | RegionCues, labels_a: np.ndarray | None, view_b: View | RegionCues,
+                  labels_b: np.ndarray | None, evidence: str = DEFAULT_EVIDENCE, min_matches: int = 4,
+                  min_voxels: int = 6, min_share: float = 0.5, ratio: float = 0.75,
+                  inlier_threshold: float = 0.03, voxel_size: float = 0.02, seed: int = 0) -> RegionMatch:
+    """Region correspondence between views A and B (thesis 4.3.1); views may be given as cached RegionCues.
+
+    min_matches: SIFT matches a region needs before it speaks (thesis: "empirically chosen");
+    min_voxels: shared 2 cm voxels a region needs (6 ~ a 5x5 cm patch); min_share: fraction of a
+    region's evidence that must land in one region of the other view (a majority).
+    """
+    _check_evidence(evidence)
+    a = view_a if isinstance(view_a, RegionCues) else region_cues(view_a, labels_a, evidence, voxel_size)
+    b = view_b if isinstance(view_b, RegionCues) else region_cues(view_b, labels_b, evidence, voxel_size)
+    mats_ab, mats_ba = [], []
+    if evidence in ("sift", "both"):
+        s_ab = sift_counts(a, b, ratio, inlier_threshold, seed=seed)
+        s_ba = sift_counts(b, a, ratio, inlier_threshold, seed=seed)
+        mats_ab.append((s_ab, min_matches))
+        mats_ba.append((s_ba, min_matches))
+    if evidence in ("geometric", "both"):
+        g = overlap_counts(a, b)
+        mats_ab.append((g, min_voxels))
+        mats_ba.append((g.T, min_voxels))
+    a2b = _direction(mats_ab, a.ids, b.ids, min_share)
+    b2a = _direction(mats_ba, b.ids, a.ids, min_share)
+    return reconcile(a2b, b2a, a.ids, b.ids, a.neighbours, b.neighbours)
+
+
+def reconcile(a2b: dict[int, tuple[int, float]], b2a: dict[int, tuple[int, float]], ids_a: np.ndarray,
+              ids_b: np.ndarray, neighbours_a: set[tuple[int, int]],
+              neighbours_b: set[tuple[int, int]]) -> RegionMatch:
+    """Combine match_{A->B} and match_{B->A} into match_AB by the rules of thesis 4.3.1."""
+    pairs: dict[tuple[int, int], float] = {}
+    notes: list[str] = []
+    for i, (j, s) in a2b.items():  # mutual matches are the robust ones
+        if b2a.get(j, (None,))[0] == i:
+            pairs[(i, j)] = s + b2a[j][1]
+    paired_a = {i for i, _ in pairs}
+    paired_b = {j for _, j in pairs}
+    for i, (j, s) in sorted(a2b.items()):
+        if i in paired_a:
+            continue
+        k = b2a.get(j, (None, 0.0))[0]
+        if k is None:  # B is silent about j: trust A -> B
+            pairs[(i, j)] = s
+        elif tuple(sorted((i, k))) in neighbours_a:  # i and k are one object split in A: merge
+            pairs[(i, j)] = s
+            notes.append(f"regions {i} and {k} of A merged (both map to {j} of B)")
+        elif s > b2a[j][1]:  # not neighbours: the larger evidence wins
+            pairs.pop((k, j), None)
+            pairs[(i, j)] = s
+            notes.append(f"region {j} of B: {i} of A kept over {k}")
+    paired_a = {i for i, _ in pairs}
+    for j, (i, s) in sorted(b2a.items()):
+        if (i, j) in pairs:
+            continue
+        k = a2b.get(i, (None, 0.0))[0]
+        if k is None and i not in paired_a:  # A is silent about i: trust B -> A
+            pairs[(i, j)] = s
+            paired_a.add(i)
+            continue
+        others = [k] if k is not None else [jj for ii, jj in pairs if ii == i]
+        if any(tuple(sorted((j, o))) in neighbours_b for o in others):  # one object split in B: merge
+            pairs[(i, j)] = s
+            notes.append(f"region {j} of B merged with {others} (all map to {i} of A)")
+    pa = {i for i, _ in pairs}
+    pb = {j for _, j in pairs}
+    return RegionMatch(
+        pairs=sorted(pairs),
+        omitted=[int(i) for i in ids_a if int(i) not in pa],
+        new=[int(j) for j in ids_b if int(j) not in pb],
+        scores=pairs,
+        log=notes,
+    )

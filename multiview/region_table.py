@@ -1,0 +1,257 @@
+"""Region-mapping table T_R over N views (thesis 4.3.2): rows = views, columns = global regions.
+
+T_R is initialised from the first view; each view is mapped to the previous one
+and new regions open new columns; a circular capture is cross-checked last ->
+first and duplicated columns are merged. With registered views, columns that
+never share a view but occupy the same space are merged too, so an object that
+reappears after being hidden keeps one global id.
+
+region_table.csv (FORMAT.md): a header row ``view,1,2,...,n`` naming the global
+region ids, then one row per view ``i,c_1,...,c_n`` where c_g is the region's
+local id in view i, 0 if the view does not show it.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from supportmap.datasets.errors import ConfigError, DataFormatError
+from supportmap.datasets.types import View
+from supportmap.multiview.mapping import DEFAULT_EVIDENCE, map_two_views, region_cues
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class RegionTable:
+    """T_R: ``table[view, gid - 1]`` = local id of global region ``gid`` in ``view`` (0 = not seen).
+
+    ``aliases`` holds further local ids of a global region in a view where it was
+    split into several regions ((view, local) -> gid); the table cell keeps the smallest.
+    """
+
+    table: np.ndarray
+    aliases: dict[tuple[int, int], int] = field(default_factory=dict)
+    log: list[str] = field(default_factory=list)
+
+    @property
+    def n_views(self) -> int:
+        """Number of rows (views)."""
+        return int(self.table.shape[0])
+
+    @property
+    def n_global(self) -> int:
+        """Number of columns (global regions)."""
+        return int(self.table.shape[1])
+
+    @property
+    def global_ids(self) -> list[int]:
+        """All global region ids, 1..n."""
+        return list(range(1, self.n_global + 1))
+
+    def global_of(self, view: int, local: int) -> int:
+        """Global id of local region ``local`` of ``view`` (0 when unknown)."""
+        if local == 0:
+            return 0
+        hit = np.nonzero(self.table[view] == local)[0]
+        if len(hit):
+            return int(hit[0]) + 1
+        return int(self.aliases.get((view, local), 0))
+
+    def local_of(self, view: int, gid: int) -> int:
+        """Local id of global region ``gid`` in ``view`` (0 when the view does not show it)."""
+        if not 1 <= gid <= self.n_global:
+            return 0
+        return int(self.table[view, gid - 1])
+
+    def views_of(self, gid: int) -> list[int]:
+        """Views that show global region ``gid``."""
+        if not 1 <= gid <= self.n_global:
+            return []
+        return [int(v) for v in np.nonzero(self.table[:, gid - 1])[0]]
+
+    def lookup(self, view: int) -> np.ndarray:
+        """Array mapping every local id of ``view`` (index) to its global id."""
+        top = max(int(self.table[view].max(initial=0)),
+                  max((loc for (v, loc) in self.aliases if v == view), default=0))
+        lut = np.zeros(top + 1, dtype=np.int32)
+        for g, loc in enumerate(self.table[view]):
+            if loc:
+                lut[loc] = g + 1
+        for (v, loc), g in self.aliases.items():
+            if v == view:
+                lut[loc] = g
+        return lut
+
+    def relabel(self, view: int, labels: np.ndarray) -> np.ndarray:
+        """Local label image of ``view`` -> global region-id image (unmapped locals become 0)."""
+        lut = self.lookup(view)
+        labels = np.asarray(labels).astype(np.int64)
+        out = np.zeros(labels.shape, dtype=np.int32)
+        ok = (labels > 0) & (labels < len(lut))
+        out[ok] = lut[labels[ok]]
+        return out
+
+    def to_csv(self, path: str | Path) -> Path:
+        """Write region_table.csv: header ``view,1,...,n``, then one row per view."""
+        path = Path(path)
+        with path.open("w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(["view"] + [str(g) for g in self.global_ids])
+            for i, row in enumerate(self.table):
+                w.writerow([i] + [int(c) for c in row])
+        return path
+
+    @classmethod
+    def from_csv(cls, path: str | Path) -> "RegionTable":
+        """Read region_table.csv as written by ``to_csv`` (aliases of split regions are not stored)."""
+        path = Path(path)
+        if not path.is_file():
+            raise DataFormatError(path, "file does not exist")
+        rows = [r for r in csv.reader(path.read_text().splitlines()) if r]
+        if not rows or rows[0][0].strip() != "view":
+            raise DataFormatError(path, "first row must be the header 'view,1,2,...'")
+        try:
+            gids = [int(x) for x in rows[0][1:]]
+            body = np.array([[int(x) for x in r] for r in rows[1:]], dtype=np.int64).reshape(-1, len(gids) + 1)
+        except ValueError as exc:
+            raise DataFormatError(path, f"cells must be integers with one per column ({exc})") from None
+        if gids != list(range(1, len(gids) + 1)):
+            raise DataFormatError(path, "header must name global regions 1..n in order")
+        if list(body[:, 0]) != list(range(len(body))):
+            raise DataFormatError(path, "rows must be views 0..n-1 in order")
+        if (body[:, 1:] < 0).any():
+            raise DataFormatError(path, "local ids must be >= 0")
+        return cls(table=body[:, 1:].astype(np.int32))
+
+
+class _Components:
+    """Union-find over (view, local) regions that refuses to join two objects seen apart in one view."""
+
+    def __init__(self, nodes: list[tuple[int, int]], neighbours: list[set[tuple[int, int]]]) -> None:
+        self.parent = {n: n for n in nodes}
+        self.members = {n: [n] for n in nodes}
+        self.neighbours = neighbours
+
+    def find(self, n: tuple[int, int]) -> tuple[int, int]:
+        while self.parent[n] != n:
+            self.parent[n] = self.parent[self.parent[n]]
+            n = self.parent[n]
+        return n
+
+    def compatible(self, ra: tuple[int, int], rb: tuple[int, int]) -> bool:
+        """Two components may join when, in every view showing both, they touch (a split region)."""
+        va: dict[int, list[int]] = {}
+        for v, loc in self.members[ra]:
+            va.setdefault(v, []).append(loc)
+        for v, loc in self.members[rb]:
+            if v in va and not any(tuple(sorted((loc, o))) in self.neighbours[v] for o in va[v]):
+                return False
+        return True
+
+    def union(self, a: tuple[int, int], b: tuple[int, int]) -> bool:
+        ra, rb = self.find(a), self.find(b)
+        if ra == rb:
+            return True
+        if not self.compatible(ra, rb):
+            return False
+        if rb < ra:
+            ra, rb = rb, ra
+        self.parent[rb] = ra
+        self.members[ra] += self.members.pop(rb)
+        return True
+
+
+def _merge_by_overlap(comps: _Components, cues: list, min_overlap: float, notes: list[str]) -> None:
+    """Join components never seen in one view whose voxels overlap (an object that reappears later)."""
+    keys, owner = [], []
+    roots = sorted({comps.find(n) for n in comps.parent})
+    rid = {r: k for k, r in enumerate(roots)}
+    for v, c in enumerate(cues):
+        if c.voxels is None:
+            continue
+        vox = c.voxels[c.voxels[:, 1] > 0]
+        lut = np.zeros(int(vox[:, 1].max(initial=0)) + 1, dtype=np.int64)
+        for loc in c.ids:
+            lut[loc] = rid[comps.find((v, int(loc)))]
+        keys.append(vox[:, 0])
+        owner.append(lut[vox[:, 1]])
+    if not keys:
+        return
+    packed = np.unique((np.concatenate(keys) << 20) | np.concatenate(owner))  # < 2^20 components
+    kv = np.stack([packed >> 20, packed & ((1 << 20) - 1)], axis=1)
+    size = np.bincount(kv[:, 1], minlength=len(roots))
+    # pairs of components sharing a voxel: consecutive rows with the same key
+    same = kv[1:, 0] == kv[:-1, 0]
+    pa, pb = kv[:-1, 1][same], kv[1:, 1][same]
+    if not len(pa):
+        return
+    code, shared = np.unique(np.minimum(pa, pb) * len(roots) + np.maximum(pa, pb), return_counts=True)
+    pair = np.stack([code // len(roots), code % len(roots)], axis=1)
+    score = shared / np.minimum(size[pair[:, 0]], size[pair[:, 1]])
+    for k in np.argsort(-score, kind="stable"):
+        if score[k] < min_overlap:
+            break
+        a, b = roots[pair[k, 0]], roots[pair[k, 1]]
+        va = {v for v, _ in comps.members.get(comps.find(a), [])}
+        vb = {v for v, _ in comps.members.get(comps.find(b), [])}
+        if va & vb:
+            continue  # seen together in one view: two objects
+        if comps.union(a, b):
+            notes.append(f"regions {a} and {b} joined: same place in space (overlap {score[k]:.2f})")
+
+
+def build_region_table(views: list[View], labels: list[np.ndarray], circular: bool = False,
+                       evidence: str = DEFAULT_EVIDENCE, poses: list[np.ndarray | None] | None = None,
+                       nonadjacent: bool = True, min_overlap: float = 0.5, voxel_size: float = 0.02,
+                       features: list | None = None, **params) -> RegionTable:
+    """Build T_R over N views (thesis 4.3.2) from each view's local label image.
+
+    ``poses`` (camera-to-world) override the views' own; ``min_overlap``: shared-voxel fraction of
+    the smaller region for joining regions of non-adjacent views (a majority: 0.5);
+    ``params`` go to ``map_two_views``.
+    """
+    if len(views) != len(labels):
+        raise ConfigError(f"{len(views)} views but {len(labels)} label images")
+    if poses is not None:
+        views = [dataclasses.replace(v, pose=p) for v, p in zip(views, poses)]
+    n = len(views)
+    cues = [region_cues(v, l, evidence, voxel_size, features=None if features is None else features[i])
+            for i, (v, l) in enumerate(zip(views, labels))]
+    nodes = [(i, int(loc)) for i, c in enumerate(cues) for loc in c.ids]
+    comps = _Components(nodes, [c.neighbours for c in cues])
+    notes: list[str] = []
+    pairs = [(i - 1, i) for i in range(1, n)]
+    if circular and n > 2:
+        pairs.append((n - 1, 0))  # cross-check last -> first
+    for a, b in pairs:
+        match = map_two_views(cues[a], None, cues[b], None, evidence=evidence, voxel_size=voxel_size, **params)
+        notes += [f"views {a}->{b}: {m}" for m in match.log]
+        for i, j in match.pairs:
+            if not comps.union((a, i), (b, j)):
+                notes.append(f"views {a}->{b}: region {i} -> {j} inconsistent with the table; not joined")
+    if nonadjacent and evidence != "sift" and n > 2:
+        _merge_by_overlap(comps, cues, min_overlap, notes)
+    return _table_from(comps, nodes, n, notes)
+
+
+def _table_from(comps: _Components, nodes: list[tuple[int, int]], n_views: int, notes: list[str]) -> RegionTable:
+    """Columns in order of first appearance (view, local id); smallest local id of a split in the cell."""
+    roots = sorted({comps.find(x) for x in nodes}, key=lambda r: min(comps.members[r]))
+    table = np.zeros((n_views, len(roots)), dtype=np.int32)
+    aliases: dict[tuple[int, int], int] = {}
+    for g, r in enumerate(roots, start=1):
+        for v, loc in sorted(comps.members[r]):
+            if table[v, g - 1] == 0:
+                table[v, g - 1] = loc
+            else:
+                aliases[(v, loc)] = g
+    for note in notes:
+        log.debug("region table: %s", note)
+    return RegionTable(table=table, aliases=aliases, log=notes)

@@ -1,0 +1,83 @@
+"""SIFT keypoints per view, lifted to 3D through the depth image, and ratio-test matching."""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from supportmap.datasets.types import View
+
+
+@dataclass
+class ViewFeatures:
+    """SIFT keypoints of one view that have a depth reading: pixels, camera-frame 3D points, descriptors."""
+
+    uv: np.ndarray  # Nx2 float, full-resolution pixel coordinates
+    points: np.ndarray  # Nx3 float64, camera frame, metres
+    descriptors: np.ndarray  # Nx128 float32
+
+
+def lift_pixels(view: View, uv: np.ndarray, max_depth_step: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """3D camera-frame points of pixels ``uv`` (Nx2) and a mask of those with a reliable depth.
+
+    A pixel is unreliable when it has no reading or its 3x3 neighbourhood spans more
+    than ``max_depth_step`` (relative), i.e. it sits on a depth edge.
+    """
+    h, w = view.depth.shape
+    u = np.clip(np.rint(uv[:, 0]).astype(int), 1, w - 2)
+    v = np.clip(np.rint(uv[:, 1]).astype(int), 1, h - 2)
+    off = np.array([-1, 0, 1])
+    patch = view.depth[(v[:, None, None] + off[None, :, None]), (u[:, None, None] + off[None, None, :])]
+    patch = patch.reshape(len(u), 9)
+    z = patch[:, 4].astype(np.float64)
+    ok = (patch > 0).all(axis=1)
+    ok &= (patch.max(axis=1) - patch.min(axis=1)) <= max_depth_step * np.maximum(z, 1e-6)
+    k = view.intrinsics
+    pts = np.stack([(uv[:, 0] - k.cx) * z / k.fx, (uv[:, 1] - k.cy) * z / k.fy, z], axis=1)
+    return pts, ok
+
+
+def extract_features(view: View, n_features: int = 1500, scale: float = 0.5,
+                     contrast_threshold: float = 0.02) -> ViewFeatures:
+    """SIFT on the (downscaled) grey image, keeping keypoints with a reliable depth reading."""
+    # scale 0.5: OpenCV's SIFT doubles the image first, so half resolution keeps the
+    # native-scale octave at a quarter of the cost; contrast 0.02 (half of Lowe's 0.04)
+    # restores the keypoint count lost by downscaling.
+    grey = cv2.cvtColor(view.color, cv2.COLOR_RGB2GRAY)
+    if scale != 1.0:
+        grey = cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    sift = cv2.SIFT_create(nfeatures=n_features, contrastThreshold=contrast_threshold)
+    kps, desc = sift.detectAndCompute(grey, None)
+    if not kps:
+        return ViewFeatures(np.zeros((0, 2)), np.zeros((0, 3)), np.zeros((0, 128), np.float32))
+    uv = (np.array([kp.pt for kp in kps], dtype=np.float64) + 0.5) / scale - 0.5
+    pts, ok = lift_pixels(view, uv)
+    return ViewFeatures(uv[ok], pts[ok], np.ascontiguousarray(desc[ok], dtype=np.float32))
+
+
+def extract_all(views: list[View], workers: int = 2, **params) -> list[ViewFeatures]:
+    """Features of every view, computed once, on ``workers`` threads (OpenCV releases the GIL)."""
+    if workers <= 1 or len(views) <= 1:
+        return [extract_features(v, **params) for v in views]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(lambda v: extract_features(v, **params), views))
+
+
+def match_features(a: ViewFeatures, b: ViewFeatures, ratio: float = 0.75) -> np.ndarray:
+    """Mx2 index pairs (into a, into b) passing Lowe's ratio test, one match per keypoint of b."""
+    if len(a.descriptors) < 2 or len(b.descriptors) < 2:
+        return np.zeros((0, 2), dtype=int)
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=2)
+    pairs = np.array([(m.queryIdx, m.trainIdx, m.distance, n.distance) for m, n in (mn for mn in knn if len(mn) == 2)], dtype=np.float64)
+    if len(pairs) == 0:
+        return np.zeros((0, 2), dtype=int)
+    keep = pairs[:, 2] < ratio * pairs[:, 3]
+    pairs = pairs[keep]
+    # keep the best match per target keypoint (many-to-one matches are ambiguous)
+    order = np.argsort(pairs[:, 2])
+    _, first = np.unique(pairs[order, 1], return_index=True)
+    pairs = pairs[order[first]]
+    return pairs[:, :2].astype(int)

@@ -1,0 +1,177 @@
+"""Pairwise registration: SIFT + RANSAC initial transform, ICP refinement, FPFH global fallback."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+
+from supportmap.datasets.types import View
+from supportmap.registration.features import ViewFeatures, match_features
+from supportmap.registration.ransac import ransac_rigid
+
+reg = o3d.pipelines.registration
+
+
+@dataclass
+class PairReport:
+    """One registered pair: ``transform`` is the pose of view j in view i's camera frame (P_j = P_i T)."""
+
+    i: int
+    j: int
+    transform: np.ndarray = field(default_factory=lambda: np.eye(4))
+    inliers: int = 0
+    fitness: float = 0.0
+    rmse: float = 0.0
+    information: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
+    failed: bool = True
+    method: str = "sift-icp"
+    matches: int = 0
+    reason: str = ""
+
+    def as_json(self) -> dict:
+        """The pair as a JSON-ready dict (registration.json)."""
+        return {"i": self.i, "j": self.j, "method": self.method, "failed": self.failed,
+                "matches": self.matches, "inliers": self.inliers, "fitness": round(self.fitness, 4),
+                "rmse": round(self.rmse, 5), "reason": self.reason,
+                "transform": np.round(self.transform, 7).tolist()}
+
+
+def grid_points_normals(view: View, stride: int = 4, max_depth: float = 4.0,
+                        max_depth_step: float = 0.05) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points, normals and colours on a ``stride`` pixel grid; normals from central differences of the grid.
+
+    A grid point is kept when it and its four neighbours have a reading within
+    ``max_depth_step`` (relative) of it, i.e. away from depth edges.
+    """
+    k = view.intrinsics
+    z = view.depth[::stride, ::stride].astype(np.float64)
+    vv, uu = np.mgrid[0:z.shape[0], 0:z.shape[1]] * stride
+    pts = np.stack([(uu - k.cx) * z / k.fx, (vv - k.cy) * z / k.fy, z], axis=-1)
+    ok = (z > 0) & (z < max_depth)
+    zp = np.pad(z, 1)
+    for dv, du in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        nb = zp[dv:dv + z.shape[0], du:du + z.shape[1]]
+        ok &= (nb > 0) & (np.abs(nb - z) <= max_depth_step * z)
+    pp = np.pad(pts, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    du_vec = pp[1:-1, 2:] - pp[1:-1, :-2]
+    dv_vec = pp[2:, 1:-1] - pp[:-2, 1:-1]
+    nrm = np.cross(du_vec, dv_vec)
+    length = np.linalg.norm(nrm, axis=-1)
+    ok &= length > 0
+    nrm = nrm[ok] / length[ok][:, None]
+    p = pts[ok]
+    flip = np.einsum("ni,ni->n", nrm, p) > 0  # normals face the camera at the origin
+    nrm[flip] *= -1
+    col = view.color[::stride, ::stride][ok]
+    return p, nrm, col
+
+
+def view_cloud(view: View, voxel_size: float = 0.01, stride: int = 4, max_depth: float = 4.0) -> o3d.geometry.PointCloud:
+    """Voxel-downsampled coloured camera-frame cloud of a view, with normals oriented to the camera."""
+    p, nrm, col = grid_points_normals(view, stride, max_depth)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    pc.normals = o3d.utility.Vector3dVector(nrm)
+    pc.colors = o3d.utility.Vector3dVector(col.astype(np.float64) / 255.0)
+    pc = pc.voxel_down_sample(voxel_size)
+    pc.normalize_normals()
+    return pc
+
+
+def icp_source(cloud: o3d.geometry.PointCloud, max_points: int = 3000) -> o3d.geometry.PointCloud:
+    """An evenly thinned copy of ``cloud`` with at most about ``max_points`` points (the ICP source side)."""
+    k = int(np.ceil(len(cloud.points) / max(1, max_points)))
+    return cloud.uniform_down_sample(k) if k > 1 else cloud
+
+
+def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
+               voxel_size: float = 0.01, colored: bool = False, iterations: int = 30,
+               stages: tuple[float, ...] = (4.0, 1.5)) -> reg.RegistrationResult:
+    """Coarse-to-fine point-to-plane (or coloured) ICP of source onto target from ``init``."""
+    result = None
+    t = init
+    # 4 voxels then 1.5 voxels: the SIFT start is within a few centimetres (Kinect noise ~1 cm)
+    for dist in np.asarray(stages) * voxel_size:
+        crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations)
+        if colored:
+            result = reg.registration_colored_icp(source, target, dist, t,
+                                                  reg.TransformationEstimationForColoredICP(), crit)
+        else:
+            est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=dist))
+            result = reg.registration_icp(source, target, dist, t, est, crit)
+        t = result.transformation
+    return result
+
+
+def _finish(report: PairReport, ci: o3d.geometry.PointCloud, cj: o3d.geometry.PointCloud, init: np.ndarray,
+            voxel_size: float, colored: bool, min_fitness: float, icp_backend: str,
+            icp_stages: tuple[float, ...] = (4.0, 1.5)) -> PairReport:
+    """ICP-refine ``init`` (view j into view i), fill fitness, RMSE and information, decide failure."""
+    if icp_backend == "kiss-icp":
+        from supportmap.registration.kiss import kiss_refine
+
+        t = kiss_refine(np.asarray(cj.points), np.asarray(ci.points), init, voxel_size)
+        ev = reg.evaluate_registration(cj, ci, 1.5 * voxel_size, t)
+        fitness, rmse = ev.fitness, ev.inlier_rmse
+    else:
+        res = refine_icp(cj, ci, init, voxel_size, colored, stages=icp_stages)
+        t, fitness, rmse = np.asarray(res.transformation), res.fitness, res.inlier_rmse
+    report.transform = t
+    report.fitness = float(fitness)
+    report.rmse = float(rmse)
+    report.information = reg.get_information_matrix_from_point_clouds(cj, ci, 1.5 * voxel_size, t)
+    if report.fitness < min_fitness:
+        report.failed = True
+        report.reason = f"ICP fitness {report.fitness:.2f} below {min_fitness}"
+    else:
+        report.failed = False
+        report.reason = ""
+    return report
+
+
+def register_pair(i: int, j: int, fi: ViewFeatures, fj: ViewFeatures, ci: o3d.geometry.PointCloud,
+                  cj: o3d.geometry.PointCloud, voxel_size: float = 0.01, ratio_test: float = 0.75,
+                  ransac_iterations: int = 1000, ransac_threshold: float = 0.02, min_inliers: int = 20,
+                  min_fitness: float = 0.3, colored_icp: bool = False, seed: int = 0,
+                  icp_backend: str = "open3d", icp_stages: tuple[float, ...] = (4.0, 1.5)) -> PairReport:
+    """SIFT matches lifted to 3D, RANSAC over Kabsch fits, then ICP: view j registered into view i."""
+    report = PairReport(i, j, method="sift-icp" if icp_backend == "open3d" else "sift-kiss-icp")
+    m = match_features(fj, fi, ratio_test)
+    report.matches = len(m)
+    if len(m) < 3:
+        report.reason = f"only {len(m)} SIFT matches"
+        return report
+    t0, mask = ransac_rigid(fj.points[m[:, 0]], fi.points[m[:, 1]], ransac_iterations, ransac_threshold,
+                            seed + 7919 * i + j)
+    report.inliers = int(mask.sum())
+    if report.inliers < min_inliers:
+        report.transform = t0
+        report.reason = f"{report.inliers} RANSAC inliers below {min_inliers}"
+        return report
+    return _finish(report, ci, cj, t0, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages)
+
+
+def fpfh(cloud: o3d.geometry.PointCloud, voxel_size: float) -> reg.Feature:
+    """FPFH descriptors of a cloud (radius 5 voxels, as in Open3D's global registration recipe)."""
+    return reg.compute_fpfh_feature(cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel_size, max_nn=100))
+
+
+def register_pair_global(i: int, j: int, ci: o3d.geometry.PointCloud, cj: o3d.geometry.PointCloud,
+                         voxel_size: float = 0.01, min_fitness: float = 0.3, seed: int = 0,
+                         max_iterations: int = 100000, global_voxel: float = 0.05,
+                         colored_icp: bool = False) -> PairReport:
+    """Fallback: FPFH + RANSAC global registration (Open3D) on coarse clouds, then ICP."""
+    report = PairReport(i, j, method="fpfh-ransac")
+    o3d.utility.random.seed(int(seed + 7919 * i + j))
+    si, sj = ci.voxel_down_sample(global_voxel), cj.voxel_down_sample(global_voxel)
+    for pc in (si, sj):
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * global_voxel, max_nn=30))
+    dist = 1.5 * global_voxel
+    res = reg.registration_ransac_based_on_feature_matching(
+        sj, si, fpfh(sj, global_voxel), fpfh(si, global_voxel), True, dist,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
+        reg.RANSACConvergenceCriteria(max_iterations, 0.999))
+    report.inliers = len(res.correspondence_set)
+    return _finish(report, ci, cj, np.asarray(res.transformation), voxel_size, colored_icp, min_fitness, "open3d")

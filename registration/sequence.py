@@ -1,0 +1,162 @@
+"""register_sequence: every view into one gravity-aligned frame (pairs -> pose graph -> gravity)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from supportmap.datasets.errors import ConfigError, RegistrationError
+from supportmap.datasets.types import View
+from supportmap.registration.features import extract_all
+from supportmap.registration.fusion import fuse_map
+from supportmap.registration.gravity import estimate_gravity
+from supportmap.registration.pairwise import (PairReport, icp_source, register_pair, register_pair_global,
+                                              view_cloud)
+from supportmap.registration.posegraph import connected_views, optimise_pose_graph
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("sift-icp", "kiss-icp", "colmap")
+
+
+@dataclass
+class RegistrationResult:
+    """Poses (camera-to-world, +z up), the per-pair reports, lost views and timings."""
+
+    poses: list[np.ndarray | None]
+    pairs: list[PairReport] = field(default_factory=list)
+    failed_views: list[int] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    gravity: np.ndarray = field(default_factory=lambda: np.eye(4))
+    seconds: dict[str, float] = field(default_factory=dict)
+    backend: str = "sift-icp"
+
+    def as_json(self) -> dict:
+        """The per-pair report written as registration.json."""
+        return {"backend": self.backend, "failed_views": self.failed_views, "warnings": self.warnings,
+                "gravity": np.round(self.gravity, 7).tolist(),
+                "seconds": {k: round(v, 4) for k, v in self.seconds.items()},
+                "failed_pairs": [[p.i, p.j] for p in self.pairs if p.failed],
+                "pairs": [p.as_json() for p in self.pairs]}
+
+
+def candidate_pairs(n: int, circular: bool, extra_edges: int = 1) -> list[tuple[int, int]]:
+    """Adjacent pairs, pairs up to ``extra_edges`` further apart, and the loop closure last -> first."""
+    pairs = [(i, i + 1) for i in range(n - 1)]
+    for gap in range(2, 2 + extra_edges):
+        pairs += [(i, i + gap) for i in range(n - gap)]
+    if circular and n > 2:
+        pairs.append((n - 1, 0))
+        for gap in range(2, 2 + extra_edges):
+            pairs += [(n - gap + k, k) for k in range(gap) if n - gap + k > k + 1]
+    return list(dict.fromkeys(pairs))
+
+
+def register_sequence(views: list[View], circular: bool, backend: str = "sift-icp", *,
+                      voxel_size: float = 0.01, sift_features: int = 1500, sift_scale: float = 0.5,
+                      ratio_test: float = 0.75, ransac_iterations: int = 1000, ransac_threshold: float = 0.02,
+                      min_inliers: int = 20, min_fitness: float = 0.3, colored_icp: bool = False,
+                      extra_edges: int = 1, global_fallback: bool = True, colmap_fallback: bool = False,
+                      cloud_stride: int = 4, max_depth: float = 4.0, icp_stages: tuple[float, ...] = (4.0, 1.5), icp_points: int = 3000, gravity: bool = True, gravity_voxel_size: float = 0.04, map_voxel_size: float = 0.005, workers: int = 2,
+                      seed: int = 0) -> RegistrationResult:
+    """Register ``views`` into one frame: poses from view 0 (or the first registered view), then +z up."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"unknown registration backend {backend!r} (choose one of {', '.join(BACKENDS)})")
+    if not views:
+        raise RegistrationError("no views to register")
+    n = len(views)
+    seconds: dict[str, float] = {}
+    warnings: list[str] = []
+    t_start = time.perf_counter()
+
+    if backend == "colmap":
+        from supportmap.registration.colmap import colmap_poses
+
+        raw = colmap_poses(views, seed=seed)
+        pairs: list[PairReport] = []
+        seconds["colmap"] = time.perf_counter() - t_start
+    else:
+        # 1. features and clouds, once per view
+        t = time.perf_counter()
+        feats = extract_all(views, workers=workers, n_features=sift_features, scale=sift_scale)
+        seconds["features"] = time.perf_counter() - t
+        t = time.perf_counter()
+        with ThreadPoolExecutor(max(1, workers)) as pool:
+            clouds = list(pool.map(lambda v: view_cloud(v, voxel_size, cloud_stride, max_depth), views))
+        sources = [icp_source(c, icp_points) for c in clouds]
+        seconds["clouds"] = time.perf_counter() - t
+
+        # 2. pairwise registration (adjacent, next-but-one, loop closure)
+        t = time.perf_counter()
+        icp_backend = "kiss-icp" if backend == "kiss-icp" else "open3d"
+        kw = dict(voxel_size=voxel_size, ratio_test=ratio_test, ransac_iterations=ransac_iterations,
+                  ransac_threshold=ransac_threshold, min_inliers=min_inliers, min_fitness=min_fitness,
+                  colored_icp=colored_icp, seed=seed, icp_backend=icp_backend, icp_stages=icp_stages)
+        todo = candidate_pairs(n, circular, extra_edges)
+        with ThreadPoolExecutor(max(1, workers)) as pool:
+            pairs = list(pool.map(lambda ij: register_pair(ij[0], ij[1], feats[ij[0]], feats[ij[1]],
+                                                           clouds[ij[0]], sources[ij[1]], **kw), todo))
+        seconds["pairs"] = time.perf_counter() - t
+
+        # 3. fallbacks for failed adjacent pairs: next-but-one, then FPFH global registration
+        t = time.perf_counter()
+        done = {(p.i, p.j) for p in pairs}
+        for p in [p for p in pairs if p.failed and p.j == p.i + 1]:
+            k = p.i + 2
+            if k < n and (p.i, k) not in done:
+                pairs.append(register_pair(p.i, k, feats[p.i], feats[k], clouds[p.i], sources[k], **kw))
+                done.add((p.i, k))
+        if global_fallback:
+            for idx, p in enumerate(list(pairs)):
+                if p.failed and abs(p.j - p.i) == 1:
+                    g = register_pair_global(p.i, p.j, clouds[p.i], clouds[p.j], voxel_size, min_fitness, seed,
+                                             colored_icp=colored_icp)
+                    if not g.failed:
+                        pairs[idx] = g
+        seconds["fallbacks"] = time.perf_counter() - t
+
+        # 4. pose graph on the largest connected set of views
+        t = time.perf_counter()
+        comps = connected_views(n, pairs)
+        main = comps[0]
+        raw = [None] * n
+        if len(main) > 1 or n == 1:
+            ref = min(main)
+            opt = optimise_pose_graph(main, pairs, ref, voxel_size)
+            for v, pose in opt.items():
+                raw[v] = pose
+        else:
+            raw = [np.eye(4)] + [None] * (n - 1)
+        seconds["pose_graph"] = time.perf_counter() - t
+        if colmap_fallback and any(p is None for p in raw):
+            from supportmap.registration.colmap import colmap_fill
+
+            t = time.perf_counter()
+            raw, w = colmap_fill(views, raw, seed=seed)
+            warnings += w
+            seconds["colmap"] = time.perf_counter() - t
+    for p in pairs:
+        if p.failed:
+            warnings.append(f"pair {views[p.i].name or p.i} -> {views[p.j].name or p.j} failed: {p.reason}")
+    failed = [k for k in range(n) if raw[k] is None]
+    for k in failed:
+        msg = f"view {views[k].name or k} could not be registered and is left out of the map"
+        warnings.append(msg)
+        log.warning(msg)
+
+    # 5. gravity: the dominant support plane of the fused cloud becomes +z up
+    g = np.eye(4)
+    if gravity and len(failed) < n:
+        t = time.perf_counter()
+        coarse = fuse_map(views, raw, voxel_size=gravity_voxel_size, stride=8)
+        g, plane = estimate_gravity(coarse, raw, seed=seed)
+        if plane is None:
+            warnings.append("no horizontal support plane found; +z taken from the cameras' up direction")
+        seconds["gravity"] = time.perf_counter() - t
+    poses = [None if p is None else g @ p for p in raw]
+    seconds["total"] = time.perf_counter() - t_start
+    return RegistrationResult(poses, pairs, failed, warnings, g, seconds, backend)

@@ -1,0 +1,202 @@
+"""Batch evaluation: the pipeline over every annotated sequence under DATA, in processes or on Dask.
+
+Each scene is one task (``evaluate_scene``, a top-level function so that it pickles);
+a scene that fails comes back as ``{"ok": False, "error": ...}`` and the rest finish.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from supportmap.datasets.errors import DataFormatError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_WORKERS = 2  # the reference machine has 2 cores
+
+
+def find_sequences(data: str | Path) -> list[Path]:
+    """Native sequence folders with ground truth (camera.json + scene.json) at or below ``data``, sorted."""
+    data = Path(data)
+    if not data.is_dir():
+        raise DataFormatError(data, "evaluation data folder does not exist")
+    found = {p.parent for p in data.rglob("camera.json") if (p.parent / "scene.json").is_file()}
+    if not found:
+        raise DataFormatError(data, "no sequence with camera.json and scene.json below this folder")
+    return sorted(found)
+
+
+def make_config(options: dict):
+    """The pipeline Config for an evaluation run: --regions, --method, no map/overlays/report."""
+    from supportmap.config import load_config
+
+    out = {"overlays": False, "report": False, "map": False}
+    overrides = {"output": out, "segmentation": {"regions": options.get("regions", "labels")}}
+    if options.get("method"):
+        overrides["inference"] = {"method": options["method"]}
+    return load_config(options.get("config"), **overrides)
+
+
+def evaluate_scene(scene_dir: str, options: dict) -> dict:
+    """Run the pipeline on one scene (all views, and each view alone with ``single_view``) and score it."""
+    t0 = time.perf_counter()
+    try:
+        return _evaluate_scene(Path(scene_dir), options, t0)
+    except Exception as exc:  # noqa: BLE001 - one bad scene must not stop the batch
+        log.warning("%s: evaluation failed: %s", scene_dir, exc)
+        return {"scene": str(scene_dir), "name": Path(scene_dir).name, "ok": False,
+                "error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=4),
+                "seconds": time.perf_counter() - t0}
+
+
+def _evaluate_scene(scene: Path, options: dict, t0: float) -> dict:
+    from supportmap.datasets.native import read_sequence
+    from supportmap.evaluation.order_metrics import physics_score
+    from supportmap.evaluation.scene import evaluate_result, fusion_gain, scene_truth
+    from supportmap.pipeline import run_pipeline
+
+    seq = read_sequence(scene)
+    if not seq.has_labels:
+        raise DataFormatError(scene, "no labels/ folder: ground-truth regions are needed to score support")
+    truth = scene_truth(seq)
+    config = make_config(options)
+    res = run_pipeline(seq, config)
+    multi = evaluate_result(seq, res, truth=truth)
+    out = {"scene": str(scene), "name": scene.name, "ok": True, "n_views": len(seq),
+           "circular": bool(seq.circular), "timings": dict(getattr(res, "timings", {})), "multi": multi,
+           "warnings": list(getattr(res, "warnings", []))}
+    if options.get("single_view"):
+        singles = {}
+        for v in range(len(seq)):
+            try:
+                singles[v] = evaluate_result(seq, run_pipeline(seq, config, views=[v]), views=[v], truth=truth)
+            except Exception as exc:  # noqa: BLE001 - a view that fails alone is reported, the rest go on
+                singles[v] = {"error": f"{type(exc).__name__}: {exc}"}
+        out["single"] = {str(v): s for v, s in singles.items()}
+        good = {v: s for v, s in singles.items() if "error" not in s}
+        out["fusion_gain"] = fusion_gain(seq, truth, multi, good)
+    if options.get("physics"):
+        try:
+            out["physics"] = physics_score(scene, multi["orders"])
+            out["physics_baseline"] = physics_score(scene, {t: [] for t in multi["orders"]})
+        except Exception as exc:  # noqa: BLE001 - a scene without a simulator model still has its other scores
+            out["physics"] = {"error": f"{type(exc).__name__}: {exc}"}
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def run_batch(data: str | Path, options: dict | None = None, workers: int = DEFAULT_WORKERS,
+              scheduler: str | None = None, progress: Callable[[dict], None] | None = None,
+              scenes: Iterable[Path] | None = None) -> dict:
+    """Evaluate every scene under ``data`` in ``workers`` processes, or on the Dask cluster at ``scheduler``."""
+    options = dict(options or {})
+    paths = [str(p) for p in (scenes if scenes is not None else find_sequences(data))]
+    tick = progress or (lambda r: None)
+    t0 = time.perf_counter()
+    results: list[dict] = []
+    if scheduler:
+        from dask.distributed import Client, as_completed
+
+        with Client(scheduler, timeout="30s") as client:
+            futures = [client.submit(evaluate_scene, p, options, pure=False, key=f"eval-{i}-{Path(p).name}")
+                       for i, p in enumerate(paths)]
+            for fut in as_completed(futures):
+                try:
+                    r = fut.result()
+                except Exception as exc:  # noqa: BLE001 - a lost worker fails its scene only
+                    r = {"scene": "?", "ok": False, "error": f"{type(exc).__name__}: {exc}"}
+                results.append(r)
+                tick(r)
+    elif workers <= 1:
+        for p in paths:
+            results.append(evaluate_scene(p, options))
+            tick(results[-1])
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for r in pool.map(evaluate_scene, paths, [options] * len(paths)):
+                results.append(r)
+                tick(r)
+    results.sort(key=lambda r: r.get("scene", ""))
+    return {"data": str(data), "options": options, "scenes": results, "summary": summarise(results),
+            "seconds": time.perf_counter() - t0,
+            "workers": None if scheduler else workers, "scheduler": scheduler}
+
+
+# ---------------------------------------------------------------- aggregation
+
+def _ratio(num: float, den: float) -> float:
+    return num / den if den else float("nan")
+
+
+def _support_totals(evals: list[dict]) -> dict:
+    """Silberman-style totals: correct rows summed over scenes divided by matched rows summed (eval_supports.m)."""
+    keys = ("num_match", "correct_agnostic", "correct_aware")
+    c = {k: sum(e["support"]["counts"][k] for e in evals) for k in keys}
+    b = {k: sum(e["support"]["baseline_counts"][k] for e in evals) for k in keys}
+    tp = sum(e["support"]["prf"]["tp"] for e in evals)
+    nt = sum(e["support"]["prf"]["n_true"] for e in evals)
+    npred = sum(e["support"]["prf"]["n_pred"] for e in evals)
+    return {"n_scenes": len(evals), **c,
+            "agnostic": _ratio(c["correct_agnostic"], c["num_match"]), "aware": _ratio(c["correct_aware"], c["num_match"]),
+            "baseline_agnostic": _ratio(b["correct_agnostic"], b["num_match"]),
+            "baseline_aware": _ratio(b["correct_aware"], b["num_match"]),
+            "precision": _ratio(tp, npred), "recall": _ratio(tp, nt), "f1": _ratio(2 * tp, nt + npred)}
+
+
+def _order_totals(evals: list[dict], key: str = "order_score") -> dict:
+    n = sum(e[key]["n"] for e in evals)
+    ok = sum(e[key]["correct"] for e in evals)
+    ne = sum(e[key]["n_nonempty"] for e in evals)
+    okne = sum(e[key]["correct_nonempty"] for e in evals)
+    return {"n": n, "correct": ok, "accuracy": _ratio(ok, n), "n_nonempty": ne, "correct_nonempty": okne,
+            "accuracy_nonempty": _ratio(okne, ne)}
+
+
+def _mean(values: Iterable[float]) -> float:
+    vals = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def summarise(results: list[dict]) -> dict:
+    """Totals over the scenes that ran: support, orders (and their baselines), segmentation, mapping, poses."""
+    good = [r for r in results if r.get("ok")]
+    out = {"n_scenes": len(results), "n_ok": len(good), "failed": [
+        {"scene": r.get("scene"), "error": r.get("error")} for r in results if not r.get("ok")]}
+    if not good:
+        return out
+    multi = [r["multi"] for r in good]
+    out["multi"] = {"support": _support_totals(multi), "order": _order_totals(multi),
+                    "order_baseline": _order_totals(multi, "order_baseline"),
+                    "segmentation_weighted": _mean(e["segmentation"]["weighted"] for e in multi),
+                    "segmentation_unweighted": _mean(e["segmentation"]["unweighted"] for e in multi),
+                    "mapping_single": _mean(e["mapping"]["single"] for e in multi),
+                    "mapping_purity": _mean(e["mapping"]["purity"] for e in multi),
+                    "structure_accuracy": _ratio(sum(e["structure"]["correct"] for e in multi),
+                                                 sum(e["structure"]["n"] for e in multi)),
+                    "ate": _mean(e.get("ate") for e in multi), "rpe_deg": _mean(e.get("rpe_deg") for e in multi),
+                    "rpe_m": _mean(e.get("rpe_m") for e in multi)}
+    singles = [s for r in good for s in r.get("single", {}).values() if "error" not in s]
+    if singles:
+        out["single"] = {"support": _support_totals(singles), "order": _order_totals(singles),
+                         "order_baseline": _order_totals(singles, "order_baseline"), "n_views": len(singles)}
+        gains = [r["fusion_gain"] for r in good if "fusion_gain" in r]
+        out["fusion_gain"] = {"hidden": sum(g["hidden"] for g in gains),
+                              "hidden_recovered": sum(g["hidden_recovered"] for g in gains),
+                              "relations_recovered_per_view": _mean(g["relations_recovered_per_view"] for g in gains),
+                              "relations_corrected_per_view": _mean(g["relations_corrected_per_view"] for g in gains)}
+    phys = [r["physics"] for r in good if "physics" in r and "error" not in r["physics"]]
+    if phys:
+        base = [r["physics_baseline"] for r in good if "physics_baseline" in r]
+        out["physics"] = {"n": sum(p["n"] for p in phys), "success": sum(p["success"] for p in phys),
+                          "success_rate": _ratio(sum(p["success"] for p in phys), sum(p["n"] for p in phys)),
+                          "mean_displacement": _ratio(sum(p["displacement"] for p in phys), sum(p["n"] for p in phys)),
+                          "baseline_success_rate": _ratio(sum(p["success"] for p in base), sum(p["n"] for p in base))}
+    return out

@@ -1,0 +1,477 @@
+"""The full pipeline (DESIGN.md): registration -> per-view regions and support -> region table T_R ->
+global support matrix -> support order per target, projected back to every view -> result folder data.
+
+A thin orchestrator: each step is one call into a stage; this module only moves plain data between
+them, times them, and caches registration and the per-view stages (``_Cache``: npz + json, keyed by
+a hash of the input content and the config) so that ``--resume`` does not recompute finished work.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import inspect
+import json
+import logging
+import os
+import time
+from collections import Counter
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from supportmap.config import Config
+from supportmap.datasets.errors import ConfigError, DataFormatError, NotBuiltError, RegistrationError
+from supportmap.datasets.types import Sequence, StructureClass, SupportRelation, SupportType, View
+from supportmap.results import Results
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str], None]
+FIXED_STEPS = 5  # registration, mapping, fusion, order, outputs (plus one step per view)
+
+
+def n_steps(n_views: int) -> int:
+    """How many times ``run_pipeline`` calls ``progress`` for ``n_views`` views."""
+    return n_views + FIXED_STEPS
+
+
+# ---------------------------------------------------------------- small pieces
+
+class _Timer:
+    """Seconds per stage, accumulated."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - t
+
+
+def _kwargs_for(fn: Callable, params: dict) -> dict:
+    """The subset of ``params`` that ``fn`` accepts by name (config sections may carry more)."""
+    accepted = inspect.signature(fn).parameters
+    return {k: v for k, v in params.items() if k in accepted}
+
+
+def local_labels(labels: np.ndarray, seed: int, view: int, min_pixels: int = 0) -> np.ndarray:
+    """Ground-truth labels renumbered to local ids 1..n by a per-view deterministic shuffle.
+
+    The label values are consistent across views; shuffling them per view makes sure nothing
+    downstream can link views through them (that is the region mapper's job). Regions smaller
+    than ``min_pixels`` become 0.
+    """
+    lab = np.asarray(labels, dtype=np.int64)
+    ids, counts = np.unique(lab[lab > 0], return_counts=True)
+    ids = ids[counts >= min_pixels]
+    rng = np.random.default_rng([int(seed), int(view)])
+    lut = np.zeros(int(lab.max(initial=0)) + 1, np.int32)
+    lut[ids] = rng.permutation(len(ids)).astype(np.int32) + 1
+    return lut[lab]
+
+
+def content_hash(view: View, index: int, extra: dict) -> str:
+    """sha256 over a view's input content (colour, depth, labels) and the settings that shape its outputs."""
+    h = hashlib.sha256()
+    for arr in (view.color, view.depth, view.labels, view.pose):
+        if arr is not None:
+            a = np.ascontiguousarray(arr)
+            h.update(f"{a.dtype}{a.shape}".encode())
+            h.update(a.tobytes())
+    h.update(json.dumps({"index": int(index), **extra}, sort_keys=True, default=str).encode())
+    return h.hexdigest()[:32]
+
+
+class _Cache:
+    """Stage outputs as ``<key>.npz`` (arrays) + ``<key>.json`` (plain data); never pickle."""
+
+    def __init__(self, root: Path | None, read: bool = True) -> None:
+        self.root = None if root is None else Path(root)
+        self.read = read
+        self.hits = 0
+        self.misses = 0
+        if self.root is not None:
+            self.root.mkdir(parents=True, exist_ok=True)
+
+    def load(self, key: str) -> tuple[dict[str, np.ndarray], dict] | None:
+        """The cached (arrays, info) for ``key``, or None (counted as a miss)."""
+        if self.root is not None and self.read:
+            try:
+                with np.load(self.root / f"{key}.npz", allow_pickle=False) as f:
+                    arrays = {k: f[k] for k in f.files}
+                info = json.loads((self.root / f"{key}.json").read_text())
+                self.hits += 1
+                return arrays, info
+            except (OSError, ValueError, KeyError):
+                pass
+        self.misses += 1
+        return None
+
+    def store(self, key: str, arrays: dict[str, np.ndarray], info: dict) -> None:
+        """Write an entry atomically (json last, so a crash never leaves a readable half entry)."""
+        if self.root is None:
+            return
+        tmp = self.root / f".{key}.{os.getpid()}.npz"
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, self.root / f"{key}.npz")
+        tmpj = self.root / f".{key}.{os.getpid()}.json"
+        tmpj.write_text(json.dumps(info))
+        os.replace(tmpj, self.root / f"{key}.json")
+
+
+def _relations_json(rels: list[SupportRelation]) -> list[dict]:
+    return [{"supported": int(r.supported), "supporter": int(r.supporter), "type": SupportType(r.type).label}
+            for r in rels]
+
+
+def _relations_from_json(items: list[dict]) -> list[SupportRelation]:
+    return [SupportRelation(int(d["supported"]), int(d["supporter"]), SupportType.parse(d["type"])) for d in items]
+
+
+def _stage(module: str, name: str) -> Callable:
+    """The stage function ``module.name``, or NotBuiltError naming it when that stage does not exist yet."""
+    import importlib
+
+    try:
+        return getattr(importlib.import_module(module), name)
+    except ModuleNotFoundError as exc:
+        if exc.name is not None and module.startswith(exc.name):
+            raise NotBuiltError(f"the stage {module}.{name} is not built yet") from None
+        raise
+    except AttributeError:
+        raise NotBuiltError(f"the stage {module}.{name} is not built yet") from None
+
+
+@dataclasses.dataclass(frozen=True)
+class PixelTarget:
+    """The global region under pixel (x, y) of input view ``view``."""
+
+    view: int
+    x: int
+    y: int
+
+
+@dataclasses.dataclass(frozen=True)
+class TemplateTarget:
+    """The region detected from template images in ``folder`` (most confident view wins)."""
+
+    folder: Path
+
+
+Target = int | PixelTarget | TemplateTarget
+
+
+# ---------------------------------------------------------------- stages
+
+def _register(views: list[View], circular: bool, config: Config, cache: _Cache) -> tuple[list, list[dict], list[str]]:
+    """Poses (camera-to-world, +z up), per-pair quality and warnings; cached by content and config."""
+    if config.pipeline.use_given_poses:
+        if not all(v.pose is not None for v in views):
+            raise ConfigError("pipeline.use_given_poses is set but the sequence has no poses.txt for every view")
+        return [v.pose for v in views], [], []
+    params = config.registration.model_dump()
+    h = hashlib.sha256(json.dumps({"reg": params, "circular": circular}, sort_keys=True).encode())
+    for v in views:
+        h.update(content_hash(dataclasses.replace(v, labels=None, pose=None), 0, {}).encode())
+    key = "reg-" + h.hexdigest()[:32]
+    hit = cache.load(key)
+    if hit is not None:
+        arrays, info = hit
+        poses = [None if np.isnan(p).any() else p for p in arrays["poses"]]
+        return poses, info["pairs"], info["warnings"]
+    register_sequence = _stage("supportmap.registration.sequence", "register_sequence")
+    backend = params.pop("backend")
+    stage_views = [dataclasses.replace(v, labels=None, pose=None) for v in views]
+    reg = register_sequence(stage_views, circular, backend, **_kwargs_for(register_sequence, params))
+    pairs = []
+    for p in reg.pairs:
+        d = p.as_json()
+        d.pop("transform", None)
+        d["i"], d["j"] = views[p.i].name or p.i, views[p.j].name or p.j
+        pairs.append(d)
+    stack = np.stack([np.full((4, 4), np.nan) if p is None else p for p in reg.poses])
+    cache.store(key, {"poses": stack}, {"pairs": pairs, "warnings": list(reg.warnings)})
+    return list(reg.poses), pairs, list(reg.warnings)
+
+
+def _view_stage(view: View, index: int, config: Config, cache: _Cache) -> tuple[np.ndarray, dict, list]:
+    """Local regions, their structure classes and the view's support relations (local ids); cached."""
+    seg = config.segmentation
+    key = "view-" + content_hash(view, index, {"segmentation": seg.model_dump(), "seed": config.seed,
+                                                "inference": config.inference.model_dump()})
+    hit = cache.load(key)
+    if hit is not None:
+        arrays, info = hit
+        return arrays["labels"].astype(np.int32), {int(k): v for k, v in info["classes"].items()}, \
+            _relations_from_json(info["relations"])
+    up = None if view.pose is None else view.pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    if seg.regions == "labels":
+        if view.labels is None:
+            raise DataFormatError(view.name or f"view {index}", "--regions labels needs labels/ for every view")
+        labels = local_labels(view.labels, config.seed, index, seg.min_region_pixels)
+    else:
+        segment_view = _stage("supportmap.inference.segmentation", "segment_view")
+        labels = np.asarray(segment_view(dataclasses.replace(view, labels=None), up=up, **_kwargs_for(
+            segment_view, {"min_pixels": seg.min_region_pixels, "seed": config.seed})), dtype=np.int32)
+    infer_view_support = _stage("supportmap.inference.support", "infer_view_support")
+    vs = infer_view_support(dataclasses.replace(view, labels=None), labels, method=config.inference.method, up=up)
+    classes = {int(k): StructureClass(c).value for k, c in vs.classes.items()}
+    relations = sorted(set(vs.relations))
+    cache.store(key, {"labels": labels.astype(np.uint16 if labels.max(initial=0) < 65536 else np.int32)},
+                {"classes": {str(k): c for k, c in classes.items()}, "relations": _relations_json(relations)})
+    return labels, classes, relations
+
+
+def _majority(values: list[str]) -> str:
+    """Most common value; ties broken by name so the result is deterministic."""
+    counts = Counter(values)
+    return max(sorted(counts), key=lambda v: counts[v])
+
+
+def _to_global(rels: list[SupportRelation], lut: np.ndarray) -> list[SupportRelation]:
+    """Relabel one view's relations through T_R; relations with an unmapped end (or the floor 0) are dropped."""
+    out = set()
+    for r in rels:
+        a = int(lut[r.supported]) if 0 < r.supported < len(lut) else 0
+        b = int(lut[r.supporter]) if 0 < r.supporter < len(lut) else 0
+        if a > 0 and b > 0 and a != b:
+            out.add(SupportRelation(a, b, SupportType(r.type)))
+    return sorted(out)
+
+
+def _resolve_targets(specs: list[Target], regions: list[np.ndarray], view_ids: list[int],
+                     views: list[View], labels: list[np.ndarray], known: set[int]) -> list[int]:
+    """Global region ids for the requested targets (id, pixel or templates)."""
+    out = []
+    for spec in specs:
+        if isinstance(spec, PixelTarget):
+            if spec.view not in view_ids:
+                raise ConfigError(f"--target-pixel: view {spec.view} is not among the processed views {view_ids}")
+            reg = regions[view_ids.index(spec.view)]
+            if not (0 <= spec.y < reg.shape[0] and 0 <= spec.x < reg.shape[1]):
+                raise ConfigError(f"--target-pixel: ({spec.x}, {spec.y}) is outside the {reg.shape[1]}x"
+                                  f"{reg.shape[0]} image of view {spec.view}")
+            gid = int(reg[spec.y, spec.x])
+            if gid == 0:
+                raise ConfigError(f"--target-pixel: no region under pixel ({spec.x}, {spec.y}) of view {spec.view}")
+            out.append(gid)
+        elif isinstance(spec, TemplateTarget):
+            out.append(_detect(spec.folder, views, labels, regions))
+        else:
+            if int(spec) not in known:
+                raise ConfigError(f"--target: {spec} is not a global region id (known: {sorted(known)})")
+            out.append(int(spec))
+    return list(dict.fromkeys(out))
+
+
+def _detect(folder: Path, views: list[View], labels: list[np.ndarray], regions: list[np.ndarray]) -> int:
+    """Template detection in every view; the global region under the most confident detection."""
+    from supportmap.datasets.native import read_color
+
+    folder = Path(folder)
+    files = sorted(folder.glob("*.png")) if folder.is_dir() else []
+    if not files:
+        raise DataFormatError(folder, "no template images (*.png) in the template folder")
+    templates = [read_color(f) for f in files]
+    detect_target = _stage("supportmap.inference.detection", "detect_target")
+    best: tuple[float, int] | None = None
+    for view, lab, reg in zip(views, labels, regions):
+        det = detect_target(view, lab, templates)
+        if not det.found or det.mask is None:
+            continue
+        ids, counts = np.unique(reg[det.mask & (reg > 0)], return_counts=True)
+        if len(ids) and (best is None or det.score > best[0]):
+            best = (float(det.score), int(ids[np.argmax(counts)]))
+    if best is None:
+        raise DataFormatError(folder, "the template object was not found in any view")
+    return best[1]
+
+
+def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = None,
+                 views: list[int] | None = None, progress: Progress | None = None,
+                 cache_dir: str | Path | None = None, resume: bool = True) -> Results:
+    """Run every stage on ``seq`` (optionally only ``views``) and return the result-folder data.
+
+    With ``cache_dir``, registration and per-view outputs are stored there as they finish; with
+    ``resume`` too, entries already there (same input content, same config) are reused.
+    """
+    tick = progress or (lambda label: None)
+    timer = _Timer()
+    t_start = time.perf_counter()
+    ids = list(range(len(seq))) if views is None else list(dict.fromkeys(int(v) for v in views))
+    bad = [v for v in ids if not 0 <= v < len(seq)]
+    if not ids or bad:
+        raise ConfigError(f"--views: {bad or 'none'} not among the sequence's views 0..{len(seq) - 1}")
+    selected = [seq.views[i] for i in ids]
+    circular = seq.circular and len(ids) == len(seq)
+    cache = _Cache(cache_dir, read=resume)
+    warnings: list[str] = []
+
+    # 1. registration: camera-to-world poses, +z up; views that fail are reported and left out
+    with timer("registration"):
+        poses, pairs, reg_warnings = _register(selected, circular, config, cache)
+    warnings += reg_warnings
+    keep = [k for k, p in enumerate(poses) if p is not None]
+    if not keep:
+        raise RegistrationError("no view could be registered")
+    for k in range(len(ids)):
+        if poses[k] is None:
+            warnings.append(f"view {selected[k].name or ids[k]} left out: it could not be registered")
+    ids = [ids[k] for k in keep]
+    vws = [dataclasses.replace(selected[k], pose=poses[k]) for k in keep]
+    tick("registration")
+
+    # 2. per view: regions and support relations in local ids (cached for --resume)
+    labels, classes, local_rels = [], [], []
+    for i, view in zip(ids, vws):
+        t = time.perf_counter()
+        lab, cls, rels = _view_stage(view, i, config, cache)
+        timer.seconds["per_view"] = timer.seconds.get("per_view", 0.0) + time.perf_counter() - t
+        labels.append(lab)
+        classes.append(cls)
+        local_rels.append(rels)
+        tick(f"view {view.name or i}")
+
+    # 3. region-mapping table T_R (thesis 4.3); ground-truth labels never reach the mapper
+    stage_views = [dataclasses.replace(v, labels=None) for v in vws]
+    with timer("mapping"):
+        build_region_table = _stage("supportmap.multiview.region_table", "build_region_table")
+        rt = build_region_table(stage_views, labels, **_kwargs_for(build_region_table, {
+            "poses": [v.pose for v in vws], "circular": circular, "evidence": config.mapping.evidence,
+            "seed": config.seed}))
+        table, region_ids = _table_arrays(rt)
+        luts = [rt.lookup(v) for v in range(len(vws))]       # includes the extra local ids of split regions
+        regions = [rt.relabel(v, lab) for v, lab in enumerate(labels)]
+    tick("mapping")
+
+    # 4. global support matrix with frequency-based conflict resolution (thesis 4.4.2)
+    with timer("fusion"):
+        per_view = [_to_global(rels, lut) for rels, lut in zip(local_rels, luts)]
+        fuse_support = _stage("supportmap.multiview.fusion", "fuse_support")
+        fused = fuse_support(per_view, margin=config.fusion.partial_support_margin, known_ids=set(region_ids))
+        gclass = _global_classes(table, region_ids, classes)
+    tick("fusion")
+
+    # 5. support order per target on the global graph, projected back to each view (thesis 4.5)
+    with timer("order"):
+        support_order = _stage("supportmap.inference.order", "support_order")
+        project_order = _stage("supportmap.multiview.projection", "project_order")
+        props = {g for g in region_ids if gclass[g] == StructureClass.PROP.value}
+        wanted = sorted(props) if not targets else _resolve_targets(targets, regions, ids, stage_views, labels,
+                                                                   set(region_ids))
+        orders = []
+        for tgt in wanted:
+            so = support_order(fused.support, tgt, removable=props | {tgt}, weights=fused.weights)
+            orders.append({"target": int(tgt), "order": [int(x) for x in so.order],
+                           "per_view": _per_view_steps(project_order(so, rt), ids)})
+    tick("order")
+
+    # 6. outputs: fused map, overlays, report (the folder itself is written by results.write_results)
+    names = _names(seq, table, region_ids, ids, labels, config)
+    res = Results(
+        view_names=[v.name or f"{i:06d}" for i, v in zip(ids, vws)], view_ids=ids, poses=[v.pose for v in vws],
+        regions=regions, region_ids=region_ids, table=table,
+        support={"regions": [{"id": int(g), "class": gclass[g],
+                              "views": [ids[v] for v in np.nonzero(table[:, c] > 0)[0]]}
+                             for c, g in enumerate(region_ids)],
+                 "global": [{k: d[k] for k in ("supported", "supporter", "type", "frequency")}
+                            for d in (r.as_dict() for r in fused.relations)],
+                 "views": [{"view": i, "relations": _relations_json(r)} for i, r in zip(ids, per_view)],
+                 "resolution": fused.log},
+        orders=orders, config=config.model_dump(mode="json"), registration=pairs, warnings=warnings, names=names)
+    if config.output.map:
+        with timer("map"):
+            fuse_map = _stage("supportmap.registration.fusion", "fuse_map")
+            cloud = fuse_map(stage_views, [v.pose for v in vws], voxel_size=config.registration.map_voxel_size,
+                             **_kwargs_for(fuse_map, {"stride": config.output.map_stride}))
+            res.map_points = np.asarray(cloud.points, dtype=np.float32)
+            res.map_colors = np.clip(np.asarray(cloud.colors) * 255 + 0.5, 0, 255).astype(np.uint8)
+    if config.output.overlays:
+        with timer("overlays"):
+            res.overlays = _overlays(vws, regions, fused.relations, orders, ids, names, targets)
+    res.cache = {"hits": cache.hits, "misses": cache.misses}
+    res.timings = dict(timer.seconds)
+    res.timings["total"] = time.perf_counter() - t_start
+    if config.output.report:
+        from supportmap.report import build_report
+
+        with timer("report"):
+            res.report_html = build_report(res, title=f"supportmap: {seq.root.name if seq.root else 'sequence'}")
+        res.timings["report"] = timer.seconds["report"]
+    tick("outputs")
+    return res
+
+
+# ---------------------------------------------------------------- adapters between stage outputs and the result
+
+def _table_arrays(rt) -> tuple[np.ndarray, list[int]]:
+    """T_R as a (n_views, n_regions) local-id array and the global id of each column."""
+    table = np.asarray(rt.table, dtype=np.int64)
+    region_ids = [int(g) for g in rt.global_ids]
+    return table.reshape(-1, len(region_ids)), region_ids
+
+
+def _global_classes(table: np.ndarray, region_ids: list[int], classes: list[dict]) -> dict[int, str]:
+    """Structure class of each global region: the majority over the views that see it."""
+    out = {}
+    for c, g in enumerate(region_ids):
+        votes = [classes[v][int(table[v, c])] for v in range(len(classes)) if int(table[v, c]) in classes[v]]
+        out[g] = _majority(votes) if votes else StructureClass.PROP.value
+    return out
+
+
+def _per_view_steps(projected: list[dict], ids: list[int]) -> list[dict]:
+    """The projection's per-view steps with view positions turned into input view indices."""
+    return [{"view": ids[int(pv["view"])],
+             "steps": [{"region": int(s["region"]), "visible": bool(s["visible"])} for s in pv["steps"]]}
+            for pv in projected]
+
+
+def _names(seq: Sequence, table: np.ndarray, region_ids: list[int], ids: list[int], labels: list[np.ndarray],
+           config: Config) -> dict[int, str]:
+    """Display names of global regions: the annotated object most of its local regions come from.
+
+    Only with ``--regions labels`` and scene.json; used for the pictures, never for linking views.
+    """
+    ann = seq.annotations
+    if ann is None or config.segmentation.regions != "labels":
+        return {}
+    known = {o.id: o.name for o in ann.objects}
+    origin = []
+    for i, lab in zip(ids, labels):
+        gt = seq.views[i].labels
+        m = lab > 0
+        inv = np.zeros(int(lab.max(initial=0)) + 1, np.int64)
+        inv[lab[m]] = gt[m]          # local ids come from a bijection on ground-truth ids
+        origin.append(inv)
+    out = {}
+    for c, g in enumerate(region_ids):
+        src = [int(origin[v][table[v, c]]) for v in range(len(ids)) if 0 < table[v, c] < len(origin[v])]
+        src = [s for s in src if s in known]
+        if src:
+            out[g] = known[Counter(src).most_common(1)[0][0]]
+    return out
+
+
+def _overlays(vws: list[View], regions: list[np.ndarray], fused: list, orders: list[dict], ids: list[int],
+              names: dict[int, str], targets: list[Target] | None) -> list[np.ndarray]:
+    """One overlay per view: fused relations, and the order of the main target (the requested one, else
+    the target with the longest order)."""
+    from supportmap.overlays import draw_overlay
+
+    main = None
+    if orders:
+        main = orders[0] if targets else max(orders, key=lambda o: (len(o["order"]), -o["target"]))
+    rels = [{"supported": r.supported, "supporter": r.supporter, "type": SupportType(r.type).label} for r in fused]
+    out = []
+    for i, view, reg in zip(ids, vws, regions):
+        steps = next((pv["steps"] for pv in main["per_view"] if pv["view"] == i), None) if main else None
+        out.append(draw_overlay(view.color, reg, rels, steps, main["target"] if main else None, names))
+    return out

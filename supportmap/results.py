@@ -1,0 +1,271 @@
+"""The result folder of FORMAT.md: written atomically (temporary folder beside OUT, then rename), read back.
+
+Layout written by :func:`write_results`::
+
+    poses.txt  map.ply  regions/NNNNNN.png  region_table.csv  support.json  order.json
+    report.html  overlays/NNNNNN.png  config.yaml  timings.json
+
+An interrupted or failed write leaves an earlier OUT untouched and removes its
+temporary folder; :func:`interrupt_guard` turns SIGTERM into KeyboardInterrupt
+so that the same clean-up runs for ``kill`` as for Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import shutil
+import signal
+import tempfile
+import threading
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+import yaml
+
+from supportmap.datasets.errors import DataFormatError
+from supportmap.datasets.native import read_png, read_poses, write_poses
+
+PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # level 1: ~5x faster than the default 3, files ~20% larger
+RESULT_FILES = ("poses.txt", "map.ply", "region_table.csv", "support.json", "order.json", "config.yaml")
+
+
+@dataclass
+class Results:
+    """Everything a run produces, in the shapes of the result folder (ids are global region ids)."""
+
+    view_names: list[str]
+    poses: list[np.ndarray | None]
+    regions: list[np.ndarray]                       # per view HxW global region ids, 0 = none
+    region_ids: list[int]                           # global id of each column of ``table``
+    table: np.ndarray                               # T_R: (n_views, n_regions) local ids, 0 = not seen
+    support: dict                                   # support.json content
+    orders: list[dict]                              # order.json "orders"
+    map_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
+    map_colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
+    overlays: list[np.ndarray] | None = None        # per view RGB pictures
+    report_html: str | None = None
+    config: dict = field(default_factory=dict)      # the resolved config (Config.model_dump)
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    cache: dict[str, int] = field(default_factory=lambda: {"hits": 0, "misses": 0})
+    registration: list[dict] = field(default_factory=list)   # per-pair registration quality
+    warnings: list[str] = field(default_factory=list)
+    names: dict[int, str] = field(default_factory=dict)      # global id -> display name (may be empty)
+    view_ids: list[int] | None = None                        # input view index of each view (default 0..n-1)
+
+    def __post_init__(self) -> None:
+        if self.view_ids is None:
+            self.view_ids = list(range(len(self.view_names)))
+
+    @property
+    def n_views(self) -> int:
+        """Number of views in the result."""
+        return len(self.view_names)
+
+
+# ---------------------------------------------------------------- interruption
+
+@contextmanager
+def interrupt_guard() -> Iterator[None]:
+    """Within the block, SIGTERM raises KeyboardInterrupt (like SIGINT) so clean-up handlers run."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def _raise(signum, frame):  # noqa: ARG001 - signal handler signature
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    old_term = signal.signal(signal.SIGTERM, _raise)
+    old_int = signal.getsignal(signal.SIGINT)
+    if old_int is not signal.default_int_handler:
+        signal.signal(signal.SIGINT, _raise)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
+
+
+@contextmanager
+def atomic_folder(out: str | Path) -> Iterator[Path]:
+    """Yield a temporary folder beside ``out``; on success it replaces ``out``, on any failure it is removed."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise DataFormatError(out, "exists and is not a folder")
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        with interrupt_guard():
+            yield tmp
+            if out.exists():
+                old = out.with_name(f".{out.name}.old-{os.getpid()}")
+                if old.exists():
+                    shutil.rmtree(old)
+                out.rename(old)
+                tmp.rename(out)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+# ---------------------------------------------------------------- writing
+
+def write_results(out: str | Path, res: Results) -> Path:
+    """Write ``res`` as the FORMAT.md result folder ``out``, atomically; returns ``out``."""
+    out = Path(out)
+    with atomic_folder(out) as tmp:
+        _write_into(tmp, res)
+    return out
+
+
+def _write_into(root: Path, res: Results) -> None:
+    ids = [int(i) for i in res.view_ids]
+    write_poses(root / "poses.txt", dict(zip(ids, res.poses)))
+    write_ply(root / "map.ply", res.map_points, res.map_colors)
+    (root / "regions").mkdir()
+    for i, reg in enumerate(res.regions):
+        if reg.max(initial=0) > 65535 or reg.min(initial=0) < 0:
+            raise DataFormatError(root / "regions", f"view {i}: global ids must fit in 16 bits")
+        _imwrite(root / "regions" / f"{ids[i]:06d}.png", reg.astype(np.uint16))
+    (root / "region_table.csv").write_text(format_region_table(res.region_ids, res.table, ids))
+    (root / "support.json").write_text(json.dumps(res.support, indent=1) + "\n")
+    (root / "order.json").write_text(json.dumps({"orders": res.orders}, indent=1) + "\n")
+    if res.overlays is not None:
+        (root / "overlays").mkdir()
+        for i, img in enumerate(res.overlays):
+            _imwrite(root / "overlays" / f"{ids[i]:06d}.png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    if res.report_html is not None:
+        (root / "report.html").write_text(res.report_html, encoding="utf-8")
+    (root / "config.yaml").write_text(yaml.safe_dump(res.config, sort_keys=False))
+    meta = {"views": list(res.view_names), "timings": res.timings, "cache": res.cache,
+            "registration": res.registration, "warnings": res.warnings,
+            "names": {str(k): v for k, v in sorted(res.names.items())}}
+    (root / "timings.json").write_text(json.dumps(meta, indent=1) + "\n")
+
+
+def _imwrite(path: Path, img: np.ndarray) -> None:
+    ok, buf = cv2.imencode(".png", img, PNG_FAST)
+    if not ok:
+        raise DataFormatError(path, "cannot encode PNG")
+    path.write_bytes(buf.tobytes())
+
+
+def format_region_table(region_ids: list[int], table: np.ndarray, view_ids: list[int] | None = None) -> str:
+    """T_R as CSV: header ``view,<global id>...``, then per view its index and local ids (0 = not seen)."""
+    table = np.asarray(table, dtype=np.int64).reshape(-1, len(region_ids))
+    view_ids = list(range(len(table))) if view_ids is None else view_ids
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["view", *[int(g) for g in region_ids]])
+    for v, row in zip(view_ids, table):
+        w.writerow([int(v), *[int(x) for x in row]])
+    return buf.getvalue()
+
+
+def parse_region_table(path: Path) -> tuple[list[int], np.ndarray, list[int]]:
+    """Read region_table.csv into (global ids, (n_views, n_regions) local ids, view indices)."""
+    rows = list(csv.reader(Path(path).read_text().splitlines()))
+    if not rows or not rows[0] or rows[0][0] != "view":
+        raise DataFormatError(path, "region table must start with a 'view,<global id>...' header")
+    try:
+        ids = [int(x) for x in rows[0][1:]]
+        body = np.array([[int(x) for x in r[1:]] for r in rows[1:]], dtype=np.int64)
+        views = [int(r[0]) for r in rows[1:]]
+    except ValueError:
+        raise DataFormatError(path, "region table cells must be integers") from None
+    if any(len(r) != len(ids) + 1 for r in rows[1:]):
+        raise DataFormatError(path, "every row must have one cell per global region")
+    return ids, body.reshape(len(rows) - 1, len(ids)), views
+
+
+def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
+    """Write a coloured point cloud as binary little-endian PLY (x y z float32, red green blue uchar)."""
+    pts = np.asarray(points, dtype="<f4").reshape(-1, 3)
+    col = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
+    if len(col) != len(pts):
+        raise DataFormatError(path, f"{len(pts)} points but {len(col)} colours")
+    rec = np.empty(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
+    rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    rec["r"], rec["g"], rec["b"] = col[:, 0], col[:, 1], col[:, 2]
+    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(pts)}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(rec.tobytes())
+
+
+def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a PLY written by :func:`write_ply` into (Nx3 float32 points, Nx3 uint8 colours)."""
+    data = Path(path).read_bytes()
+    end = data.find(b"end_header\n")
+    if not data.startswith(b"ply\n") or end < 0:
+        raise DataFormatError(path, "not a PLY file")
+    header = data[:end].decode("ascii", errors="replace").splitlines()
+    n = next((int(l.split()[2]) for l in header if l.startswith("element vertex")), None)
+    if n is None or "format binary_little_endian 1.0" not in header:
+        raise DataFormatError(path, "expected a binary little-endian PLY with a vertex element")
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
+    body = data[end + len(b"end_header\n"):]
+    if len(body) < n * dt.itemsize:
+        raise DataFormatError(path, "PLY is truncated")
+    rec = np.frombuffer(body, dtype=dt, count=n)
+    pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
+    col = np.stack([rec["r"], rec["g"], rec["b"]], axis=1)
+    return pts, col
+
+
+# ---------------------------------------------------------------- reading
+
+def read_results(out: str | Path) -> Results:
+    """Read a result folder written by :func:`write_results` (raises DataFormatError when incomplete)."""
+    out = Path(out)
+    if not out.is_dir():
+        raise DataFormatError(out, "result folder does not exist")
+    for name in RESULT_FILES:
+        if not (out / name).is_file():
+            raise DataFormatError(out / name, "missing from the result folder")
+    region_files = sorted((out / "regions").glob("*.png")) if (out / "regions").is_dir() else []
+    n = len(region_files)
+    regions = [read_png(f).astype(np.int32) for f in region_files]
+    view_ids = [int(f.stem) for f in region_files]
+    pose_map = read_poses(out / "poses.txt")
+    poses = [pose_map.get(i) for i in view_ids]
+    ids, table, rows = parse_region_table(out / "region_table.csv")
+    if rows != view_ids:
+        raise DataFormatError(out / "region_table.csv", f"rows for views {rows} but region images for {view_ids}")
+    support = _read_json(out / "support.json")
+    orders = _read_json(out / "order.json").get("orders", [])
+    pts, col = read_ply(out / "map.ply")
+    overlays = None
+    if (out / "overlays").is_dir():
+        overlays = [cv2.cvtColor(read_png(f), cv2.COLOR_BGR2RGB) for f in sorted((out / "overlays").glob("*.png"))]
+    report = (out / "report.html").read_text(encoding="utf-8") if (out / "report.html").is_file() else None
+    config = yaml.safe_load((out / "config.yaml").read_text()) or {}
+    meta = _read_json(out / "timings.json") if (out / "timings.json").is_file() else {}
+    names = [f.stem for f in region_files]
+    return Results(view_names=meta.get("views", names), poses=poses, regions=regions, region_ids=ids, table=table,
+                   support=support, orders=orders, map_points=pts, map_colors=col, overlays=overlays,
+                   report_html=report, config=config, timings=meta.get("timings", {}),
+                   cache=meta.get("cache", {"hits": 0, "misses": 0}), registration=meta.get("registration", []),
+                   warnings=meta.get("warnings", []),
+                   names={int(k): v for k, v in meta.get("names", {}).items()}, view_ids=view_ids)
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        data = json.loads(Path(path).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DataFormatError(path, f"not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise DataFormatError(path, "must hold a JSON object")
+    return data

@@ -1,0 +1,92 @@
+"""The CLI's --version, info and convert, and its one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from supportmap import __version__
+from supportmap.cli import main
+from supportmap.datasets.native import read_sequence
+from supportmap.datasets.loaders.tum import load_tum
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_cli(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
+    """Run ``supportmap ARGS`` through main() in-process; (exit code, stdout, stderr)."""
+    monkeypatch.setattr(sys, "argv", ["supportmap", "--quiet", *args])
+    code = 0
+    try:
+        main()
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else 1
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_version_from_console_script():
+    exe = REPO / ".venv" / "bin" / "supportmap"
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "supportmap.cli"]
+    res = subprocess.run([*cmd, "--version"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and res.stdout.strip() == f"supportmap {__version__}"
+
+
+def test_info_json_on_real_tum_pair(monkeypatch, capsys, shared_data):
+    code, out, _ = run_cli(monkeypatch, capsys, "info", str(shared_data / "tum-fr1-xyz-pair"), "--json")
+    assert code == 0
+    info = json.loads(out)
+    assert info["format"] == "tum" and info["views"] == 2 and info["resolution"] == [640, 480]
+    assert info["poses"] == 2 and info["labels"] == 0 and info["annotations"] is None
+    assert 0.5 < info["depth_min_m"] < info["depth_max_m"] < 5.0
+    assert 60.0 < info["depth_valid_percent"] < 90.0
+
+
+def test_info_table_on_osd(monkeypatch, capsys, shared_data):
+    code, out, _ = run_cli(monkeypatch, capsys, "info", str(shared_data / "osd" / "test18.pcd"))
+    assert code == 0
+    assert "osd" in out and "640x480" in out and "1 of 1 views, 3 ids" in out and "poses" in out
+
+
+def test_convert_tum_to_native_and_back(monkeypatch, capsys, shared_data, tmp_path):
+    dst = tmp_path / "native"
+    code, out, _ = run_cli(monkeypatch, capsys, "convert", str(shared_data / "tum-fr1-xyz-pair"), str(dst))
+    assert code == 0 and "wrote 2 views (tum)" in out
+    src = load_tum(shared_data / "tum-fr1-xyz-pair")
+    back = read_sequence(dst)
+    assert back.intrinsics == src.intrinsics
+    for a, b in zip(src.views, back.views):
+        assert np.array_equal(a.color, b.color) and np.array_equal(a.depth, b.depth)
+        assert np.allclose(a.pose, b.pose, atol=1e-8)
+    code, _, err = run_cli(monkeypatch, capsys, "convert", str(shared_data / "tum-fr1-xyz-pair"), str(dst))
+    assert code == 2 and "already exists" in err
+    code, _, _ = run_cli(monkeypatch, capsys, "convert", "--overwrite", "--depth-scale", "1000",
+                         str(shared_data / "tum-fr1-xyz-pair"), str(dst))
+    assert code == 0 and read_sequence(dst).intrinsics.depth_scale == 1000.0
+
+
+def test_bad_sequence_gives_one_line_error_and_exit_2(monkeypatch, capsys, tmp_path):
+    bad = tmp_path / "seq"
+    (bad / "color").mkdir(parents=True)
+    (bad / "camera.json").write_text('{"width": 640}')
+    code, out, err = run_cli(monkeypatch, capsys, "info", str(bad))
+    assert code == 2 and out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "camera.json" in lines[0] and "missing key 'height'" in lines[0]
+    assert "Traceback" not in err
+
+
+def test_unknown_format_option(monkeypatch, capsys, shared_data):
+    code, _, err = run_cli(monkeypatch, capsys, "info", str(shared_data / "osd"), "--format", "nope")
+    assert code == 2 and "unknown format 'nope'" in err and "known formats: native" in err
+
+
+@pytest.mark.parametrize("command", ["synth", "eval", "demo", "run"])
+def test_later_commands_exist(monkeypatch, capsys, command):
+    code, out, err = run_cli(monkeypatch, capsys, command, "--help")
+    assert code == 0 and "Usage" in out

@@ -1,0 +1,186 @@
+"""Scene scoring on a hand-made scene with known answers, batch runs (processes, Dask), tables and the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from supportmap.datasets.native import write_sequence
+from supportmap.datasets.types import (CameraIntrinsics, ObjectInfo, SceneAnnotations, Sequence, StructureClass,
+                                       SupportRelation, View)
+from supportmap.evaluation import batch, scene, tables
+from supportmap.results import Results
+
+# floor 1, table 2, box 3 on the table, cup 4 on the box, a book 5 leaning on the table
+LAB = np.array([[0, 4, 4, 0, 0, 0, 0, 0],
+                [0, 3, 3, 3, 0, 5, 5, 0],
+                [2, 2, 2, 2, 2, 2, 2, 2],
+                [2, 2, 2, 2, 2, 2, 2, 2],
+                [1, 1, 1, 1, 1, 1, 1, 1],
+                [1, 1, 1, 1, 1, 1, 1, 1]], dtype=np.int32)
+CLASSES = {1: "floor", 2: "furniture", 3: "prop", 4: "prop", 5: "prop"}
+SUPPORT = [[2, 1, 1], [3, 2, 1], [4, 3, 1], [5, 2, 2]]
+MUST = {3: [4], 4: [], 5: []}
+
+
+def tiny_sequence(n_views: int = 1, hide_cup_in_first: bool = False) -> Sequence:
+    intr = CameraIntrinsics(8, 6, 5.0, 5.0, 4.0, 3.0, 1000.0)
+    views = []
+    for v in range(n_views):
+        lab = LAB.copy()
+        if hide_cup_in_first and v == 0:
+            lab[lab == 4] = 0
+        pose = np.eye(4)
+        pose[0, 3] = 0.1 * v
+        views.append(View(np.zeros((6, 8, 3), np.uint8), np.ones((6, 8), np.float32), intr, pose, lab, f"{v:06d}"))
+    ann = SceneAnnotations([ObjectInfo(i, f"o{i}", StructureClass(c)) for i, c in CLASSES.items()],
+                           [SupportRelation.from_triplet(t) for t in SUPPORT], MUST, [])
+    return Sequence(views, intr, False, ann)
+
+
+def fake_results(regions: list[np.ndarray], classes: dict, relations: list, orders: dict, poses=None) -> Results:
+    ids = sorted(classes)
+    return Results(view_names=[f"{i:06d}" for i in range(len(regions))],
+                   poses=poses or [np.eye(4)] * len(regions), regions=regions, region_ids=ids,
+                   table=np.ones((len(regions), len(ids)), np.int64),
+                   support={"regions": [{"id": i, "class": c, "views": [0]} for i, c in classes.items()],
+                            "global": [{"supported": a, "supporter": b, "type": t, "frequency": 1}
+                                       for a, b, t in relations]},
+                   orders=[{"target": t, "order": o, "per_view": []} for t, o in orders.items()])
+
+
+def test_evaluate_result_hand_computed():
+    seq = tiny_sequence()
+    reg = np.where(LAB > 0, LAB + 100, 0)
+    # box 105 is misclassified as furniture; the cup's type is wrong; the book's supporter is wrong
+    classes = {101: "floor", 102: "furniture", 103: "prop", 104: "prop", 105: "furniture"}
+    rel = [(102, 101, "below"), (103, 102, "below"), (104, 103, "side"), (105, 103, "side")]
+    res = fake_results([reg], classes, rel, {103: [104], 104: [], 105: [104]})
+    ev = scene.evaluate_result(seq, res)
+    s = ev["support"]
+    assert s["counts"] == {"num_match": 5, "correct_agnostic": 4, "correct_aware": 3}
+    assert s["baseline_counts"] == {"num_match": 5, "correct_agnostic": 3, "correct_aware": 3}
+    assert s["prf"]["f1"] == pytest.approx(0.75) and s["prf_aware"]["tp"] == 2
+    assert ev["orders"] == {3: [4], 4: [], 5: [4]}
+    o, b = ev["order_score"], ev["order_baseline"]
+    assert (o["correct"], o["n"], o["correct_nonempty"], o["n_nonempty"]) == (2, 3, 1, 1)
+    assert (b["correct"], b["correct_nonempty"]) == (2, 0)
+    assert ev["structure"]["accuracy"] == pytest.approx(4 / 5)
+    assert ev["segmentation"]["weighted"] == 1.0 and ev["mapping"]["single"] == 1.0
+    assert ev["ate"] == pytest.approx(0.0)
+
+
+def test_orders_fall_back_to_support_order_and_segmented_regions():
+    seq = tiny_sequence()
+    seg = np.where(LAB > 0, LAB + 100, 0)
+    seg[0, 1:3] = 103  # the cup is merged into the box region
+    classes = {101: "floor", 102: "furniture", 103: "prop", 105: "prop"}
+    rel = [(102, 101, "below"), (103, 102, "below"), (105, 102, "side")]
+    ev = scene.evaluate_result(seq, fake_results([seg], classes, rel, {}))
+    # the merged region 103 (IoU .6 with the box, .4 with the cup) carries both truths
+    assert ev["support"]["counts"] == {"num_match": 4, "correct_agnostic": 4, "correct_aware": 4}
+    assert ev["orders"][3] == [] and ev["orders"][4] == []  # the cup has no region of its own
+    assert ev["mapping"]["single"] == pytest.approx(4 / 5)
+
+
+def test_fusion_gain_hidden_object_and_recovered_relation():
+    seq = tiny_sequence(n_views=2, hide_cup_in_first=True)
+    truth = scene.scene_truth(seq)
+    regs = [np.where(v.labels > 0, v.labels + 100, 0) for v in seq.views]
+    rel = [(102, 101, "below"), (103, 102, "below"), (104, 103, "below"), (105, 102, "side")]
+    multi = scene.evaluate_result(seq, fake_results(regs, {100 + k: c for k, c in CLASSES.items()}, rel,
+                                                    {103: [104], 104: [], 105: []}))
+    single0 = scene.evaluate_result(seq, fake_results([regs[0]], {100 + k: c for k, c in CLASSES.items() if k != 4},
+                                                      [r for r in rel if 104 not in r] + [(105, 103, "side")],
+                                                      {103: [], 105: []}), views=[0], truth=truth)
+    g = scene.fusion_gain(seq, truth, multi, {0: single0}, min_pixels=1)
+    assert g["hidden"] == 1 and g["hidden_recovered"] == 1  # the cup must go before the box
+    assert g["relations_recovered_per_view"] == 1.0  # cup on box
+    assert g["relations_corrected_per_view"] == 1.0  # book on box was wrong
+
+
+def _oracle_pipeline(seq, config, targets=None, views=None, **kw):
+    """A stand-in pipeline that returns the ground truth (ids + 100), for testing the batch machinery."""
+    ids = list(range(len(seq))) if views is None else list(views)
+    regions = [np.where(seq.views[i].labels > 0, seq.views[i].labels + 100, 0) for i in ids]
+    seen = set(np.unique(np.concatenate([r.ravel() for r in regions]))) - {0}
+    ann = seq.annotations
+    classes = {o.id + 100: o.cls.value for o in ann.objects if o.id + 100 in seen}
+    rel = [(r.supported + 100, r.supporter + 100, r.type.label) for r in ann.support
+           if r.supported + 100 in seen and r.supporter + 100 in seen]
+    orders = {t + 100: [x + 100 for x in o] for t, o in ann.must_remove.items()}
+    res = fake_results(regions, classes, rel, orders, poses=[seq.views[i].pose for i in ids])
+    res.view_ids = ids
+    return res
+
+
+@pytest.fixture(scope="module")
+def eval_data(tmp_path_factory) -> Path:
+    """Two small generated scenes (2 views, 5 props) and one broken scene folder."""
+    from supportmap.datasets.synthetic import generate_sequence
+
+    root = tmp_path_factory.mktemp("evaldata")
+    for k in range(2):
+        generate_sequence(root / f"scene_{k}", seed=11 + k, n_views=2, n_props=5, templates=0)
+    broken = root / "scene_broken"
+    write_sequence(tiny_sequence(), broken)
+    (broken / "depth" / "000000.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    return root
+
+
+def _check_batch(out: dict, broken_name: str = "scene_broken") -> None:
+    s = out["summary"]
+    assert s["n_scenes"] == 3 and s["n_ok"] == 2
+    assert len(s["failed"]) == 1 and broken_name in s["failed"][0]["scene"]
+    assert "truncated" in s["failed"][0]["error"]
+    sup = s["multi"]["support"]
+    assert sup["agnostic"] == 1.0 and sup["aware"] == 1.0 and sup["f1"] == 1.0
+    assert s["multi"]["order"]["accuracy"] == 1.0
+    assert s["multi"]["ate"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_batch_on_dask_local_cluster(eval_data, monkeypatch):
+    from dask.distributed import LocalCluster
+
+    import supportmap.pipeline
+
+    monkeypatch.setattr(supportmap.pipeline, "run_pipeline", _oracle_pipeline)
+    with LocalCluster(n_workers=1, processes=False, threads_per_worker=1, dashboard_address=":0") as cluster:
+        out = batch.run_batch(eval_data, {"regions": "labels", "single_view": True}, scheduler=cluster.scheduler_address)
+    _check_batch(out)
+    assert out["summary"]["single"]["n_views"] == 4
+    assert out["summary"]["single"]["support"]["agnostic"] == 1.0
+    md = tables.markdown_report([out])
+    assert "75.9" in md and "measured on different data" in md and "| scene_0 |" in md
+
+
+def test_batch_in_processes_reports_failure_and_writes_json(eval_data, monkeypatch, tmp_path):
+    import supportmap.pipeline
+
+    monkeypatch.setattr(supportmap.pipeline, "run_pipeline", _oracle_pipeline)  # inherited by forked workers
+    out = batch.run_batch(eval_data, {"regions": "labels"}, workers=2)
+    _check_batch(out)
+    path = tables.write_json(tmp_path / "eval.json", out)
+    data = json.loads(path.read_text())
+    assert data["summary"]["n_ok"] == 2
+
+
+def test_find_sequences_errors(tmp_path):
+    from supportmap.datasets.errors import DataFormatError
+
+    with pytest.raises(DataFormatError, match="no sequence"):
+        batch.find_sequences(tmp_path)
+    with pytest.raises(DataFormatError, match="does not exist"):
+        batch.find_sequences(tmp_path / "nope")
+
+
+def test_support_table_layout():
+    run = {"options": {"regions": "segment", "method": "rules"},
+           "summary": {"n_ok": 3, "multi": {"support": {"agnostic": 0.5, "aware": 0.25, "baseline_agnostic": 0.4,
+                                                        "baseline_aware": 0.2}}}}
+    lines = tables.support_table([run]).splitlines()
+    assert lines[2] == "| supportmap rules, multi-view (fused) | ours, 3 scenes | — | — | 50.0 | 25.0 |"
+    assert "| 85.0 | 82.0 | 65.0 | 59.4 |" in tables.support_table([run])

@@ -1,0 +1,264 @@
+"""The full pipeline: pieces on hand-made data, then end to end on a generated circular scene."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from supportmap.config import load_config
+from supportmap.datasets.errors import ConfigError
+from supportmap.datasets.types import SupportRelation, SupportType
+from supportmap.pipeline import _Cache, _to_global, local_labels
+from supportmap.results import read_results, write_results
+
+FORMAT_FILES = ("poses.txt", "map.ply", "region_table.csv", "support.json", "order.json", "report.html",
+                "config.yaml")
+
+
+# ---------------------------------------------------------------- pieces
+
+def test_local_labels_hide_global_ids():
+    gt = np.zeros((20, 20), np.int32)
+    gt[:10, :10] = 7
+    gt[10:, :] = 42
+    gt[:10, 10:] = 3
+    gt[0, 19] = 99  # one pixel: below min_pixels
+    a = local_labels(gt, seed=0, view=0, min_pixels=5)
+    b = local_labels(gt, seed=0, view=1, min_pixels=5)
+    assert sorted(np.unique(a)) == [0, 1, 2, 3] and a[0, 19] == 0
+    # a bijection of the kept ids: same partition of the pixels
+    for lab in (a, b):
+        pairs = set(zip(gt[lab > 0].tolist(), lab[lab > 0].tolist()))
+        assert len(pairs) == 3 and len({p[0] for p in pairs}) == 3 and len({p[1] for p in pairs}) == 3
+    np.testing.assert_array_equal(a, local_labels(gt, seed=0, view=0, min_pixels=5))   # deterministic
+    shuffles = {tuple(local_labels(gt, seed=0, view=v, min_pixels=5)[[0, 10, 0], [0, 0, 10]]) for v in range(8)}
+    assert len(shuffles) > 1                                                      # differs between views
+
+
+def test_relations_relabelled_through_table():
+    luts = [np.array([0, 8, 5]), np.array([0, 9, 0, 8])]    # local id -> global id, per view
+    rels = [SupportRelation(2, 1, SupportType.BELOW), SupportRelation(1, 0, SupportType.BELOW),
+            SupportRelation(2, 2, SupportType.SIDE)]
+    assert _to_global(rels, luts[0]) == [SupportRelation(5, 8, SupportType.BELOW)]
+    assert _to_global([SupportRelation(3, 1, SupportType.SIDE), SupportRelation(2, 1, SupportType.SIDE)],
+                      luts[1]) == [SupportRelation(8, 9, SupportType.SIDE)]
+
+
+def test_cache_round_trip_and_no_read_without_resume(tmp_path):
+    c = _Cache(tmp_path / "c")
+    assert c.load("k") is None and c.misses == 1
+    c.store("k", {"labels": np.arange(6, dtype=np.uint16).reshape(2, 3)}, {"relations": [1]})
+    arrays, info = c.load("k")
+    assert c.hits == 1 and info == {"relations": [1]} and arrays["labels"][1, 2] == 5
+    assert _Cache(tmp_path / "c", read=False).load("k") is None
+    assert not list((tmp_path / "c").glob(".*"))       # no temporary files left
+
+
+# ---------------------------------------------------------------- end to end
+
+def _global_of(res, seq, obj: int) -> int:
+    """The global region covering most pixels of ground-truth object ``obj`` over all views."""
+    votes: Counter = Counter()
+    for i, reg in zip(res.view_ids, res.regions):
+        m = (seq.views[i].labels == obj) & (reg > 0)
+        votes.update(reg[m].tolist())
+    return votes.most_common(1)[0][0]
+
+
+def _truth_of(res, seq) -> dict[int, int]:
+    """Global region -> ground-truth object it mostly covers."""
+    votes: dict[int, Counter] = {}
+    for i, reg in zip(res.view_ids, res.regions):
+        gt = seq.views[i].labels
+        m = reg > 0
+        for g, o in zip(reg[m].tolist(), gt[m].tolist()):
+            votes.setdefault(g, Counter())[o] += 1
+    return {g: c.most_common(1)[0][0] for g, c in votes.items()}
+
+
+@pytest.fixture(scope="module")
+def labelled_run(circular_scene, tmp_path_factory):
+    from supportmap.datasets.native import read_sequence
+    from supportmap.pipeline import run_pipeline
+
+    seq = read_sequence(circular_scene)
+    # Given poses: this run checks the pipeline around registration (registration has its own tests).
+    cfg = load_config(segmentation={"regions": "labels"}, pipeline={"use_given_poses": True})
+    cache = tmp_path_factory.mktemp("cache")
+    calls: list[str] = []
+    res = run_pipeline(seq, cfg, progress=calls.append, cache_dir=cache)
+    out = write_results(tmp_path_factory.mktemp("out") / "out", res)
+    return seq, cfg, cache, res, out, calls
+
+
+def test_full_pipeline_writes_every_format_file(labelled_run):
+    seq, _, _, res, out, calls = labelled_run
+    for name in FORMAT_FILES:
+        assert (out / name).is_file(), name
+    n = len(seq)
+    assert len(list((out / "regions").glob("*.png"))) == n and len(list((out / "overlays").glob("*.png"))) == n
+    from supportmap.pipeline import n_steps
+
+    assert len(calls) == n_steps(n)
+    back = read_results(out)
+    assert back.view_ids == list(range(n)) and back.support == res.support and back.orders == res.orders
+    assert all(p is not None for p in back.poses) and len(back.map_points) > 1000
+    ids = set(back.region_ids)
+    for rel in back.support["global"]:
+        assert {rel["supported"], rel["supporter"]} <= ids and rel["type"] in ("below", "side", "containment")
+        assert rel["frequency"] >= 1
+    assert {r["id"] for r in back.support["regions"]} == ids
+    assert [v["view"] for v in back.support["views"]] == list(range(n))
+    assert "resolution" in back.support
+    for c, g in enumerate(back.region_ids):   # T_R agrees with the region images
+        for v, reg in enumerate(back.regions):
+            assert (back.table[v, c] > 0) == bool((reg == g).any())
+
+
+def test_known_order_recovered(labelled_run):
+    seq, _, _, res, _, _ = labelled_run
+    ann = seq.annotations
+    targets = [t for t, rm in sorted(ann.must_remove.items()) if rm]
+    assert targets, "the generated scene should have a target with something on it"
+    truth = _truth_of(res, seq)
+    by_target = {o["target"]: o for o in res.orders}
+    for obj in targets:
+        g = _global_of(res, seq, obj)
+        assert g in by_target, f"no order for the region of object {obj}"
+        got = [truth[r] for r in by_target[g]["order"]]
+        assert sorted(got) == sorted(ann.must_remove[obj]), (obj, got, ann.must_remove[obj])
+        pos = {o: k for k, o in enumerate(got)}
+        for a, b in ann.precedence:
+            if a in pos and b in pos:
+                assert pos[a] < pos[b]
+
+
+def test_projection_marks_visibility(labelled_run):
+    _, _, _, res, _, _ = labelled_run
+    for o in res.orders:
+        assert [pv["view"] for pv in o["per_view"]] == res.view_ids
+        for pv in o["per_view"]:
+            reg = res.regions[res.view_ids.index(pv["view"])]
+            assert [s["region"] for s in pv["steps"]] == o["order"]
+            for s in pv["steps"]:
+                assert s["visible"] == bool((reg == s["region"]).any())
+
+
+def test_resume_reuses_cache(labelled_run):
+    from supportmap.pipeline import run_pipeline
+
+    seq, cfg, cache, res, _, _ = labelled_run
+    assert res.cache == {"hits": 0, "misses": len(seq)}
+    again = run_pipeline(seq, cfg, cache_dir=cache, resume=True)
+    assert again.cache == {"hits": len(seq), "misses": 0}
+    assert again.support == res.support and again.orders == res.orders
+    fresh = run_pipeline(seq, cfg, views=[0], cache_dir=cache, resume=False)   # written, not read
+    assert fresh.cache == {"hits": 0, "misses": 1}
+    other = run_pipeline(seq, load_config(segmentation={"regions": "labels", "min_region_pixels": 150},
+                                          pipeline={"use_given_poses": True}),
+                         views=[0, 1], cache_dir=cache, resume=True)   # another config: entries miss
+    assert other.cache == {"hits": 0, "misses": 2}
+
+
+def test_single_view(circular_scene, tmp_path):
+    from supportmap.datasets.native import read_sequence
+    from supportmap.pipeline import run_pipeline
+
+    seq = read_sequence(circular_scene)
+    cfg = load_config(segmentation={"regions": "labels"})   # registered: identity + gravity from the plane
+    res = run_pipeline(seq, cfg, views=[2], cache_dir=tmp_path / "cache")
+    assert res.view_ids == [2] and res.table.shape == (1, len(res.region_ids))
+    assert res.registration == [] and res.cache == {"hits": 0, "misses": 2}
+    again = run_pipeline(seq, cfg, views=[2], cache_dir=tmp_path / "cache")
+    assert again.cache == {"hits": 2, "misses": 0}                    # registration and the view reused
+    np.testing.assert_allclose(again.poses[0], res.poses[0])
+    up = res.poses[0][:3, :3].T @ np.array([0.0, 0.0, 1.0])   # world up seen from the camera: image-up-ish
+    assert up[1] < -0.3
+    out = write_results(tmp_path / "one", res)
+    back = read_results(out)
+    assert back.view_ids == [2] and (out / "regions" / "000002.png").is_file()
+    assert all(s["visible"] for o in back.orders for pv in o["per_view"] for s in pv["steps"])
+
+
+def test_bad_views_and_targets(circular_scene):
+    from supportmap.datasets.native import read_sequence
+    from supportmap.pipeline import PixelTarget, run_pipeline
+
+    seq = read_sequence(circular_scene)
+    cfg = load_config(segmentation={"regions": "labels"}, pipeline={"use_given_poses": True})
+    with pytest.raises(ConfigError, match="--views"):
+        run_pipeline(seq, cfg, views=[0, 99])
+    with pytest.raises(ConfigError, match="outside"):
+        run_pipeline(seq, cfg, views=[0], targets=[PixelTarget(0, 5000, 3)])
+    with pytest.raises(ConfigError, match="not among the processed views"):
+        run_pipeline(seq, cfg, views=[0], targets=[PixelTarget(4, 5, 3)])
+    with pytest.raises(ConfigError, match="not a global region"):
+        run_pipeline(seq, cfg, views=[0], targets=[987])
+
+
+def test_cli_run_pixel_target_and_interrupt(circular_scene, tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from supportmap.cli import app
+    from supportmap.datasets.native import read_sequence
+
+    seq = read_sequence(circular_scene)
+    obj = next(t for t, rm in sorted(seq.annotations.must_remove.items()) if rm)
+    v, u = np.argwhere(seq.views[1].labels == obj)[len(np.argwhere(seq.views[1].labels == obj)) // 2]
+    out = tmp_path / "res"
+    cfg = tmp_path / "given.yaml"
+    cfg.write_text("pipeline:\n  use_given_poses: true\noutput:\n  map: false\n")
+    r = CliRunner().invoke(app, ["-q", "run", str(circular_scene), "--out", str(out), "--regions", "labels",
+                                 "--views", "0-2", "--target-pixel", f"1,{u},{v}", "--config", str(cfg)])
+    assert r.exit_code == 0, r.output
+    assert f"report: {out / 'report.html'}" in r.output
+    back = read_results(out)
+    assert back.view_ids == [0, 1, 2] and len(back.orders) == 1
+    assert back.orders[0]["target"] == int(back.regions[1][v, u])
+    before = (out / "order.json").read_text()
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("supportmap.pipeline.run_pipeline", boom)
+    r = CliRunner().invoke(app, ["run", str(circular_scene), "--out", str(out), "--regions", "labels"])
+    assert r.exit_code == 130 and "untouched" in r.output
+    assert (out / "order.json").read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != ".res.cache") == ["given.yaml", "res"]
+
+
+def test_sigterm_mid_run_keeps_out_and_resume_continues(circular_scene, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "res"
+    out.mkdir()
+    (out / "marker.txt").write_text("earlier result")
+    cache = tmp_path / ".res.cache"
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("pipeline:\n  use_given_poses: true\nsegmentation:\n  min_region_pixels: 190\n")
+    cmd = [sys.executable, "-m", "supportmap.cli", "-q", "run", str(circular_scene), "--out", str(out),
+           "--regions", "labels", "--config", str(cfg), "--views", "0-2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 180
+    while not list(cache.glob("view-*.json")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err and "untouched" in err
+    assert sorted(p.name for p in out.iterdir()) == ["marker.txt"]          # the earlier OUT survives
+    assert not [p for p in tmp_path.iterdir() if ".tmp-" in p.name]         # no temporary folder left
+    done = len(list(cache.glob("view-*.json")))
+    assert done >= 1
+    r = subprocess.run(cmd + ["--resume"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    back = read_results(out)
+    assert back.cache["hits"] >= done and back.cache["hits"] + back.cache["misses"] == 3
+    assert not (out / "marker.txt").exists()
