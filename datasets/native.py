@@ -9,6 +9,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -332,7 +333,11 @@ def read_sequence(root: str | Path, load_labels: bool = True) -> Sequence:
     if not color_files:
         raise DataFormatError(root / "color", "no colour images (color/*.png)")
     if len(color_files) != len(depth_files):
-        raise DataFormatError(root, f"{len(color_files)} colour images but {len(depth_files)} depth images")
+        counts = f"{len(color_files)} colour images but {len(depth_files)} depth images"
+        c_stems, d_stems = {f.stem for f in color_files}, {f.stem for f in depth_files}
+        if c_stems - d_stems:
+            raise DataFormatError(root / "depth" / f"{min(c_stems - d_stems)}.png", f"missing ({counts})")
+        raise DataFormatError(root / "depth" / f"{min(d_stems - c_stems)}.png", f"has no colour image ({counts})")
     for c, d in zip(color_files, depth_files):
         if c.stem != d.stem:
             raise DataFormatError(d, f"depth file names do not match colour names ({c.name} vs {d.name})")
@@ -399,15 +404,20 @@ def read_templates(root: Path) -> dict[int, list[Path]]:
     return out
 
 
-def write_sequence(seq: Sequence, root: str | Path, overwrite: bool = False) -> Path:
-    """Write ``seq`` as a native folder, atomically (temporary folder beside ``root``, then rename)."""
+def write_sequence(seq: Sequence, root: str | Path, overwrite: bool = False,
+                   progress: Callable[[int], None] | None = None) -> Path:
+    """Write ``seq`` as a native folder, atomically (temporary folder beside ``root``, then rename).
+
+    ``progress(n)`` is called after each written view (for a progress bar).
+    """
     root = Path(root)
     if root.exists() and not overwrite:
         raise DataFormatError(root, "already exists (pass overwrite=True to replace it)")
+    check_writable(seq, root)
     root.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
     try:
-        _write_into(seq, tmp)
+        _write_into(seq, tmp, progress)
         if root.exists():
             old = root.with_name(f".{root.name}.old-{os.getpid()}")
             root.rename(old)
@@ -421,22 +431,40 @@ def write_sequence(seq: Sequence, root: str | Path, overwrite: bool = False) -> 
     return root
 
 
-def _write_into(seq: Sequence, root: Path) -> None:
+def check_writable(seq: Sequence, root: Path) -> None:
+    """Raise DataFormatError (naming ``root`` and the view) unless every view fits the native format."""
+    intr = seq.intrinsics
+    if not seq.views:
+        raise DataFormatError(root, "sequence has no views to write")
+    for i, v in enumerate(seq.views):
+        what = f"view {i} ({v.name!r})" if v.name else f"view {i}"
+        if v.color.dtype != np.uint8 or v.color.shape != (intr.height, intr.width, 3):
+            raise DataFormatError(root, f"{what}: colour must be {intr.height}x{intr.width}x3 uint8, got "
+                                        f"{v.color.dtype} {v.color.shape}")
+        if v.depth.shape != (intr.height, intr.width):
+            raise DataFormatError(root, f"{what}: depth shape {v.depth.shape} differs from the camera "
+                                        f"{intr.height}x{intr.width}")
+        if v.labels is not None and v.labels.size and (v.labels.min() < 0 or v.labels.max() > 65535):
+            raise DataFormatError(root, f"{what}: label ids must lie in 0..65535 for 16-bit PNG")
+        if v.labels is not None and v.labels.shape != v.depth.shape:
+            raise DataFormatError(root, f"{what}: labels shape {v.labels.shape} differs from depth {v.depth.shape}")
+
+
+def _write_into(seq: Sequence, root: Path, progress: Callable[[int], None] | None = None) -> None:
     intr = seq.intrinsics
     write_camera(root / "camera.json", intr, seq.circular)
     for sub in ("color", "depth"):
         (root / sub).mkdir()
     if seq.has_labels:
         (root / "labels").mkdir()
-        for v in seq.views:
-            if v.labels.min() < 0 or v.labels.max() > 65535:
-                raise DataFormatError(root / "labels", f"view {v.name!r}: label ids must lie in 0..65535 for 16-bit PNG")
     for i, v in enumerate(seq.views):
         stem = f"{i:06d}"
         write_png(root / "color" / f"{stem}.png", v.color)
         write_png(root / "depth" / f"{stem}.png", metres_to_depth(v.depth, intr.depth_scale))
         if seq.has_labels:
             write_png(root / "labels" / f"{stem}.png", v.labels.astype(np.uint16))
+        if progress is not None:
+            progress(1)
     if any(v.pose is not None for v in seq.views):
         write_poses(root / "poses.txt", [v.pose for v in seq.views])
     if seq.annotations is not None:

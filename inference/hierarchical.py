@@ -64,7 +64,7 @@ def train_support_mlp(x: np.ndarray, y: np.ndarray, *, seed: int = 0, hidden: in
             "classes": clf.classes_.astype(np.int64), "features": np.asarray(PAIR_FEATURES)}
 
 
-def _floor_id(classes: dict[int, StructureClass], regions: dict[int, Region]) -> int:
+def floor_region(classes: dict[int, StructureClass], regions: dict[int, Region]) -> int:
     """The visible floor region (largest one classified floor), or FLOOR (0) when none is visible."""
     floors = [i for i, c in classes.items() if c == StructureClass.FLOOR and i in regions]
     return max(floors, key=lambda i: regions[i].n_pixels) if floors else FLOOR
@@ -113,7 +113,7 @@ def pairwise_support(regions: dict[int, Region], classes: dict[int, StructureCla
     A prop the classifier finds no supporter for gets its most probable one, so that every
     region is explained (as in Silberman et al.); structure and furniture stand on the floor.
     """
-    floor = _floor_id(classes, regions)
+    floor = floor_region(classes, regions)
     relations: list[SupportRelation] = []
     calls = 0
     for i in sorted(regions):

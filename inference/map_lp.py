@@ -2,9 +2,10 @@
 
 Energy (eq. 3.2): sum_i -log D_s(f_su | S_i, T_i) - log D_m(f_st | M_i) + E_P(S, T, M), where
 E_P penalises implausible class pairs (a prop holding up a wall, furniture on a prop, a floor
-with a supporter). One supporter per region. Solved exactly as an integer linear program
-(scipy.optimize.milp, HiGHS) over indicator variables s (supporter, type), m (class) and
-their products w, which the constraints tie to s and m as in Silberman et al.'s LP.
+with a supporter). One supporter per region. Solved as a linear program (scipy HiGHS; the
+LP relaxation of Silberman et al., or exactly as an integer program) over indicator
+variables s (supporter, type), m (class) and their products w, tied to s and m by
+marginalisation constraints.
 """
 
 from __future__ import annotations
@@ -51,6 +52,8 @@ def map_support(regions: dict[int, Region], classes: dict[int, StructureClass], 
 
     class_prob: P(M_i) rows in sorted-id order (CLASSES columns); one-hot of ``classes`` when None.
     max_candidates: supporters kept per region, the most probable by the support classifier.
+    integral: solve the integer program exactly; by default the LP relaxation (as Silberman et
+    al.), rounded per region to its largest supporter and class indicator.
     """
     ids = sorted(regions)
     n = len(ids)
@@ -114,7 +117,7 @@ def map_support(regions: dict[int, Region], classes: dict[int, StructureClass], 
     c = np.concatenate(cost + [np.array(w_cost)])
     a = coo_matrix((vals, (rows, cols)), shape=(r, var)).tocsr()
     integrality = np.zeros(var)
-    integrality[: n_m + n_s] = 1
+    integrality[: n_m + n_s] = 1 if integral else 0
     res = milp(c, constraints=LinearConstraint(a, lo, hi), integrality=integrality, bounds=Bounds(0, 1))
     if res.x is None:
         raise SupportMapError(f"MAP support program not solved: {res.message}")
@@ -122,7 +125,12 @@ def map_support(regions: dict[int, Region], classes: dict[int, StructureClass], 
     m = x[:n_m].reshape(n, 4).argmax(axis=1)
     out_classes = {i: CLASSES[int(m[pos[i]])] for i in ids}
     relations = []
-    for k, (i, j, t, _) in enumerate(options):
-        if x[n_m + k] > 0.5 and j != NONE:
+    s_val = x[n_m: n_m + n_s]
+    owner = np.array([o[0] for o in options])
+    for i in range(n):  # rounding: each region keeps its largest supporter indicator
+        ks = np.flatnonzero(owner == i)
+        k = int(ks[np.argmax(s_val[ks])])
+        _, j, t, _ = options[k]
+        if j != NONE:
             relations.append(SupportRelation(ids[i], int(j), SupportType(t)))
     return relations, out_classes

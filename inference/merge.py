@@ -166,14 +166,26 @@ def gbt_probability(model: dict[str, np.ndarray], X: np.ndarray) -> np.ndarray:
 
 
 def fit_merge_classifier(X: np.ndarray, y: np.ndarray, seed: int = 0, n_estimators: int = 120,
-                         max_depth: int = 3) -> dict[str, np.ndarray]:
-    """Fit gradient boosting on pair features and labels (1 = same object) and export it."""
+                         max_depth: int = 3, min_samples_leaf: int = 10,
+                         dull_colors: bool = False) -> dict[str, np.ndarray]:
+    """Fit gradient boosting on pair features and labels (1 = same object) and export it.
+
+    ``dull_colors`` adds a copy of the different-object pairs with their colour
+    differences shrunk (x 0.1-0.6): generated props differ in hue far more than
+    real ones, and the copy makes the classifier ask for geometric evidence too.
+    """
     from sklearn.ensemble import GradientBoostingClassifier
 
     if X.shape[0] < 10 or len(np.unique(y)) < 2:
         raise NotBuiltError(f"cannot train the merge classifier: {X.shape[0]} pairs, classes {np.unique(y)}")
+    if dull_colors:
+        rng = np.random.default_rng(seed)
+        neg = X[y == 0].copy()
+        cols = [FEATURES.index(f) for f in ("color_boundary", "color_region", "chroma_region")]
+        neg[:, cols] *= rng.uniform(0.1, 0.6, size=(neg.shape[0], 1))
+        X, y = np.concatenate([X, neg]), np.concatenate([y, np.zeros(neg.shape[0], y.dtype)])
     clf = GradientBoostingClassifier(n_estimators=n_estimators, max_depth=max_depth, learning_rate=0.1,
-                                     subsample=0.8, random_state=seed)
+                                     subsample=0.8, min_samples_leaf=min_samples_leaf, random_state=seed)
     clf.fit(X, y)
     return export_gbt(clf)
 
@@ -206,20 +218,39 @@ def load_merge_model(path: str | Path | None = None) -> dict[str, np.ndarray]:
 
 # ---------------------------------------------------------------- merging
 
-def merge_pairs(seg: np.ndarray, pairs: np.ndarray, prob: np.ndarray, threshold: float) -> np.ndarray:
-    """Union the segments of every pair with ``prob`` > ``threshold``; returns the merged grid."""
+def merge_pairs(seg: np.ndarray, pairs: np.ndarray, prob: np.ndarray, threshold: float,
+                cannot: float = 0.05) -> np.ndarray:
+    """Union the segments of pairs with ``prob`` > ``threshold``, most probable first; returns the merged grid.
+
+    A merge is refused when it would join two segments whose own pair is below
+    ``cannot`` (stops chains such as table - leg - floor from fusing two objects).
+    """
     k = int(seg.max()) + 1
     parent = np.arange(k)
-    sel = pairs[prob > threshold]
-    order = np.argsort(-prob[prob > threshold], kind="stable")
-    for a, b in sel[order]:  # loop over merges (tens), not pixels
-
+    sel = prob > threshold
+    order = np.argsort(-prob[sel], kind="stable")
+    forbid = pairs[prob < cannot]
+    for a, b in pairs[sel][order]:  # loop over candidate merges (tens), not pixels
         ra, rb = _root(parent, a), _root(parent, b)
-        if ra != rb:
-            parent[max(ra, rb)] = min(ra, rb)
-    for i in range(k):
-        parent[i] = _root(parent, i)
-    return parent[seg]
+        if ra == rb:
+            continue
+        if forbid.size:
+            roots = _roots(parent)
+            fa, fb = roots[forbid[:, 0]], roots[forbid[:, 1]]
+            if np.any(((fa == ra) & (fb == rb)) | ((fa == rb) & (fb == ra))):
+                continue
+        parent[max(ra, rb)] = min(ra, rb)
+    return _roots(parent)[seg]
+
+
+def _roots(parent: np.ndarray) -> np.ndarray:
+    """The root of every node of a union-find forest (vectorised pointer jumping)."""
+    r = parent.copy()
+    while True:
+        nxt = r[r]
+        if np.array_equal(nxt, r):
+            return r
+        r = nxt
 
 
 def _root(parent: np.ndarray, i: int) -> int:

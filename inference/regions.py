@@ -142,7 +142,7 @@ def compute_regions(view: View, labels: np.ndarray, up: np.ndarray | None = None
     h, w = view.shape
     if labels.shape != (h, w):
         raise DataFormatError(view.name or "<labels>", f"label image {labels.shape} does not match view {(h, w)}")
-    # camera-frame point map, then the gravity-aligned frame
+    # the gravity-aligned frame: registered pose, else the given or estimated up vector
     if view.pose is not None:
         rot, trans = view.pose[:3, :3], view.pose[:3, 3]
     else:
@@ -150,27 +150,28 @@ def compute_regions(view: View, labels: np.ndarray, up: np.ndarray | None = None
     flat_lab = labels.reshape(-1).astype(np.int64)
     z = view.depth.reshape(-1)
     valid = z > 0
-    # back-project only labelled pixels with depth
     k = view.intrinsics
-    idx = np.flatnonzero(valid & (flat_lab > 0))
-    zz = z[idx].astype(np.float64)
-    cam = np.stack([(idx % w - k.cx) * zz / k.fx, (idx // w - k.cy) * zz / k.fy, zz], axis=1)
-    world = np.zeros((h * w, 3))
-    world[idx] = cam @ rot.T + trans
+    fx, fy, cx, cy = k.fx, k.fy, k.cx, k.cy
+
+    def world(p: np.ndarray) -> np.ndarray:  # gravity-frame points of flat pixels, back-projected on demand
+        zz = z[p].astype(np.float64)
+        x, y = (p % w - cx) * zz / fx, (p // w - cy) * zz / fy
+        # explicit broadcasting: a BLAS matmul with a 3-wide inner dimension is slower here
+        return x[:, None] * rot[:, 0] + y[:, None] * rot[:, 1] + zz[:, None] * rot[:, 2] + trans
 
     ids, starts, groups = _group_pixels(flat_lab)
-    ground_pts = world[valid & (flat_lab > 0)]
-    ground_z = float(np.percentile(ground_pts[:, 2], 1)) if len(ground_pts) else 0.0
     contacts = _contacts(labels, world, valid, boundary_px, band_px)
 
     regions: dict[int, Region] = {}
+    ground_z = np.inf
     for rid, pix in zip(ids, groups):
         pix_valid = pix[valid[pix]]
         if len(pix_valid) < min_pixels:
             continue
         sel = pix_valid if len(pix_valid) <= max_points else \
             pix_valid[np.linspace(0, len(pix_valid) - 1, max_points).astype(np.int64)]
-        pts = world[sel]
+        pts = world(sel)
+        ground_z = min(ground_z, float(np.percentile(pts[:, 2], 1)))
         centroid = pts.mean(axis=0)
         radius = float(np.sqrt(((pts - centroid) ** 2).sum(axis=1).max()))
         zlo, zhi = np.percentile(pts[:, 2], [1, 99])
@@ -186,11 +187,13 @@ def compute_regions(view: View, labels: np.ndarray, up: np.ndarray | None = None
             perimeter=int(cont.get("perimeter", 0)),
             boundary_length=cont.get("length", {}), border=cont.get("border", {}), band=cont.get("band", {}),
             baseline=pts[pts[:, 2] <= zlo + baseline_tol], z_min=float(zlo), z_max=float(zhi),
-            ground_z=ground_z, normal=mean_n, planarity=_planarity(pts), extent=_extent(pts),
+            ground_z=0.0, normal=mean_n, planarity=_planarity(pts), extent=_extent(pts),
             image_centroid=np.array([rows.mean() / h, cols.mean() / w]),
             touches_border=bool(rows.min() == 0 or cols.min() == 0 or rows.max() == h - 1 or cols.max() == w - 1),
             image_shape=(h, w), camera=np.asarray(trans, float),
         )
+    for r in regions.values():  # the lowest point of the view: floor, or the lowest visible surface
+        r.ground_z = ground_z
     return regions
 
 
@@ -205,7 +208,7 @@ def _group_pixels(flat_lab: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[np
     return ids[keep], starts[keep], groups
 
 
-def _pixel_normals(world: np.ndarray, valid: np.ndarray, lab: np.ndarray, h: int, w: int,
+def _pixel_normals(world, valid: np.ndarray, lab: np.ndarray, h: int, w: int,
                    pix: np.ndarray) -> np.ndarray:
     """Normals at flat pixels ``pix`` from central differences inside the same region (undefined dropped)."""
     r, c = pix // w, pix % w
@@ -216,14 +219,14 @@ def _pixel_normals(world: np.ndarray, valid: np.ndarray, lab: np.ndarray, h: int
     for q in nb:
         same &= valid[q] & (lab[q] == lab[pix])
     pix = pix[same]
-    n = np.cross(world[pix + 1] - world[pix - 1], world[pix + w] - world[pix - w])
+    n = np.cross(world(pix + 1) - world(pix - 1), world(pix + w) - world(pix - w))
     norm = np.linalg.norm(n, axis=1)
     n = n[norm > 1e-12] / norm[norm > 1e-12, None]
     n[n[:, 2] < 0] *= -1  # sign ambiguity: horizontal surfaces point up, others keep |n_z|
     return n
 
 
-def _contacts(labels: np.ndarray, world: np.ndarray, valid: np.ndarray, boundary_px: int,
+def _contacts(labels: np.ndarray, world, valid: np.ndarray, boundary_px: int,
               band_px: int) -> dict[int, dict]:
     """Visible boundary of every region: perimeter, L(i, j), border and band points per neighbour."""
     h, w = labels.shape
@@ -278,7 +281,7 @@ def _contacts(labels: np.ndarray, world: np.ndarray, valid: np.ndarray, boundary
         pix = pairs[s:e, 0]
         entry = out.setdefault(i, {"length": {}, "border": {}, "band": {}, "perimeter": 0})
         entry["length"][j] = int(len(pix))
-        entry["border"][j] = world[pix[valid[pix]]]
+        entry["border"][j] = world(pix[valid[pix]])
         # band: pixels of i within band_px of its border with j (cropped dilation)
         pr, pc = pix // w, pix % w
         r0, r1 = max(pr.min() - band_px, 0), min(pr.max() + band_px + 1, h)
@@ -287,7 +290,7 @@ def _contacts(labels: np.ndarray, world: np.ndarray, valid: np.ndarray, boundary
         m[pr - r0, pc - c0] = 1
         m = cv2.dilate(m, kern_band).astype(bool) & (labels[r0:r1, c0:c1] == i) & valid.reshape(h, w)[r0:r1, c0:c1]
         br, bc = np.nonzero(m)
-        entry["band"][j] = world[(br + r0) * w + (bc + c0)]
+        entry["band"][j] = world((br + r0) * w + (bc + c0))
     return out
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from supportmap.datasets.types import StructureClass, SupportRelation, SupportType
 from supportmap.inference import features as F
-from supportmap.inference.hierarchical import _floor_id
+from supportmap.inference.hierarchical import floor_region
 from supportmap.inference.regions import Region
 
 
@@ -23,7 +23,7 @@ def rules_support(regions: dict[int, Region], classes: dict[int, StructureClass]
     of a contained object that sticks out of its container); depth_min: f_depth above which two
     regions are in contact.
     """
-    floor = _floor_id(classes, regions)  # CanSeeFloor / findFloorRegion
+    floor = floor_region(classes, regions)  # CanSeeFloor / findFloorRegion
     rels: list[SupportRelation] = []
     below_of: dict[int, list[int]] = {}
     for i in sorted(regions):

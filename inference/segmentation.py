@@ -128,16 +128,16 @@ def find_planes(pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, focal: flo
         score = np.sum((dist < dflat[sub, None]) & agree, axis=0)
         best = int(np.argmax(score))
         n, d = hn[best], hd[best]
-        # refine on all free inliers by least squares (SVD), then recompute inliers
+        # refine on the free inliers by least squares (smallest eigenvector of the scatter), then re-test
         for _refine in range(2):
             inl = free & (np.abs(pts @ n + d) < dist_thr) & (np.abs(normals @ n) > cos_grid)
-            q = pts[inl]
+            q = pts[inl].astype(np.float64)
             if q.shape[0] < 50:
                 break
             c = q.mean(axis=0)
-            _, _, vt = np.linalg.svd(q - c, full_matrices=False)
-            n2 = vt[2] * (1 if vt[2] @ n > 0 else -1)
-            n, d = n2, -float(n2 @ c)
+            _, vecs = np.linalg.eigh((q - c).T @ (q - c))
+            n2 = vecs[:, 0] * (1 if vecs[:, 0] @ n > 0 else -1)
+            n, d = n2.astype(np.float32), np.float32(-(n2 @ c))
         inl = free & (np.abs(pts @ n + d) < dist_thr) & (np.abs(normals @ n) > cos_grid)
         inl = _largest_parts(inl, min_fraction=0.05)
         cosv = np.abs(ray[inl] @ n)
@@ -170,6 +170,24 @@ def _shift(a: np.ndarray, dv: int, du: int, fill=0) -> np.ndarray:
     us, ud = (slice(du, w), slice(0, w - du)) if du >= 0 else (slice(0, w + du), slice(-du, w))
     out[vd, ud] = a[vs, us]
     return out
+
+
+def color_edges(color: np.ndarray, valid: np.ndarray, step: int = 2, chroma: float = 14.0,
+                blur: int = 5) -> np.ndarray:
+    """Pixels where the chroma (CIE a*, b*) changes by more than ``chroma`` over ``step`` pixels.
+
+    Chroma rather than brightness: shading and the texture of one surface change
+    brightness mostly; two objects differ in hue (ΔE ~ 10-15 is a clearly visible
+    difference, Sharma 2003).
+    """
+    lab = cv2.cvtColor(cv2.blur(color, (blur, blur)).astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
+    ab = lab[..., 1:]
+    edge = np.zeros(valid.shape, bool)
+    for dv, du in ((0, step), (step, 0)):
+        d = np.linalg.norm(_shift(ab, dv, du) - ab, axis=-1)
+        cut = valid & _shift(valid, dv, du, False) & (d > chroma)
+        edge |= cut | _shift(cut, -dv, -du, False)
+    return edge
 
 
 def crease_edges(pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, step: int = 2,
@@ -274,7 +292,7 @@ def _default_model() -> dict | None:
 
 
 def _grid(view: View, up: np.ndarray | None, factor: int, seed: int, plane_params: dict, edge_params: dict,
-          min_segment: int) -> dict:
+          min_segment: int, chroma: float | None = 14.0) -> dict:
     """Half-resolution geometry, planes and over-segmentation of ``view``."""
     depth, color, pts = half_resolution(view, factor)
     normals, ok = grid_normals(pts, depth)
@@ -283,6 +301,8 @@ def _grid(view: View, up: np.ndarray | None, factor: int, seed: int, plane_param
     upc = None if up is None else np.asarray(up, np.float64) / np.linalg.norm(up)
     planes, eqs = find_planes(pts, normals, ok, focal, up=upc, seed=seed, **plane_params)
     edges = crease_edges(pts, normals, ok, **edge_params)
+    if chroma:
+        edges |= color_edges(color, depth > 0, chroma=chroma)
     seg = over_segment(depth, planes, edges, min_segment=min_segment)
     return {"depth": depth, "color": color, "pts": pts, "normals": normals, "ok": ok, "seg": seg,
             "n_planes": len(eqs), "planes": eqs}
@@ -311,11 +331,12 @@ def segment_view(view: View, up: np.ndarray | None = None, model: dict | None = 
     # tiny regions join their nearest neighbour
     area = np.bincount(seg.ravel())
     small = area < max(min_pixels // (factor * factor), 1)
-    small[0] = False
-    if small.any() and not small[seg].all():
-        seg = fill_nearest(np.where(small[seg], 0, seg), g["depth"] > 0)
-    # every half-resolution cell gets a label, so full-resolution readings next to holes keep one
-    seg = relabel_sequential(fill_nearest(seg, np.ones(seg.shape, bool)))
+    small[0] = True
+    if small[seg].all():
+        small[:] = False
+        small[0] = True
+    # every half-resolution cell gets a label (full-resolution readings next to holes keep one)
+    seg = relabel_sequential(fill_nearest(np.where(small[seg], 0, seg), np.ones(seg.shape, bool)))
     full = cv2.resize(seg.astype(np.float32), (view.shape[1], view.shape[0]),
                       interpolation=cv2.INTER_NEAREST).astype(np.int32)
     full[~view.valid] = 0

@@ -24,7 +24,7 @@ from supportmap.registration.features import ViewFeatures, extract_features, mat
 from supportmap.registration.ransac import ransac_rigid
 
 EVIDENCE = ("sift", "geometric", "both")
-DEFAULT_EVIDENCE = "both"  # chosen by tools/bench_mapping.py on generated circular scenes
+DEFAULT_EVIDENCE = "geometric"  # chosen by tools/bench_mapping.py on generated circular scenes
 _OFF = 1 << 15  # voxel index offset so that keys are non-negative (16 bits per axis: +-650 m at 2 cm)
 _LABEL_BITS = 15  # local ids below 32768 share one int64 with the voxel key
 
@@ -39,6 +39,10 @@ class RegionCues:
     features: ViewFeatures | None = None
     kp_labels: np.ndarray | None = None  # local region id under each keypoint (0 = none)
     voxels: np.ndarray | None = None  # Kx2 int64 unique (world voxel key, local id incl. 0)
+    points: np.ndarray | None = None  # Nx3 world points of labelled pixels (subsampled)
+    point_labels: np.ndarray | None = None  # local id of each point
+    depth: np.ndarray | None = None  # the view's depth image (metres, 0 = none)
+    intrinsics: object | None = None
     neighbours: set[tuple[int, int]] = field(default_factory=set)
 
 
@@ -64,6 +68,12 @@ class RegionMatch:
 def _check_evidence(evidence: str) -> None:
     if evidence not in EVIDENCE:
         raise ConfigError(f"region-mapping evidence must be one of {EVIDENCE}, got {evidence!r}")
+
+
+def sorted_unique(values: np.ndarray) -> np.ndarray:
+    """Sorted distinct values of a 1-D int array (sort + diff; faster than hashing here)."""
+    s = np.sort(values, kind="stable")
+    return s[np.concatenate([[True], s[1:] != s[:-1]])] if len(s) else s
 
 
 def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -105,8 +115,11 @@ def region_cues(view: View, labels: np.ndarray, evidence: str = DEFAULT_EVIDENCE
         pts = np.stack([(cols * stride - k.cx) * zz / k.fx, (rows * stride - k.cy) * zz / k.fy, zz], axis=1)
         pts = pts @ view.pose[:3, :3].T + view.pose[:3, 3]
         lab = np.minimum(small[rows, cols].astype(np.int64), (1 << _LABEL_BITS) - 1)
-        packed = np.unique((voxel_keys(pts, voxel_size) << _LABEL_BITS) | lab)
+        packed = sorted_unique((voxel_keys(pts, voxel_size) << _LABEL_BITS) | lab)
         cues.voxels = np.stack([packed >> _LABEL_BITS, packed & ((1 << _LABEL_BITS) - 1)], axis=1)
+        keep = lab > 0
+        cues.points, cues.point_labels = pts[keep], lab[keep]
+        cues.depth, cues.intrinsics = view.depth, view.intrinsics
     return cues
 
 
@@ -161,6 +174,35 @@ def overlap_counts(a: RegionCues, b: RegionCues) -> np.ndarray:
     return counts
 
 
+def projective_counts(a: RegionCues, b: RegionCues, tolerance: float = 0.02, behind: float = 0.0) -> np.ndarray:
+    """(1+nA)x(1+nB) counts of A's region points that B sees at the same depth, by B's region there.
+
+    A's points are projected into B's camera; a point counts only when B's depth at that
+    pixel agrees within ``tolerance`` (+1 % of the range for Kinect noise): surfaces that B
+    does not see (occluded, or the far side of an object) give no evidence either way.
+    With ``behind`` > 0, a point up to ``behind`` metres behind B's surface also counts for
+    the region B sees there: the far side of an object is hidden by the object itself.
+    """
+    counts = np.zeros((len(a.ids) + 1, len(b.ids) + 1), dtype=np.int64)
+    if a.points is None or b.depth is None or b.pose is None or not len(a.points):
+        return counts
+    cam = (a.points - b.pose[:3, 3]) @ b.pose[:3, :3]  # world -> B's camera frame
+    k = b.intrinsics
+    z = cam[:, 2]
+    front = z > 1e-3
+    zs = np.where(front, z, 1.0)
+    u = np.rint(cam[:, 0] * k.fx / zs + k.cx).astype(np.int64)
+    v = np.rint(cam[:, 1] * k.fy / zs + k.cy).astype(np.int64)
+    h, w = b.depth.shape
+    inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    u, v, z, la = u[inside], v[inside], z[inside], a.point_labels[inside]
+    zb = b.depth[v, u]
+    slack = tolerance + 0.01 * z
+    seen = (zb > 0) & (np.abs(zb - z) < slack) | ((zb > 0) & (z > zb) & (z - zb < behind + slack))
+    np.add.at(counts, (_index(la[seen], a.ids), _index(b.labels[v[seen], u[seen]], b.ids)), 1)
+    return counts
+
+
 def _direction(mats: list[tuple[np.ndarray, int]], src_ids: np.ndarray, dst_ids: np.ndarray,
                min_share: float) -> dict[int, tuple[int, float]]:
     """Best destination region of each source region: mean share over the evidences that are not silent."""
@@ -182,13 +224,17 @@ def _direction(mats: list[tuple[np.ndarray, int]], src_ids: np.ndarray, dst_ids:
 
 def map_two_views(view_a: View | RegionCues, labels_a: np.ndarray | None, view_b: View | RegionCues,
                   labels_b: np.ndarray | None, evidence: str = DEFAULT_EVIDENCE, min_matches: int = 4,
-                  min_voxels: int = 6, min_share: float = 0.5, ratio: float = 0.75,
-                  inlier_threshold: float = 0.03, voxel_size: float = 0.02, seed: int = 0) -> RegionMatch:
+                  min_points: int = 10, min_share: float = 0.5, ratio: float = 0.75,
+                  inlier_threshold: float = 0.03, depth_tolerance: float = 0.02, behind: float = 0.0,
+                  voxel_size: float = 0.02, seed: int = 0) -> RegionMatch:
     """Region correspondence between views A and B (thesis 4.3.1); views may be given as cached RegionCues.
 
     min_matches: SIFT matches a region needs before it speaks (thesis: "empirically chosen");
-    min_voxels: shared 2 cm voxels a region needs (6 ~ a 5x5 cm patch); min_share: fraction of a
-    region's evidence that must land in one region of the other view (a majority).
+    min_points: co-visible 3D points a region needs (10 of every-other pixel ~ a 2x2 cm patch at 1 m);
+    min_share: fraction of a region's evidence that must land in one region of the other view (a majority);
+    depth_tolerance: depth agreement for co-visibility (2 cm ~ Kinect noise at 1.5 m);
+    behind: a point this far behind the other view's surface still votes for the region seen there
+    (0 by default: on generated circular scenes any slack merged touching objects).
     """
     _check_evidence(evidence)
     a = view_a if isinstance(view_a, RegionCues) else region_cues(view_a, labels_a, evidence, voxel_size)
@@ -200,9 +246,8 @@ def map_two_views(view_a: View | RegionCues, labels_a: np.ndarray | None, view_b
         mats_ab.append((s_ab, min_matches))
         mats_ba.append((s_ba, min_matches))
     if evidence in ("geometric", "both"):
-        g = overlap_counts(a, b)
-        mats_ab.append((g, min_voxels))
-        mats_ba.append((g.T, min_voxels))
+        mats_ab.append((projective_counts(a, b, depth_tolerance, behind), min_points))
+        mats_ba.append((projective_counts(b, a, depth_tolerance, behind), min_points))
     a2b = _direction(mats_ab, a.ids, b.ids, min_share)
     b2a = _direction(mats_ba, b.ids, a.ids, min_share)
     return reconcile(a2b, b2a, a.ids, b.ids, a.neighbours, b.neighbours)
@@ -225,7 +270,8 @@ def reconcile(a2b: dict[int, tuple[int, float]], b2a: dict[int, tuple[int, float
         k = b2a.get(j, (None, 0.0))[0]
         if k is None:  # B is silent about j: trust A -> B
             pairs[(i, j)] = s
-        elif tuple(sorted((i, k))) in neighbours_a:  # i and k are one object split in A: merge
+        elif tuple(sorted((i, k))) in neighbours_a and a2b.get(k, (j,))[0] == j:
+            # i and k touch and both point to j: one object split in A, merge
             pairs[(i, j)] = s
             notes.append(f"regions {i} and {k} of A merged (both map to {j} of B)")
         elif s > b2a[j][1]:  # not neighbours: the larger evidence wins
@@ -242,6 +288,7 @@ def reconcile(a2b: dict[int, tuple[int, float]], b2a: dict[int, tuple[int, float
             paired_a.add(i)
             continue
         others = [k] if k is not None else [jj for ii, jj in pairs if ii == i]
+        others = [o for o in others if b2a.get(o, (i,))[0] == i]  # the partner must point to i as well
         if any(tuple(sorted((j, o))) in neighbours_b for o in others):  # one object split in B: merge
             pairs[(i, j)] = s
             notes.append(f"region {j} of B merged with {others} (all map to {i} of A)")

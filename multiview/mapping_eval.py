@@ -18,7 +18,7 @@ def permute_labels(labels: np.ndarray, seed: int) -> tuple[np.ndarray, dict[int,
 
 
 def mapping_scores(table: RegionTable, truth: list[np.ndarray], local: list[np.ndarray],
-                   min_pixels: int = 50) -> dict[str, float]:
+                   min_pixels: int = 100) -> dict[str, float]:
     """Unique-id rate (objects in >= 2 views with exactly one global region) and pixel purity.
 
     Each (view, local region) is assigned the truth object covering most of its pixels;

@@ -20,10 +20,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from supportmap.datasets.errors import ConfigError, DataFormatError
 from supportmap.datasets.types import View
-from supportmap.multiview.mapping import DEFAULT_EVIDENCE, map_two_views, region_cues
+from supportmap.multiview.mapping import (
+    DEFAULT_EVIDENCE,
+    map_two_views,
+    region_cues,
+    sorted_unique,
+)
 
 log = logging.getLogger(__name__)
 
@@ -184,7 +190,7 @@ def _merge_by_overlap(comps: _Components, cues: list, min_overlap: float, notes:
         owner.append(lut[vox[:, 1]])
     if not keys:
         return
-    packed = np.unique((np.concatenate(keys) << 20) | np.concatenate(owner))  # < 2^20 components
+    packed = sorted_unique((np.concatenate(keys) << 20) | np.concatenate(owner))  # < 2^20 components
     kv = np.stack([packed >> 20, packed & ((1 << 20) - 1)], axis=1)
     size = np.bincount(kv[:, 1], minlength=len(roots))
     # pairs of components sharing a voxel: consecutive rows with the same key
@@ -207,14 +213,58 @@ def _merge_by_overlap(comps: _Components, cues: list, min_overlap: float, notes:
             notes.append(f"regions {a} and {b} joined: same place in space (overlap {score[k]:.2f})")
 
 
+def _merge_reappearing(comps: _Components, cues: list, notes: list[str], max_gap: float) -> None:
+    """Join a region new in view b to a region of an earlier, non-adjacent view that left the table
+    when their 3D points lie together (10th percentile of nearest-neighbour gaps under ``max_gap``), mutually.
+
+    Views far apart may see disjoint faces of one object, so co-visibility gives no evidence;
+    nearness does, and only regions that are absent from b-1 and b are candidates.
+    """
+    def views_of(node: tuple[int, int]) -> set[int]:
+        return {v for v, _ in comps.members[comps.find(node)]}
+
+    for b in range(2, len(cues)):
+        if cues[b].points is None:
+            continue
+        new_b = [int(loc) for loc in cues[b].ids if min(views_of((b, int(loc)))) == b]
+        for k in range(b - 2, -1, -1):
+            if not new_b:
+                break
+            if cues[k].points is None:
+                continue
+            gone_k = [int(loc) for loc in cues[k].ids if not views_of((k, int(loc))) & {b - 1, b}]
+            if not gone_k:
+                continue
+            pts_b = {j: cues[b].points[cues[b].point_labels == j] for j in new_b}
+            pts_k = {i: cues[k].points[cues[k].point_labels == i] for i in gone_k}
+            trees = {i: cKDTree(p) for i, p in pts_k.items() if len(p)}
+            gap = np.full((len(new_b), len(gone_k)), np.inf)
+            for r, j in enumerate(new_b):
+                if not len(pts_b[j]):
+                    continue
+                for c, i in enumerate(gone_k):
+                    if i in trees:
+                        gap[r, c] = float(np.percentile(trees[i].query(pts_b[j], k=1)[0], 10))
+            for r, j in enumerate(new_b):
+                c = int(np.argmin(gap[r]))
+                i = gone_k[c]
+                if gap[r, c] < max_gap and int(np.argmin(gap[:, c])) == r and \
+                        not views_of((b, j)) & views_of((k, i)) and comps.union((k, i), (b, j)):
+                    notes.append(f"region {j} of view {b} is region {i} of view {k} seen again "
+                                 f"(gap {gap[r, c] * 100:.1f} cm)")
+            new_b = [j for j in new_b if min(views_of((b, j))) == b]
+
+
 def build_region_table(views: list[View], labels: list[np.ndarray], circular: bool = False,
                        evidence: str = DEFAULT_EVIDENCE, poses: list[np.ndarray | None] | None = None,
-                       nonadjacent: bool = True, min_overlap: float = 0.5, voxel_size: float = 0.02,
+                       nonadjacent: bool = True, min_overlap: float = 0.5, max_gap: float = 0.08,
+                       voxel_size: float = 0.02,
                        features: list | None = None, **params) -> RegionTable:
     """Build T_R over N views (thesis 4.3.2) from each view's local label image.
 
     ``poses`` (camera-to-world) override the views' own; ``min_overlap``: shared-voxel fraction of
-    the smaller region for joining regions of non-adjacent views (a majority: 0.5);
+    the smaller region for joining regions of non-adjacent views (a majority: 0.5); ``max_gap``:
+    3D gap (10th percentile of nearest-neighbour distances) under which a reappearing region joins one that left (8 cm: opposite faces of a small prop);
     ``params`` go to ``map_two_views``.
     """
     if len(views) != len(labels):
@@ -238,6 +288,7 @@ def build_region_table(views: list[View], labels: list[np.ndarray], circular: bo
                 notes.append(f"views {a}->{b}: region {i} -> {j} inconsistent with the table; not joined")
     if nonadjacent and evidence != "sift" and n > 2:
         _merge_by_overlap(comps, cues, min_overlap, notes)
+        _merge_reappearing(comps, cues, notes, max_gap)
     return _table_from(comps, nodes, n, notes)
 
 

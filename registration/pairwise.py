@@ -28,13 +28,14 @@ class PairReport:
     failed: bool = True
     method: str = "sift-icp"
     matches: int = 0
+    violation: float = 0.0  # fraction of co-visible points in the other view's free space
     reason: str = ""
 
     def as_json(self) -> dict:
         """The pair as a JSON-ready dict (registration.json)."""
         return {"i": self.i, "j": self.j, "method": self.method, "failed": self.failed,
                 "matches": self.matches, "inliers": self.inliers, "fitness": round(self.fitness, 4),
-                "rmse": round(self.rmse, 5), "reason": self.reason,
+                "rmse": round(self.rmse, 5), "violation": round(self.violation, 4), "reason": self.reason,
                 "transform": np.round(self.transform, 7).tolist()}
 
 
@@ -85,6 +86,30 @@ def icp_source(cloud: o3d.geometry.PointCloud, max_points: int = 3000) -> o3d.ge
     return cloud.uniform_down_sample(k) if k > 1 else cloud
 
 
+def free_space_violation(view: View, points: np.ndarray, margin: float = 0.03) -> tuple[float, int]:
+    """Fraction of ``points`` (Nx3, in ``view``'s camera frame) that lie in space the view saw as empty.
+
+    A point is co-visible when it projects inside the image onto a depth reading; it
+    violates free space when it lies more than ``margin`` in front of that reading.
+    A wrong alignment puts many points there; occlusion (points behind) is allowed.
+    Returns (violating / co-visible, co-visible count).
+    """
+    k = view.intrinsics
+    z = points[:, 2]
+    front = z > 1e-6
+    u = np.rint(points[front, 0] * k.fx / z[front] + k.cx).astype(int)
+    v = np.rint(points[front, 1] * k.fy / z[front] + k.cy).astype(int)
+    h, w = view.depth.shape
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    d = view.depth[v[inside], u[inside]]
+    zz = z[front][inside]
+    seen = d > 0
+    n = int(seen.sum())
+    if n == 0:
+        return 1.0, 0
+    return float(np.mean(zz[seen] < d[seen] - margin)), n
+
+
 def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
                voxel_size: float = 0.01, colored: bool = False, iterations: int = 30,
                stages: tuple[float, ...] = (4.0, 1.5)) -> reg.RegistrationResult:
@@ -106,7 +131,8 @@ def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
 
 def _finish(report: PairReport, ci: o3d.geometry.PointCloud, cj: o3d.geometry.PointCloud, init: np.ndarray,
             voxel_size: float, colored: bool, min_fitness: float, icp_backend: str,
-            icp_stages: tuple[float, ...] = (4.0, 1.5)) -> PairReport:
+            icp_stages: tuple[float, ...] = (4.0, 1.5), view_i: View | None = None,
+            max_violation: float = 0.15) -> PairReport:
     """ICP-refine ``init`` (view j into view i), fill fitness, RMSE and information, decide failure."""
     if icp_backend == "kiss-icp":
         from supportmap.registration.kiss import kiss_refine
@@ -121,9 +147,17 @@ def _finish(report: PairReport, ci: o3d.geometry.PointCloud, cj: o3d.geometry.Po
     report.fitness = float(fitness)
     report.rmse = float(rmse)
     report.information = reg.get_information_matrix_from_point_clouds(cj, ci, 1.5 * voxel_size, t)
+    violation = 0.0
+    if view_i is not None:
+        pts = np.asarray(cj.points) @ t[:3, :3].T + t[:3, 3]
+        violation, _ = free_space_violation(view_i, pts)
+    report.violation = float(violation)
     if report.fitness < min_fitness:
         report.failed = True
         report.reason = f"ICP fitness {report.fitness:.2f} below {min_fitness}"
+    elif violation > max_violation:
+        report.failed = True
+        report.reason = f"{violation:.0%} of the points fall in space view {report.i} saw as empty"
     else:
         report.failed = False
         report.reason = ""
@@ -132,9 +166,10 @@ def _finish(report: PairReport, ci: o3d.geometry.PointCloud, cj: o3d.geometry.Po
 
 def register_pair(i: int, j: int, fi: ViewFeatures, fj: ViewFeatures, ci: o3d.geometry.PointCloud,
                   cj: o3d.geometry.PointCloud, voxel_size: float = 0.01, ratio_test: float = 0.75,
-                  ransac_iterations: int = 1000, ransac_threshold: float = 0.02, min_inliers: int = 20,
-                  min_fitness: float = 0.3, colored_icp: bool = False, seed: int = 0,
-                  icp_backend: str = "open3d", icp_stages: tuple[float, ...] = (4.0, 1.5)) -> PairReport:
+                  ransac_iterations: int = 1000, ransac_threshold: float = 0.02, min_inliers: int = 10,
+                  min_fitness: float = 0.2, colored_icp: bool = False, seed: int = 0,
+                  icp_backend: str = "open3d", icp_stages: tuple[float, ...] = (4.0, 1.5),
+                  view_i: View | None = None, max_violation: float = 0.15) -> PairReport:
     """SIFT matches lifted to 3D, RANSAC over Kabsch fits, then ICP: view j registered into view i."""
     report = PairReport(i, j, method="sift-icp" if icp_backend == "open3d" else "sift-kiss-icp")
     m = match_features(fj, fi, ratio_test)
@@ -149,7 +184,8 @@ def register_pair(i: int, j: int, fi: ViewFeatures, fj: ViewFeatures, ci: o3d.ge
         report.transform = t0
         report.reason = f"{report.inliers} RANSAC inliers below {min_inliers}"
         return report
-    return _finish(report, ci, cj, t0, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages)
+    return _finish(report, ci, cj, t0, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages, view_i,
+                   max_violation)
 
 
 def fpfh(cloud: o3d.geometry.PointCloud, voxel_size: float) -> reg.Feature:
@@ -158,9 +194,10 @@ def fpfh(cloud: o3d.geometry.PointCloud, voxel_size: float) -> reg.Feature:
 
 
 def register_pair_global(i: int, j: int, ci: o3d.geometry.PointCloud, cj: o3d.geometry.PointCloud,
-                         voxel_size: float = 0.01, min_fitness: float = 0.3, seed: int = 0,
+                         voxel_size: float = 0.01, min_fitness: float = 0.2, seed: int = 0,
                          max_iterations: int = 100000, global_voxel: float = 0.05,
-                         colored_icp: bool = False) -> PairReport:
+                         colored_icp: bool = False, view_i: View | None = None,
+                         max_violation: float = 0.15) -> PairReport:
     """Fallback: FPFH + RANSAC global registration (Open3D) on coarse clouds, then ICP."""
     report = PairReport(i, j, method="fpfh-ransac")
     o3d.utility.random.seed(int(seed + 7919 * i + j))
@@ -174,4 +211,5 @@ def register_pair_global(i: int, j: int, ci: o3d.geometry.PointCloud, cj: o3d.ge
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
         reg.RANSACConvergenceCriteria(max_iterations, 0.999))
     report.inliers = len(res.correspondence_set)
-    return _finish(report, ci, cj, np.asarray(res.transformation), voxel_size, colored_icp, min_fitness, "open3d")
+    return _finish(report, ci, cj, np.asarray(res.transformation), voxel_size, colored_icp, min_fitness, "open3d",
+                   view_i=view_i, max_violation=max_violation)

@@ -59,10 +59,13 @@ def candidate_pairs(n: int, circular: bool, extra_edges: int = 1) -> list[tuple[
 def register_sequence(views: list[View], circular: bool, backend: str = "sift-icp", *,
                       voxel_size: float = 0.01, sift_features: int = 1500, sift_scale: float = 0.5,
                       ratio_test: float = 0.75, ransac_iterations: int = 1000, ransac_threshold: float = 0.02,
-                      min_inliers: int = 20, min_fitness: float = 0.3, colored_icp: bool = False,
-                      extra_edges: int = 1, global_fallback: bool = True, colmap_fallback: bool = False,
-                      cloud_stride: int = 4, max_depth: float = 4.0, icp_stages: tuple[float, ...] = (4.0, 1.5), icp_points: int = 3000, gravity: bool = True, gravity_voxel_size: float = 0.04, map_voxel_size: float = 0.005, workers: int = 2,
-                      seed: int = 0) -> RegistrationResult:
+                      min_inliers: int = 10, min_fitness: float = 0.2, max_violation: float = 0.15,
+                      relaxed_ratio_test: float = 0.9,
+                      colored_icp: bool = False,
+                      cloud_stride: int = 4, icp_points: int = 3000, max_depth: float = 4.0,
+                      icp_stages: tuple[float, ...] = (4.0, 1.5), extra_edges: int = 0,
+                      global_fallback: bool = True, colmap_fallback: bool = False, gravity: bool = True,
+                      gravity_voxel_size: float = 0.04, workers: int = 2, seed: int = 0) -> RegistrationResult:
     """Register ``views`` into one frame: poses from view 0 (or the first registered view), then +z up."""
     if backend not in BACKENDS:
         raise ConfigError(f"unknown registration backend {backend!r} (choose one of {', '.join(BACKENDS)})")
@@ -95,26 +98,37 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
         icp_backend = "kiss-icp" if backend == "kiss-icp" else "open3d"
         kw = dict(voxel_size=voxel_size, ratio_test=ratio_test, ransac_iterations=ransac_iterations,
                   ransac_threshold=ransac_threshold, min_inliers=min_inliers, min_fitness=min_fitness,
-                  colored_icp=colored_icp, seed=seed, icp_backend=icp_backend, icp_stages=icp_stages)
+                  colored_icp=colored_icp, seed=seed, icp_backend=icp_backend, icp_stages=icp_stages,
+                  max_violation=max_violation)
         todo = candidate_pairs(n, circular, extra_edges)
         with ThreadPoolExecutor(max(1, workers)) as pool:
-            pairs = list(pool.map(lambda ij: register_pair(ij[0], ij[1], feats[ij[0]], feats[ij[1]],
-                                                           clouds[ij[0]], sources[ij[1]], **kw), todo))
+            pairs = list(pool.map(lambda ij: register_pair(ij[0], ij[1], feats[ij[0]], feats[ij[1]], clouds[ij[0]],
+                                                           sources[ij[1]], view_i=views[ij[0]], **kw), todo))
         seconds["pairs"] = time.perf_counter() - t
 
-        # 3. fallbacks for failed adjacent pairs: next-but-one, then FPFH global registration
+        # 3. fallbacks for failed adjacent pairs: looser matching, next-but-one, then FPFH global registration
         t = time.perf_counter()
         done = {(p.i, p.j) for p in pairs}
+        relaxed = dict(kw, ratio_test=relaxed_ratio_test, ransac_iterations=5 * ransac_iterations)
+        for idx, p in enumerate(pairs):
+            if p.failed and (abs(p.j - p.i) == 1 or (p.i, p.j) == (n - 1, 0)):
+                q = register_pair(p.i, p.j, feats[p.i], feats[p.j], clouds[p.i], sources[p.j], view_i=views[p.i],
+                                  **relaxed)
+                if not q.failed:
+                    q.method += "-relaxed"
+                    pairs[idx] = q
         for p in [p for p in pairs if p.failed and p.j == p.i + 1]:
             k = p.i + 2
             if k < n and (p.i, k) not in done:
-                pairs.append(register_pair(p.i, k, feats[p.i], feats[k], clouds[p.i], sources[k], **kw))
+                pairs.append(register_pair(p.i, k, feats[p.i], feats[k], clouds[p.i], sources[k], view_i=views[p.i],
+                                           **kw))
                 done.add((p.i, k))
         if global_fallback:
             for idx, p in enumerate(list(pairs)):
                 if p.failed and abs(p.j - p.i) == 1:
                     g = register_pair_global(p.i, p.j, clouds[p.i], clouds[p.j], voxel_size, min_fitness, seed,
-                                             colored_icp=colored_icp)
+                                             colored_icp=colored_icp, view_i=views[p.i],
+                                             max_violation=max_violation)
                     if not g.failed:
                         pairs[idx] = g
         seconds["fallbacks"] = time.perf_counter() - t

@@ -21,17 +21,33 @@ class _Section(BaseModel):
 
 
 class RegistrationConfig(_Section):
-    """Registration stage (registration/)."""
+    """Registration stage (registration/); every field is a keyword of register_sequence."""
 
     backend: Literal["sift-icp", "kiss-icp", "colmap"] = "sift-icp"
     voxel_size: float = Field(0.01, description="ICP voxel size in metres (Kinect noise ~1 cm at 2 m)")
-    sift_features: int = Field(2000, description="SIFT keypoints per view")
+    sift_features: int = Field(1500, description="SIFT keypoints per view")
+    sift_scale: float = Field(0.5, description="image scale for SIFT (OpenCV doubles the image first, so 0.5 "
+                                               "keeps the native octave at a quarter of the cost)")
     ratio_test: float = Field(0.75, description="Lowe's ratio test")
     ransac_iterations: int = Field(1000, description="RANSAC hypotheses over Kabsch fits")
-    ransac_threshold: float = Field(0.02, description="3D inlier distance for RANSAC, metres")
-    min_inliers: int = Field(20, description="a pair with fewer RANSAC inliers is failed")
-    min_fitness: float = Field(0.3, description="a pair with lower ICP fitness is failed")
+    ransac_threshold: float = Field(0.02, description="3D inlier distance for RANSAC, metres (7-Scenes colour "
+                                                      "and depth are 10-25 px apart at edges)")
+    min_inliers: int = Field(10, description="a pair with fewer RANSAC inliers is failed (correct 36-degree "
+                                             "synthetic pairs have 13-60, wrong consensus is caught by the checks below)")
+    min_fitness: float = Field(0.2, description="a pair with lower ICP fitness is failed (correct 36-degree "
+                                                "synthetic pairs: 0.25-0.35; wrong ones mostly < 0.13)")
+    max_violation: float = Field(0.15, description="a pair whose aligned points fall in the other view's free "
+                                                   "space more often than this is failed (correct pairs < 0.10)")
+    relaxed_ratio_test: float = Field(0.9, description="ratio test of the second matching try for a failed pair")
     colored_icp: bool = Field(False, description="use coloured ICP instead of point-to-plane")
+    cloud_stride: int = Field(4, description="pixel stride of the ICP clouds (160x120 grid at 640x480)")
+    icp_points: int = Field(3000, description="ICP source points per view (evenly thinned)")
+    max_depth: float = Field(4.0, description="depth readings beyond this (metres) are ignored (Kinect range)")
+    extra_edges: int = Field(0, description="also register views 2..1+extra_edges apart (extra pose-graph edges); "
+                                            "0 measured best on 7-Scenes")
+    global_fallback: bool = Field(True, description="FPFH + RANSAC global registration for failed adjacent pairs")
+    colmap_fallback: bool = Field(False, description="pycolmap SfM for views nothing else registers (slow)")
+    gravity: bool = Field(True, description="rotate the world so the dominant support plane's normal is +z")
     map_voxel_size: float = Field(0.005, description="voxel size of the fused map.ply")
     seed: int = 0
 
@@ -46,7 +62,12 @@ class SegmentationConfig(_Section):
 class InferenceConfig(_Section):
     """Per-view support inference (inference/)."""
 
-    method: Literal["rules", "hierarchical", "map"] = "rules"
+    method: Literal["rules", "hierarchical", "map"] = Field(
+        "rules", description="rules = Procedure 2 (3.1.2); hierarchical = MLP, breadth-first from the target "
+        "(3.1.3); map = MAP/LP baseline after Silberman et al. (3.1.1)")
+    models: str | None = Field(None, description="folder with structure.npz and support_mlp.npz; None = the "
+                               "models shipped in supportmap/inference/models")
+    max_points: int = Field(2000, description="3D points kept per region (speed; hulls use a quarter of them)")
 
 
 class MappingConfig(_Section):

@@ -253,11 +253,8 @@ def _resolve_targets(specs: list[Target], regions: list[np.ndarray], view_ids: l
     for spec in specs:
         if isinstance(spec, PixelTarget):
             if spec.view not in view_ids:
-                raise ConfigError(f"--target-pixel: view {spec.view} is not among the processed views {view_ids}")
+                raise ConfigError(f"--target-pixel: view {spec.view} was left out (not registered)")
             reg = regions[view_ids.index(spec.view)]
-            if not (0 <= spec.y < reg.shape[0] and 0 <= spec.x < reg.shape[1]):
-                raise ConfigError(f"--target-pixel: ({spec.x}, {spec.y}) is outside the {reg.shape[1]}x"
-                                  f"{reg.shape[0]} image of view {spec.view}")
             gid = int(reg[spec.y, spec.x])
             if gid == 0:
                 raise ConfigError(f"--target-pixel: no region under pixel ({spec.x}, {spec.y}) of view {spec.view}")
@@ -269,6 +266,21 @@ def _resolve_targets(specs: list[Target], regions: list[np.ndarray], view_ids: l
                 raise ConfigError(f"--target: {spec} is not a global region id (known: {sorted(known)})")
             out.append(int(spec))
     return list(dict.fromkeys(out))
+
+
+def _check_target(spec: Target, ids: list[int], seq: Sequence) -> None:
+    """Fail before any work when a target names a view, pixel or template folder that is not there."""
+    if isinstance(spec, TemplateTarget):
+        if not (Path(spec.folder).is_dir() and any(Path(spec.folder).glob("*.png"))):
+            raise DataFormatError(spec.folder, "no template images (*.png) in the template folder")
+        return
+    if not isinstance(spec, PixelTarget):
+        return
+    if spec.view not in ids:
+        raise ConfigError(f"--target-pixel: view {spec.view} is not among the processed views {ids}")
+    h, w = seq.views[spec.view].shape
+    if not (0 <= spec.y < h and 0 <= spec.x < w):
+        raise ConfigError(f"--target-pixel: ({spec.x}, {spec.y}) is outside the {w}x{h} image of view {spec.view}")
 
 
 def _detect(folder: Path, views: list[View], labels: list[np.ndarray], regions: list[np.ndarray]) -> int:
@@ -309,6 +321,8 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
     bad = [v for v in ids if not 0 <= v < len(seq)]
     if not ids or bad:
         raise ConfigError(f"--views: {bad or 'none'} not among the sequence's views 0..{len(seq) - 1}")
+    for spec in targets or []:
+        _check_target(spec, ids, seq)
     selected = [seq.views[i] for i in ids]
     circular = seq.circular and len(ids) == len(seq)
     cache = _Cache(cache_dir, read=resume)

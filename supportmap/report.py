@@ -43,17 +43,15 @@ def _hex(rgb: tuple[int, int, int]) -> str:
 
 
 def support_graph_svg(regions: list[dict], relations: list[dict], names: dict[int, str] | None = None,
-                      size: int = 520) -> str:
-    """The global support graph as inline SVG: regions on a circle, arrows supporter -> supported by type."""
+                      size: int = 560) -> str:
+    """The global support graph as inline SVG: supporters drawn below, arrows supporter -> supported by type."""
     names = names or {}
     ids = sorted({int(r["id"]) for r in regions} | {int(x[k]) for x in relations for k in ("supported", "supporter")})
     ids = [i for i in ids if i > 0]
     cls = {int(r["id"]): r.get("class", "") for r in regions}
-    c, rad = size / 2, size / 2 - 60
-    pos = {i: (c + rad * math.cos(2 * math.pi * k / max(1, len(ids)) - math.pi / 2),
-               c + rad * math.sin(2 * math.pi * k / max(1, len(ids)) - math.pi / 2)) for k, i in enumerate(ids)}
-    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{size}" height="{size}" '
-             f'viewBox="0 0 {size} {size}" role="img" aria-label="global support graph"><defs>']
+    pos, width = _layered_positions(ids, relations, size)
+    parts = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{size}" '
+             f'viewBox="0 0 {width} {size}" role="img" aria-label="global support graph"><defs>']
     for t, rgb in TYPE_COLORS.items():
         parts.append(f'<marker id="arrow-{t}" viewBox="0 0 10 10" refX="10" refY="5" markerWidth="7" '
                      f'markerHeight="7" orient="auto"><path d="M0,0 L10,5 L0,10 z" fill="{_hex(rgb)}"/></marker>')
@@ -78,9 +76,37 @@ def support_graph_svg(regions: list[dict], relations: list[dict], names: dict[in
                      f'<text x="{x:.1f}" y="{y + 5:.1f}" text-anchor="middle" font-size="13">{i}</text>')
         if names.get(i):
             parts.append(f'<text x="{x:.1f}" y="{y + node_r + 14:.1f}" text-anchor="middle" font-size="11" '
-                         f'fill="#555">{esc(names[i])[:80]}</text>')
+                         f'fill="#555">{esc(names[i][:14])}</text>')
     parts.append("</svg>")
     return "".join(parts)
+
+
+def _layered_positions(ids: list[int], relations: list[dict], height: int,
+                       col_width: int = 80) -> tuple[dict[int, tuple[float, float]], int]:
+    """Supporters below what they support: level = longest chain of supporters under a region (graph is acyclic)."""
+    level = {i: 0 for i in ids}
+    edges = [(int(r["supporter"]), int(r["supported"])) for r in relations
+             if int(r["supporter"]) in level and int(r["supported"]) in level and r["supporter"] != r["supported"]]
+    for _ in range(len(ids)):          # longest-path relaxation; at most n rounds on a DAG
+        changed = False
+        for a, b in edges:
+            if level[b] < level[a] + 1:
+                level[b] = level[a] + 1
+                changed = True
+        if not changed:
+            break
+    top = max(level.values(), default=0)
+    rows: dict[int, list[int]] = {}
+    for i in ids:
+        rows.setdefault(level[i], []).append(i)
+    margin = 40
+    width = max(height, col_width * max((len(m) for m in rows.values()), default=1) + 2 * margin)
+    pos = {}
+    for lv, members in rows.items():
+        y = height - margin - (height - 2 * margin) * (lv / max(1, top))
+        for k, i in enumerate(members):
+            pos[i] = (margin + (width - 2 * margin) * (k + 0.5) / len(members), y)
+    return pos, width
 
 
 def _table(header: list[object], rows: list[list[object]]) -> str:
@@ -109,7 +135,7 @@ def build_report(res: Results, title: str = "supportmap result") -> str:
         out.append(f"<h3>target {esc(_name(int(o['target']), names))}</h3><p>remove in order: {steps}</p>")
         rows = []
         for pv in o.get("per_view", []):
-            cells = [f"{s['region']}" + ("" if s["visible"] else " (hidden)") for s in pv["steps"]]
+            cells = [f"{s['region']}" if s["visible"] else f"✗{s['region']} (hidden)" for s in pv["steps"]]
             rows.append([view_name.get(pv["view"], pv["view"]), " → ".join(cells)])
         if rows and o["order"]:
             out.append(_table(["view", "projected order"], rows))

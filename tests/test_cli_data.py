@@ -90,3 +90,25 @@ def test_unknown_format_option(monkeypatch, capsys, shared_data):
 def test_later_commands_exist(monkeypatch, capsys, command):
     code, out, err = run_cli(monkeypatch, capsys, command, "--help")
     assert code == 0 and "Usage" in out
+
+
+def test_info_native_with_annotations(monkeypatch, capsys, tmp_path):
+    from supportmap.datasets import CameraIntrinsics, ObjectInfo, SceneAnnotations, Sequence, StructureClass, View
+    from supportmap.datasets import SupportRelation, SupportType
+    from supportmap.datasets.native import write_sequence
+
+    intr = CameraIntrinsics(8, 6, 10.0, 10.0, 3.5, 2.5, 1000.0)
+    depth = np.full((6, 8), 1.5, np.float32)
+    depth[:3] = 0.0  # half the pixels without a reading
+    labels = np.zeros((6, 8), np.int32)
+    labels[3:, :4], labels[3:, 4:] = 1, 2
+    views = [View(np.zeros((6, 8, 3), np.uint8), depth, intr, np.eye(4), labels) for _ in range(2)]
+    ann = SceneAnnotations([ObjectInfo(1, "table", StructureClass.FURNITURE), ObjectInfo(2, "box", StructureClass.PROP)],
+                           [SupportRelation(2, 1, SupportType.BELOW)])
+    root = write_sequence(Sequence(views, intr, circular=True, annotations=ann), tmp_path / "n")
+    code, out, _ = run_cli(monkeypatch, capsys, "info", str(root), "--json")
+    info = json.loads(out)
+    assert code == 0 and info["format"] == "native" and info["circular"] is True
+    assert info["depth_valid_percent"] == 50.0 and info["depth_min_m"] == info["depth_max_m"] == 1.5
+    assert info["poses"] == 2 and info["labels"] == 2 and info["label_ids"] == 2
+    assert info["annotations"] == {"objects": 2, "support": 1, "must_remove": 0}

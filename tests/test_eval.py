@@ -184,3 +184,63 @@ def test_support_table_layout():
     lines = tables.support_table([run]).splitlines()
     assert lines[2] == "| supportmap rules, multi-view (fused) | ours, 3 scenes | — | — | 50.0 | 25.0 |"
     assert "| 85.0 | 82.0 | 65.0 | 59.4 |" in tables.support_table([run])
+
+
+def test_cli_eval_writes_json_and_markdown(eval_data, monkeypatch, tmp_path):
+    from typer.testing import CliRunner
+
+    import supportmap.pipeline
+    from supportmap.cli import app
+
+    monkeypatch.setattr(supportmap.pipeline, "run_pipeline", _oracle_pipeline)
+    js, md = tmp_path / "e.json", tmp_path / "e.md"
+    r = CliRunner().invoke(app, ["--quiet", "eval", str(eval_data), "--workers", "1", "--no-physics",
+                                 "--json", str(js), "--markdown", str(md)])
+    assert r.exit_code == 0, r.output
+    run = json.loads(js.read_text())["runs"][0]
+    assert run["summary"]["n_ok"] == 2 and run["summary"]["multi"]["support"]["agnostic"] == 1.0
+    text = md.read_text()
+    assert "Table 4.3" in text and "scene_broken" in text
+
+
+def test_cli_eval_rejects_bad_options(tmp_path):
+    from typer.testing import CliRunner
+
+    from supportmap.cli import app
+
+    r = CliRunner().invoke(app, ["eval", str(tmp_path), "--regions", "pixels"])
+    assert r.exit_code != 0 and "labels" in str(r.exception)
+
+
+def test_physics_score_on_generated_scene(eval_data):
+    from supportmap.datasets.native import read_sequence
+    from supportmap.evaluation.order_metrics import physics_score
+
+    path = eval_data / "scene_1"
+    must = read_sequence(path, load_labels=False).annotations.must_remove
+    tgt = max(must, key=lambda t: len(must[t]))
+    assert must[tgt]  # this scene has a target under something
+    good = physics_score(path, {tgt: must[tgt]})
+    assert good["success"] == 1 and good["mean_displacement"] < 0.01
+    bad = physics_score(path, {tgt: []})  # lifting it with the others still on it disturbs them
+    assert bad["success"] == 0 and bad["per_target"][tgt]["damaged"]
+    assert bad["displacement"] > 0.01
+
+
+def _models_missing() -> bool:
+    from supportmap.inference.structure import MODELS
+
+    return not all((MODELS / f"{m}.npz").is_file() for m in ("structure", "support_mlp"))
+
+
+@pytest.mark.skipif(_models_missing(), reason="trained models not shipped yet (supportmap train)")
+def test_real_pipeline_on_local_cluster(eval_data):
+    from dask.distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, processes=False, threads_per_worker=1, dashboard_address=":0") as cluster:
+        out = batch.run_batch(eval_data, {"regions": "labels", "physics": False}, scheduler=cluster.scheduler_address)
+    s = out["summary"]
+    assert s["n_ok"] == 2 and len(s["failed"]) == 1
+    sup = s["multi"]["support"]
+    assert sup["num_match"] > 0 and sup["agnostic"] > sup["baseline_agnostic"]
+    assert s["multi"]["ate"] < 0.1  # two views of a generated scene register to centimetres

@@ -105,6 +105,24 @@ def test_write_refuses_existing_folder_unless_overwrite(native_dir):
     assert len(read_sequence(native_dir)) == 2
 
 
+def test_writer_rejects_views_that_do_not_fit(tmp_path):
+    seq = make_sequence()
+    seq.views[1].labels = seq.views[1].labels + 70000
+    with pytest.raises(DataFormatError, match=r"view 1 \('000001'\): label ids must lie in 0..65535"):
+        write_sequence(seq, tmp_path / "s")
+    seq = make_sequence()
+    seq.views[2].depth = seq.views[2].depth[:, :-1]
+    with pytest.raises(DataFormatError, match="view 2 .*depth shape"):
+        write_sequence(seq, tmp_path / "s")
+    assert not any(tmp_path.iterdir())  # nothing left behind
+
+
+def test_writer_reports_progress(tmp_path):
+    calls = []
+    write_sequence(make_sequence(), tmp_path / "s", progress=calls.append)
+    assert calls == [1, 1, 1]
+
+
 def test_partial_poses_survive_round_trip(tmp_path):
     seq = make_sequence()
     seq.views[1].pose = None
@@ -149,7 +167,10 @@ def test_camera_json_nan_value(native_dir):
 
 def test_colour_depth_count_mismatch(native_dir):
     (native_dir / "depth" / "000002.png").unlink()
-    _expect(str(native_dir), "3 colour images but 2 depth images", native_dir)
+    _expect("depth/000002.png", "missing (3 colour images but 2 depth images)", native_dir)
+    (native_dir / "color" / "000002.png").unlink()
+    (native_dir / "color" / "000001.png").unlink()
+    _expect("depth/000001.png", "has no colour image (1 colour images but 2 depth images)", native_dir)
 
 
 def test_depth_size_mismatch(native_dir):

@@ -26,10 +26,10 @@ INST0 = np.array([[1, 1, 1, 2, 2, 0],
 
 def _write_labeled(path, labels, instances, names=("wall", "cup", "floor")):
     """A v7.3-style file: arrays stored transposed, (N, 3, W, H) images, names as a cell of refs."""
-    n = len(labels)
+    n, h, w = np.shape(labels)
     rng = np.random.default_rng(0)
-    color = rng.integers(0, 255, size=(n, H, W, 3), dtype=np.uint8)
-    depth = rng.uniform(0.5, 3.0, size=(n, H, W)).astype(np.float32)
+    color = rng.integers(0, 255, size=(n, h, w, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 3.0, size=(n, h, w)).astype(np.float32)
     with h5py.File(path, "w") as f:
         f["images"] = np.transpose(color, (0, 3, 2, 1))
         f["depths"] = np.transpose(depth, (0, 2, 1))
@@ -117,3 +117,30 @@ def test_bad_files_raise(tmp_path):
     scipy.io.savemat(tmp_path / "s2.mat", {"supportLabels": cells})
     with pytest.raises(DataFormatError, match="R x 3"):
         nyu.read_support_labels(tmp_path / "s2.mat")
+
+
+def test_evaluate_nyu_counts_like_silberman(tmp_path, monkeypatch):
+    import supportmap.pipeline
+    from supportmap.evaluation.nyu_eval import evaluate_nyu
+    from supportmap.results import Results
+
+    big = np.ones((4, 4), int)
+    _write_labeled(tmp_path / nyu.LABELED_FILE, np.stack([np.kron(LABELS0, big)]), np.stack([np.kron(INST0, big)]))
+    cells = np.empty((1, 1), dtype=object)
+    cells[0, 0] = np.array([[1.0, 3.0, 1.0], [2.0, 3.0, 1.0], [3.0, 0.0, 1.0]])  # cups on the table, table on floor
+    scipy.io.savemat(tmp_path / nyu.SUPPORT_FILE, {"supportLabels": cells})
+
+    def fake(seq, config, targets=None, views=None, **kw):
+        reg = seq.views[0].labels  # regions 1, 2 cups, 3 table, 4 floor
+        classes = {1: "prop", 2: "prop", 3: "furniture", 4: "floor"}
+        rel = [(1, 3, "below"), (2, 3, "side"), (3, 4, "below")]  # cup 2's type is wrong
+        return Results(["0"], [np.eye(4)], [reg], [1, 2, 3, 4], np.ones((1, 4), np.int64),
+                       {"regions": [{"id": k, "class": c} for k, c in classes.items()],
+                        "global": [{"supported": a, "supporter": b, "type": t} for a, b, t in rel]}, [])
+
+    monkeypatch.setattr(supportmap.pipeline, "run_pipeline", fake)
+    out = evaluate_nyu(tmp_path)
+    sup = out["summary"]["single"]["support"]
+    # table on the floor becomes [3, 0, 1]; the floor region adds [4, 0, 0] on both sides
+    assert (sup["num_match"], sup["correct_agnostic"], sup["correct_aware"]) == (4, 4, 3)
+    assert sup["aware"] == pytest.approx(0.75)

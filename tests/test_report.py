@@ -47,7 +47,7 @@ def test_report_is_self_contained_and_complete():
 def test_graph_arrow_goes_from_supporter_to_supported():
     regions = [{"id": 1, "class": "prop"}, {"id": 2, "class": "furniture"}]
     svg = support_graph_svg(regions, [{"supported": 1, "supporter": 2, "type": "side", "frequency": 3}], size=400)
-    # node 1 is placed at the top, node 2 at the bottom: the arrow runs upwards
+    # the supporter (2) is drawn below what it supports (1): the arrow runs upwards
     m = re.search(r'<line x1="([\d.]+)" y1="([\d.]+)" x2="([\d.]+)" y2="([\d.]+)" stroke="(#\w+)"', svg)
     assert m is not None and float(m.group(2)) > float(m.group(4))
     assert m.group(5) == "#%02x%02x%02x" % TYPE_COLORS["side"]

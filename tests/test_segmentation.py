@@ -44,7 +44,7 @@ def test_exported_boosted_trees_match_sklearn():
     y = (X[:, 0] + 0.5 * X[:, 3] > 0).astype(int)
     model = fit_merge_classifier(X, y, seed=0, n_estimators=20)
     ref = GradientBoostingClassifier(n_estimators=20, max_depth=3, learning_rate=0.1, subsample=0.8,
-                                     random_state=0).fit(X, y)
+                                     min_samples_leaf=10, random_state=0).fit(X, y)
     np.testing.assert_allclose(gbt_probability(model, X), ref.predict_proba(X)[:, 1], atol=1e-9)
 
 

@@ -145,3 +145,29 @@ def test_same_seed_same_bytes(tmp_path: Path) -> None:
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
     assert (a / "color/000000.png").read_bytes() != (c / "color/000000.png").read_bytes()
     assert len([o for o in _scene(a)["objects"] if o["class"] == "prop"]) == 4
+
+
+def test_kinect_noise_model() -> None:
+    from supportmap.datasets.synthetic.noise import kinect_noise
+
+    rng = np.random.default_rng(0)
+    shape = (60, 80)
+    grey = np.full(shape + (3,), 0.5, np.float32)
+    facing = np.full(shape, 0.9, np.float32)
+    no_spec = np.zeros(shape, bool)
+    err, step = {}, {}
+    for z in (1.0, 3.0):
+        noisy = kinect_noise(np.full(shape, z, np.float32), facing, grey, no_spec, rng)
+        assert (noisy > 0).all()  # flat, lit, in range: no dropouts
+        err[z] = float(np.std(noisy - z))
+        vals = np.unique(noisy)
+        step[z] = float(np.median(np.diff(vals)))
+    # disparity quantisation in 1/8 px: step = z^2 / (f b 8) with f = 580 px, b = 7.5 cm
+    assert step[3.0] == pytest.approx(9.0 / (580 * 0.075 * 8), rel=0.1)
+    assert step[1.0] == pytest.approx(1.0 / (580 * 0.075 * 8), rel=0.1)
+    assert err[3.0] > 4 * err[1.0] and 0.001 < err[1.0] < 0.004
+    assert not kinect_noise(np.full(shape, 5.0, np.float32), facing, grey, no_spec, rng).any()  # beyond range
+    glossy = kinect_noise(np.full(shape, 1.0, np.float32), np.ones(shape, np.float32), grey, ~no_spec, rng)
+    assert not glossy.any()  # specular surface seen head-on
+    dark = kinect_noise(np.full(shape, 1.0, np.float32), facing, grey * 0.05, no_spec, rng)
+    assert 0.3 < float((dark == 0).mean()) < 0.7

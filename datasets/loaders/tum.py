@@ -125,9 +125,11 @@ def interpolate_poses(gt_t: np.ndarray, gt: np.ndarray, t: np.ndarray,
                       max_gap: float = MAX_GT_GAP) -> list[np.ndarray | None]:
     """Camera-to-world 4x4 poses at times ``t``: linear in translation, slerp in rotation; None outside the track."""
     t = np.asarray(t, dtype=np.float64)
-    hi = np.clip(np.searchsorted(gt_t, t, side="left"), 1, len(gt_t) - 1) if len(gt_t) > 1 else np.zeros(len(t), int)
+    if len(gt_t) > 1:
+        hi = np.clip(np.searchsorted(gt_t, t, side="left"), 1, len(gt_t) - 1)
+    else:
+        hi = np.zeros(len(t), dtype=int)
     lo = np.maximum(hi - 1, 0)
-    exact = np.isclose(gt_t[np.minimum(hi, len(gt_t) - 1)], t, rtol=0, atol=1e-9)
     span = gt_t[hi] - gt_t[lo]
     inside = (t >= gt_t[lo]) & (t <= gt_t[hi]) & (span <= max_gap)
     w = np.where(span > 0, (t - gt_t[lo]) / np.where(span > 0, span, 1.0), 0.0)
@@ -135,7 +137,7 @@ def interpolate_poses(gt_t: np.ndarray, gt: np.ndarray, t: np.ndarray,
     quats = slerp(gt[lo, 3:], gt[hi, 3:], w)
     out: list[np.ndarray | None] = []
     for k in range(len(t)):
-        if not (inside[k] or exact[k]):
+        if not inside[k]:
             out.append(None)
             continue
         pose = np.eye(4)

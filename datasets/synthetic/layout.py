@@ -113,7 +113,7 @@ def basket_geoms(hx: float, hy: float, hz: float, wall: float = 0.008, bottom: f
 def _small_item(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, room_xy: float) -> Body:
     """A cup, bottle or ball that fits in a footprint of half size ``room_xy`` resting at height z."""
     kind = str(rng.choice(["cup", "bottle", "ball"]))
-    r = float(min(room_xy, rng.uniform(0.022, 0.035)))
+    r = float(min(room_xy, rng.uniform(0.02, 0.035)))
     if kind == "ball":
         return _prop(ids, rng, "ball", [Geom("sphere", (r,))], (x, y, z + r + GAP), density=300.0)
     hz = float(rng.uniform(0.03, 0.045)) if kind == "cup" else float(rng.uniform(0.05, 0.07))
@@ -188,7 +188,7 @@ def containment(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: floa
     basket = _prop(ids, rng, "basket", geoms, (x, y, z + 0.01 + GAP), inner=inner, density=250.0)
     out = [basket]
     spots = [(-0.5, -0.4), (0.5, 0.4), (0.5, -0.4)][:k]
-    cell = min(hx, hy) * 0.45
+    cell = min(0.4 * hy - 0.002, 0.6 * hy - 0.018, 0.5 * hx - 0.018)  # clear of the walls and of each other
     for sx, sy in spots:
         out.append(_small_item(ids, rng, x + sx * hx, y + sy * hy, z + 0.02 + GAP, cell))
     return out

@@ -11,7 +11,7 @@ from supportmap.datasets.synthetic.bodies import SceneLayout
 
 TIMESTEP = 0.002  # seconds; small enough for 1 cm plates and 8 mm basket walls
 FRICTION = "1.0 0.01 0.001"  # slide, torsion, rolling: high sliding friction keeps leaning books up
-BALL_FRICTION = "1.0 0.02 0.004"  # extra rolling friction so balls come to rest
+BALL_FRICTION = "1.0 0.02 0.01"  # extra rolling friction so balls come to rest
 
 
 def _f(v) -> str:
@@ -84,6 +84,21 @@ def set_state(sim: Sim, qpos: np.ndarray) -> None:
 def run(sim: Sim, seconds: float) -> None:
     """Advance the simulation by ``seconds``."""
     mujoco.mj_step(sim.model, sim.data, nstep=max(1, int(round(seconds / sim.model.opt.timestep))))
+
+
+def run_until_rest(sim: Sim, seconds: float, chunk: float = 0.15, min_seconds: float = 0.15,
+                   rest_lin: float = 0.004, rest_ang: float = 0.04) -> float:
+    """Advance up to ``seconds``, stopping early once every prop is at rest; return the time simulated."""
+    done = 0.0
+    while done < seconds - 1e-9:
+        step = min(chunk, seconds - done)
+        run(sim, step)
+        done += step
+        if done >= min_seconds:
+            lin, ang = max_speed(sim)
+            if lin < rest_lin and ang < rest_ang:
+                break
+    return done
 
 
 def remove_bodies(sim: Sim, ids: list[int]) -> None:

@@ -36,7 +36,7 @@ def body_mesh(body: Body) -> tuple[np.ndarray, np.ndarray]:
     verts, tris, n = [], [], 0
     for g in body.geoms:
         m = geom_mesh(g.kind, g.size)
-        v = np.asarray(m.vertices) @ quat_to_rot(g.quat).T + np.asarray(g.pos)
+        v = _mul(np.asarray(m.vertices), quat_to_rot(g.quat).T) + np.asarray(g.pos)
         verts.append(v)
         tris.append(np.asarray(m.triangles) + n)
         n += len(v)
@@ -65,7 +65,7 @@ def make_renderer(bodies: list[Body], poses: dict[int, tuple[np.ndarray, np.ndar
         pos, quat = (poses or {}).get(b.id, (np.asarray(b.pos), np.asarray(b.quat)))
         r = quat_to_rot(quat)
         v, t = body_mesh(b)
-        v = v @ r.T + np.asarray(pos)
+        v = _mul(v, r.T) + np.asarray(pos)
         mesh = o3d.t.geometry.TriangleMesh()
         mesh.vertex.positions = o3d.core.Tensor(v.astype(np.float32))
         mesh.triangle.indices = o3d.core.Tensor(t.astype(np.int32))
@@ -78,6 +78,11 @@ def make_renderer(bodies: list[Body], poses: dict[int, tuple[np.ndarray, np.ndar
                     np.asarray([b.texel for b in bodies]), np.asarray([b.specular for b in bodies]))
 
 
+def _mul(v: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """Row vectors ``v`` (N x 3) times ``m`` (3 x k) without BLAS (its threads stall on a busy machine)."""
+    return np.einsum("ni,ij->nj", v, m.astype(v.dtype))
+
+
 @lru_cache(maxsize=8)
 def _pixel_dirs(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """Camera-frame ray directions (z = 1) of every pixel, row-major, float32."""
@@ -88,7 +93,7 @@ def _pixel_dirs(width: int, height: int, fx: float, fy: float, cx: float, cy: fl
 
 def camera_rays(intr: CameraIntrinsics, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Ray origins and world directions of every pixel; directions have camera-frame z = 1, so t = z-depth."""
-    d = _pixel_dirs(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy) @ pose[:3, :3].T.astype(np.float32)
+    d = _mul(_pixel_dirs(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy), pose[:3, :3].T)
     o = np.broadcast_to(pose[:3, 3].astype(np.float32), d.shape)
     return o, d
 
@@ -122,8 +127,8 @@ def render(r: Renderer, intr: CameraIntrinsics, pose: np.ndarray) -> Frame:
     for k in np.unique(g):
         sel = g == k
         rot = r.rot[k].astype(np.float32)
-        local = (p[sel] - r.trans[k].astype(np.float32)) @ rot
-        n_l = n_w[sel] @ rot
+        local = _mul(p[sel] - r.trans[k].astype(np.float32), rot)
+        n_l = _mul(n_w[sel], rot)
         # triplanar projection: the two body-frame coordinates across the dominant normal axis
         ax = np.argmax(np.abs(n_l), axis=1)
         a = np.where(ax == 0, local[:, 1], local[:, 0])
@@ -132,7 +137,7 @@ def render(r: Renderer, intr: CameraIntrinsics, pose: np.ndarray) -> Frame:
         tv = np.floor(b / r.texel[k]).astype(np.int64) % size
         tex[sel] = r.atlas[k][tv, tu]
     cos_h = np.abs(np.einsum("ni,ni->n", n_w, dh)) / np.linalg.norm(dh, axis=1)
-    shade = AMBIENT + KEY * np.clip(n_w @ LIGHT.astype(np.float32), 0.0, 1.0) + HEAD * cos_h
+    shade = AMBIENT + KEY * np.clip(_mul(n_w, LIGHT[:, None])[:, 0], 0.0, 1.0) + HEAD * cos_h
     col = tex * shade[:, None]
     spec_h = r.specular[g]
     col += np.where(spec_h, 0.6 * cos_h ** 40, 0.0)[:, None]  # Phong highlight facing the camera

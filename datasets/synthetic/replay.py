@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from supportmap.datasets.errors import DataFormatError
-from supportmap.datasets.synthetic.physics import Sim, build_sim, free_poses, remove_bodies, run, set_state
+from supportmap.datasets.synthetic.physics import Sim, build_sim, free_poses, remove_bodies, run_until_rest, set_state
 from supportmap.datasets.synthetic.bodies import rotation_angle
 from supportmap.datasets.synthetic.truth import MOVE_TOL, TURN_TOL_DEG
 
@@ -68,7 +68,7 @@ def replay_order(scene_dir: Path, target: int, order: list[int], settle_seconds:
         batch = [i] + [c for c in _inside(i, contained) if c not in removed]  # contents leave with their container
         remove_bodies(sim, batch)
         removed.update(batch)
-        run(sim, settle_seconds)
+        run_until_rest(sim, settle_seconds)
     after = free_poses(sim)
     disp, damaged = {}, []
     for gid in sorted(props - removed):

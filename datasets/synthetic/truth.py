@@ -11,7 +11,7 @@ import numpy as np
 from supportmap.datasets.errors import SupportMapError
 from supportmap.datasets.synthetic.bodies import FLOOR_ID, SHELF_ID, TABLE_ID, SceneLayout, quat_to_rot, rotation_angle
 from supportmap.datasets.synthetic.physics import (
-    Sim, contacts, free_poses, max_speed, remove_bodies, restore_bodies, run, set_state,
+    Sim, contacts, free_poses, max_speed, remove_bodies, restore_bodies, run_until_rest, set_state,
 )
 from supportmap.datasets.types import SupportRelation, SupportType
 
@@ -39,17 +39,25 @@ class Truth:
 
 
 def settle(sim: Sim, seconds: float = 1.0, max_lin: float = 0.01, max_ang: float = 0.1,
-           max_shift: float = 0.03) -> np.ndarray:
-    """Let the props come to rest from their placed pose; return the settled qpos or raise UnstableSceneError."""
+           max_shift: float = 0.03, rolling: frozenset[int] = frozenset()) -> np.ndarray:
+    """Let the props come to rest from their placed pose; return the settled qpos or raise UnstableSceneError.
+
+    ``rolling`` props (balls) may turn freely and roll twice as far while settling.
+    """
     start = free_poses(sim)
-    run(sim, seconds)
+    run_until_rest(sim, seconds, min_seconds=min(0.4, seconds), rest_lin=0.5 * max_lin, rest_ang=0.5 * max_ang)
     lin, ang = max_speed(sim)
     if lin > max_lin or ang > max_ang:
         raise UnstableSceneError(f"props still moving after {seconds} s (speed {lin:.3f} m/s, {ang:.3f} rad/s)")
     end = free_poses(sim)
     for gid, (p, q) in end.items():
         shift = float(np.linalg.norm(p - start[gid][0]))
-        if shift > max_shift or rotation_angle(q, start[gid][1]) > np.radians(15.0):
+        if gid in rolling:
+            turned = False
+            shift /= 2.0
+        else:
+            turned = rotation_angle(q, start[gid][1]) > np.radians(15.0)
+        if shift > max_shift or turned:
             raise UnstableSceneError(f"prop {gid} left its arrangement while settling (moved {shift:.3f} m)")
     return sim.data.qpos.copy()
 
@@ -61,7 +69,7 @@ def moved_props(sim: Sim, qpos: np.ndarray, removed: list[int], seconds: float =
     set_state(sim, qpos)
     before = free_poses(sim)
     remove_bodies(sim, removed)
-    run(sim, seconds)
+    run_until_rest(sim, seconds)
     after = free_poses(sim)
     restore_bodies(sim)
     out = {}

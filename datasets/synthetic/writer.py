@@ -66,7 +66,7 @@ def settle_layout(layout: SceneLayout, settle_seconds: float = 1.0, truth_second
     """Settle a given layout and compute its ground truth."""
     xml = scene_xml(layout)
     sim = build_sim(xml)
-    qpos = settle(sim, settle_seconds)
+    qpos = settle(sim, settle_seconds, rolling=frozenset(b.id for b in layout.props if b.kind == "ball"))
     truth = physics_truth(sim, layout, qpos, truth_seconds)
     return BuiltScene(layout, xml, qpos, truth, attempts)
 

@@ -12,7 +12,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from supportmap.commands.common import state
+from supportmap.commands.common import progress_bar, state
 from supportmap.datasets.errors import DataFormatError
 from supportmap.datasets.types import Sequence
 
@@ -118,6 +118,6 @@ def add_commands(app: typer.Typer) -> None:
             sequence.intrinsics = dataclasses.replace(sequence.intrinsics, depth_scale=float(depth_scale))
             for v in sequence.views:
                 v.intrinsics = sequence.intrinsics
-        with console.status(f"writing {dst}"):
-            out = write_sequence(sequence, dst, overwrite=overwrite)
+        with progress_bar(f"writing {dst.name}", len(sequence)) as advance:
+            out = write_sequence(sequence, dst, overwrite=overwrite, progress=advance)
         typer.echo(f"wrote {len(sequence)} views ({fmt}) to {out}")

@@ -29,6 +29,8 @@ def add_commands(app: typer.Typer) -> None:
                                                 "scheduler to run the scenes on, e.g. tcp://host:8786."),
         nyu: Optional[Path] = typer.Option(None, "--nyu", help="Folder with nyu_depth_v2_labeled.mat and "
                                            "support_labels.mat: single-view NYU Depth v2 benchmark."),
+        given_poses: bool = typer.Option(False, "--given-poses", help="Take poses.txt instead of registering "
+                                         "(support and order only; no ATE)."),
         config: Optional[Path] = typer.Option(None, "--config", help="YAML config for the pipeline."),
         max_images: Optional[int] = typer.Option(None, "--max-images", help="With --nyu: only the first N images."),
     ) -> None:
@@ -44,7 +46,7 @@ def add_commands(app: typer.Typer) -> None:
         if scheduler and workers != 2:
             raise ConfigError("give either --workers or --scheduler, not both")
         options = {"regions": regions, "method": method, "single_view": single_view, "physics": physics,
-                   "config": str(config) if config else None}
+                   "given_poses": given_poses, "config": str(config) if config else None}
         runs = []
         if data is not None:
             from supportmap.evaluation.batch import find_sequences, run_batch

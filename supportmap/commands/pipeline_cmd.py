@@ -79,7 +79,7 @@ def run_and_write(seq_path: Path, out: Path, config, targets=None, views=None, r
         where = f"the earlier {out} is untouched" if existed else f"nothing was written to {out}"
         typer.secho(f"interrupted: {where}; finished views are cached in {cache_dir_for(out)} "
                     f"(rerun with --resume)", err=True, fg="red")
-        raise typer.Exit(130) from None
+        raise SystemExit(130) from None  # typer.Exit would be swallowed by cli.main's non-standalone mode
     if not state.quiet:
         typer.echo(f"{len(res.view_ids)} views, {len(res.region_ids)} regions, "
                    f"{len(res.support['global'])} support relations, {len(res.orders)} orders; "
@@ -87,7 +87,10 @@ def run_and_write(seq_path: Path, out: Path, config, targets=None, views=None, r
                    f"{res.timings.get('total', 0.0):.2f} s + {time.perf_counter() - t:.2f} s writing")
         for w in res.warnings:
             typer.secho(f"warning: {w}", fg="yellow", err=True)
-    typer.echo(f"report: {Path(out) / 'report.html'}")
+    if (Path(out) / "report.html").is_file():
+        typer.echo(f"report: {Path(out) / 'report.html'}")
+    else:
+        typer.echo(f"results: {out}")
     return Path(out)
 
 

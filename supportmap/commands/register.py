@@ -1,14 +1,72 @@
-"""`supportmap register`."""
+"""`supportmap register`: the registration stage alone, writing poses.txt, map.ply and registration.json."""
 
 from __future__ import annotations
 
+import json
+import shutil
+import tempfile
+from pathlib import Path
+
 import typer
 
-from supportmap.commands.common import not_built
+
+def _load(path: Path):
+    """The sequence at ``path`` in any supported format (native folder as the fallback)."""
+    try:
+        from supportmap.datasets import load_sequence
+    except ImportError:  # older trees without the format registry
+        from supportmap.datasets.native import read_sequence as load_sequence
+    return load_sequence(path)
+
+
+def run_register(seq_path: Path, out: Path, backend: str | None = None, config: Path | None = None) -> dict:
+    """Register a sequence and write poses.txt, map.ply and registration.json into ``out`` (atomically)."""
+    import open3d as o3d
+
+    from supportmap.config import dump_config, load_config
+    from supportmap.datasets.native import write_poses
+    from supportmap.registration import fuse_map, register_sequence
+
+    overrides = {"registration": {"backend": backend}} if backend else {}
+    cfg = load_config(config, **overrides)
+    params = cfg.registration.model_dump()
+    name = params.pop("backend")
+    map_voxel = params.pop("map_voxel_size")
+    seq = _load(seq_path)
+    result = register_sequence(seq.views, seq.circular, name, **params)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        write_poses(tmp / "poses.txt", result.poses)
+        cloud = fuse_map(seq.views, result.poses, voxel_size=map_voxel)
+        o3d.io.write_point_cloud(str(tmp / "map.ply"), cloud)
+        report = result.as_json()
+        report["views"] = [v.name for v in seq.views]
+        (tmp / "registration.json").write_text(json.dumps(report, indent=1) + "\n")
+        dump_config(cfg, tmp / "config.yaml")
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return report
 
 
 def add_commands(app: typer.Typer) -> None:
     @app.command()
-    def register() -> None:
+    def register(
+        seq: Path = typer.Argument(..., help="Sequence folder (native, 7-Scenes, TUM, ...)."),
+        out: Path = typer.Option(..., "--out", "-o", help="Output folder for poses.txt, map.ply, registration.json."),
+        backend: str = typer.Option(None, "--backend", help="sift-icp (default), kiss-icp or colmap."),
+        config: Path = typer.Option(None, "--config", help="YAML config file (registration section)."),
+    ) -> None:
         """Register every view into one gravity-aligned frame."""
-        not_built("register", "Registration")
+        report = run_register(seq, out, backend, config)
+        n_pairs = len(report["pairs"])
+        typer.echo(f"registered {len(report['views']) - len(report['failed_views'])}/{len(report['views'])} views "
+                   f"({n_pairs - len(report['failed_pairs'])}/{n_pairs} pairs) in {report['seconds']['total']:.2f} s "
+                   f"-> {out}")
+        for w in report["warnings"]:
+            typer.secho(f"warning: {w}", err=True, fg="yellow")

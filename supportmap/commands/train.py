@@ -1,14 +1,138 @@
-"""`supportmap train`."""
+"""`supportmap train`: fit the structure-class and support classifiers on generated scenes (deterministic)."""
 
 from __future__ import annotations
 
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
 import typer
 
-from supportmap.commands.common import not_built
+from supportmap.datasets.errors import DataFormatError
+from supportmap.datasets.types import Sequence, StructureClass
+
+log = logging.getLogger(__name__)
+
+
+def find_scenes(data: Path) -> list[Path]:
+    """Native scene folders under ``data`` (folders holding camera.json, labels/ and scene.json), sorted."""
+    data = Path(data)
+    if (data / "camera.json").is_file():
+        return [data]
+    scenes = sorted(p.parent for p in data.rglob("camera.json")
+                    if (p.parent / "labels").is_dir() and (p.parent / "scene.json").is_file()
+                    and not any(part.startswith(".") for part in p.parent.relative_to(data).parts))
+    if not scenes:
+        raise DataFormatError(data, "no scene folders with labels/ and scene.json found")
+    return scenes
+
+
+def training_samples(seq: Sequence, max_views: int | None = None) -> dict[str, list]:
+    """Structure rows, support pair rows and boundary distances of every labelled view of ``seq``."""
+    from supportmap.inference.features import FLOOR, boundary_distance, pair_features
+    from supportmap.inference.regions import compute_regions
+    from supportmap.inference.structure import region_features
+
+    ann = seq.annotations
+    if ann is None or not seq.has_labels:
+        raise DataFormatError(seq.root or "<sequence>", "training needs labels/ and scene.json")
+    cls = {o.id: o.cls for o in ann.objects}
+    floors = {i for i, c in cls.items() if c == StructureClass.FLOOR}
+    truth: dict[tuple[int, int], int] = {(r.supported, r.supporter): int(r.type) for r in ann.support}
+    out: dict[str, list] = {"sx": [], "sy": [], "px": [], "py": [], "pd": [], "dd": [], "dy": []}
+    for view in seq.views[:max_views]:
+        regions = compute_regions(view, view.labels)
+        ids, x = region_features(regions)
+        known = [k for k, i in enumerate(ids) if i in cls]
+        out["sx"].extend(x[known])
+        out["sy"].extend(cls[ids[k]].value for k in known)
+        floor_seen = any(i in floors for i in regions)
+        for a in ids:
+            if cls.get(a) != StructureClass.PROP:
+                continue
+            cands = [b for b in ids if b != a] + ([] if floor_seen else [FLOOR])
+            for b in cands:
+                if b == FLOOR:
+                    t = max((truth.get((a, f), 0) for f in floors), default=0)
+                else:
+                    t = truth.get((a, b), 0)
+                d = boundary_distance(regions[a], regions[b]) if b != FLOOR else None
+                out["px"].append(pair_features(regions, a, b))
+                out["py"].append(t)
+                out["pd"].append(np.nan if d is None else d)
+                if d is not None:  # contact model of eq. 2.2: related pairs touch, others need not
+                    out["dd"].append(d)
+                    out["dy"].append(int(t > 0 or truth.get((b, a), 0) > 0))
+    return out
+
+
+def fit_depth_logistic(d: np.ndarray, y: np.ndarray, *, seed: int = 0) -> tuple[float, float]:
+    """beta_1, beta_2 of eq. 2.2 by logistic regression of "in contact" on d_perp (metres)."""
+    from sklearn.linear_model import LogisticRegression
+
+    if len(set(np.asarray(y).tolist())) < 2:
+        return -150.0, 4.5  # features.depth_boundary defaults
+    clf = LogisticRegression(C=100.0, random_state=seed).fit(np.asarray(d)[:, None] * 100.0, y)  # d in cm
+    return float(clf.coef_[0, 0] * 100.0), float(clf.intercept_[0])
+
+
+def train_models(data: Path, out: Path, seed: int = 0, max_views: int | None = None,
+                 segmentation: bool = True) -> dict[str, Path]:
+    """Train every model from the scenes under ``data`` and write them into ``out``; returns the files.
+
+    segmentation: also train the segmentation merge model when inference.segmentation offers one.
+    """
+    from supportmap.datasets.native import read_sequence
+    from supportmap.inference.features import PAIR_FEATURES
+    from supportmap.inference.hierarchical import train_support_mlp
+    from supportmap.inference.structure import train_structure
+
+    scenes = find_scenes(data)
+    seqs = [read_sequence(p) for p in scenes]
+    acc: dict[str, list] = {}
+    for seq in seqs:
+        for k, v in training_samples(seq, max_views).items():
+            acc.setdefault(k, []).extend(v)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Path] = {}
+    structure = train_structure(np.asarray(acc["sx"]), acc["sy"], seed=seed)
+    np.savez(out / "structure.npz", **structure)
+    written["structure"] = out / "structure.npz"
+    beta1, beta2 = fit_depth_logistic(np.asarray(acc["dd"]), np.asarray(acc["dy"]), seed=seed)
+    px = np.asarray(acc["px"], float)
+    pd = np.asarray(acc["pd"], float)
+    k = PAIR_FEATURES.index("depth_boundary")  # recompute f_depth with the learned betas
+    px[:, k] = np.where(np.isnan(pd), 0.0, 1.0 / (1.0 + np.exp(-(beta1 * np.nan_to_num(pd) + beta2))))
+    mlp = train_support_mlp(px, np.asarray(acc["py"], int), seed=seed)
+    mlp["beta1"], mlp["beta2"] = np.float64(beta1), np.float64(beta2)
+    np.savez(out / "support_mlp.npz", **mlp)
+    written["support_mlp"] = out / "support_mlp.npz"
+    try:
+        from supportmap.inference.segmentation import train_merge_model
+    except ImportError:
+        train_merge_model = None
+        log.info("inference.segmentation has no train_merge_model; segmentation merge model skipped")
+    if segmentation and train_merge_model is not None:
+        np.savez(out / "segmentation_merge.npz", **train_merge_model(seqs, seed))
+        written["segmentation_merge"] = out / "segmentation_merge.npz"
+    meta = {"data": Path(data).name, "scenes": [p.name for p in scenes], "seed": seed,
+            "structure_samples": len(acc["sy"]),
+            "support_pairs": len(acc["py"]), "beta1": beta1, "beta2": beta2,
+            "support_labels": {str(t): int(np.sum(np.asarray(acc["py"]) == t)) for t in range(4)}}
+    (out / "training.json").write_text(json.dumps(meta, indent=1) + "\n")
+    written["training"] = out / "training.json"
+    return written
 
 
 def add_commands(app: typer.Typer) -> None:
     @app.command()
-    def train() -> None:
+    def train(
+        data: Path = typer.Option(..., "--data", help="Folder of generated scenes (native folders with labels/)."),
+        out: Path = typer.Option(Path("inference/models"), "--out", help="Where the .npz models are written."),
+        seed: int = typer.Option(0, "--seed", help="Seed of every random choice in training."),
+    ) -> None:
         """Train the structure-class and support classifiers on generated scenes."""
-        not_built("train", "One view")
+        for name, path in train_models(data, out, seed).items():
+            typer.echo(f"{name}: {path}")

@@ -35,13 +35,15 @@ def find_sequences(data: str | Path) -> list[Path]:
 
 
 def make_config(options: dict):
-    """The pipeline Config for an evaluation run: --regions, --method, no map/overlays/report."""
+    """The pipeline Config for an evaluation run: --regions, --method, --given-poses; no map/overlays/report."""
     from supportmap.config import load_config
 
     out = {"overlays": False, "report": False, "map": False}
     overrides = {"output": out, "segmentation": {"regions": options.get("regions", "labels")}}
     if options.get("method"):
         overrides["inference"] = {"method": options["method"]}
+    if options.get("given_poses"):
+        overrides["pipeline"] = {"use_given_poses": True}
     return load_config(options.get("config"), **overrides)
 
 
@@ -70,6 +72,9 @@ def _evaluate_scene(scene: Path, options: dict, t0: float) -> dict:
     config = make_config(options)
     res = run_pipeline(seq, config)
     multi = evaluate_result(seq, res, truth=truth)
+    if options.get("given_poses"):  # poses were not estimated: no registration error to report
+        for key in ("ate", "rpe_deg", "rpe_m"):
+            multi.pop(key, None)
     out = {"scene": str(scene), "name": scene.name, "ok": True, "n_views": len(seq),
            "circular": bool(seq.circular), "timings": dict(getattr(res, "timings", {})), "multi": multi,
            "warnings": list(getattr(res, "warnings", []))}

@@ -1,0 +1,133 @@
+"""Region mapping (thesis 4.3): two views with known correspondence, and the table T_R over N views."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from supportmap.datasets.errors import ConfigError
+from supportmap.datasets.native import read_sequence
+from supportmap.multiview.mapping import map_two_views, region_cues
+from supportmap.multiview.mapping_eval import mapping_scores, permute_labels
+from supportmap.multiview.region_table import RegionTable, build_region_table
+
+MIN_PX = 400  # objects this large in both views must be matched
+
+
+@pytest.fixture(scope="module")
+def seq(circular_scene):
+    return read_sequence(circular_scene)
+
+
+def counts(labels):
+    ids, n = np.unique(labels, return_counts=True)
+    return {int(i): int(c) for i, c in zip(ids, n) if i > 0}
+
+
+def covisible(va, vb, tol=0.02):
+    """Ground-truth co-visibility: pixels of each object of A that B sees at the same depth, same object."""
+    mask = np.zeros_like(va.valid)
+    mask[::2, ::2] = True
+    pts = va.points(mask, world=True)
+    lab = va.labels[mask & va.valid]
+    cam = (pts - vb.pose[:3, 3]) @ vb.pose[:3, :3]
+    k = vb.intrinsics
+    z = np.maximum(cam[:, 2], 1e-6)
+    u = np.rint(cam[:, 0] * k.fx / z + k.cx).astype(int)
+    v = np.rint(cam[:, 1] * k.fy / z + k.cy).astype(int)
+    ok = (cam[:, 2] > 0) & (u >= 0) & (u < vb.depth.shape[1]) & (v >= 0) & (v < vb.depth.shape[0])
+    same = np.zeros(len(z), bool)
+    same[ok] = (np.abs(vb.depth[v[ok], u[ok]] - z[ok]) < tol) & (vb.labels[v[ok], u[ok]] == lab[ok])
+    return counts(np.where(same, lab, 0))
+
+
+def split_region(local, lid, new_id):
+    """Split region ``lid`` into left and right halves; the right half gets ``new_id``."""
+    out = local.copy()
+    rows, cols = np.nonzero(local == lid)
+    right = cols > np.median(cols)
+    out[rows[right], cols[right]] = new_id
+    return out
+
+
+@pytest.mark.parametrize("evidence", ["geometric", "both"])
+def test_two_views_known_correspondence_new_omitted_split(seq, evidence):
+    va, vb = seq.views[0], seq.views[1]
+    ca, cb = counts(va.labels), counts(vb.labels)
+    both = covisible(va, vb)
+    common = sorted(g for g in ca if ca[g] >= MIN_PX and cb.get(g, 0) >= MIN_PX and both.get(g, 0) >= 60)
+    assert len(common) >= 6
+    props = [g for g in common if g >= 10]  # generator ids: props after room and furniture
+    omitted, new, split = props[0], props[1], props[2]
+    truth_a = np.where(va.labels == new, 0, va.labels)        # `new` only appears in B
+    truth_b = np.where(vb.labels == omitted, 0, vb.labels)    # `omitted` disappears in B
+    la, map_a = permute_labels(truth_a, seed=1)
+    lb, map_b = permute_labels(truth_b, seed=2)
+    inv_a = {g: l for l, g in map_a.items()}
+    inv_b = {g: l for l, g in map_b.items()}
+    extra = max(map_b) + 1
+    lb = split_region(lb, inv_b[split], extra)
+    map_b[extra] = split
+
+    m = map_two_views(va, la, vb, lb, evidence=evidence)
+    for i, j in m.pairs:  # nothing matched to a different object
+        assert map_a[i] == map_b[j], (i, j)
+    for g in common:
+        if g in (omitted, new):
+            continue
+        assert inv_b[g] in m.b_of(inv_a[g]), f"object {g} not matched"
+    assert sorted(m.b_of(inv_a[split])) == sorted([inv_b[split], extra])  # both halves of the split
+    assert inv_a[omitted] in m.omitted
+    assert inv_b[new] in m.new
+
+
+def test_table_over_six_views_meets_targets(seq, tmp_path):
+    truth = [v.labels for v in seq.views]
+    local = [permute_labels(t, seed=10 + i)[0] for i, t in enumerate(truth)]
+    table = build_region_table(seq.views, local, circular=True, evidence="geometric")
+    scores = mapping_scores(table, truth, local)
+    assert scores["unique_rate"] >= 0.95 and scores["purity"] >= 0.95, scores
+    # relabelled images agree with one consistent truth -> global map
+    pairs = set()
+    for v, (t, l) in enumerate(zip(truth, local)):
+        g = table.relabel(v, l)
+        big = {k for k, c in counts(t).items() if c >= MIN_PX}
+        sel = np.isin(t, list(big))
+        pairs |= set(map(tuple, np.unique(np.stack([t[sel], g[sel]], axis=1), axis=0)))
+    truth_to_g = {}
+    for t, g in pairs:
+        truth_to_g.setdefault(t, set()).add(g)
+    assert all(len(gs) == 1 and 0 not in gs for gs in truth_to_g.values()), truth_to_g
+    back = RegionTable.from_csv(table.to_csv(tmp_path / "region_table.csv"))
+    assert np.array_equal(back.table, table.table)
+
+
+def test_circular_cross_check_and_reappearing_object(seq):
+    truth = [v.labels for v in seq.views]
+    seen_all = [g for g in counts(truth[0]) if g >= 10 and all(counts(t).get(g, 0) >= MIN_PX for t in truth)]
+    x = seen_all[0]
+    # x hidden in views 1-4: only the last -> first cross-check links views 5 and 0
+    hidden = [np.where(t == x, 0, t) if 1 <= i <= 4 else t for i, t in enumerate(truth)]
+    local = [permute_labels(t, seed=20 + i)[0] for i, t in enumerate(hidden)]
+
+    def n_ids(table):
+        return len({table.global_of(v, int(np.bincount(local[v][truth[v] == x]).argmax())) for v in (0, 5)})
+
+    assert n_ids(build_region_table(seq.views, local, circular=True, evidence="geometric", nonadjacent=False)) == 1
+    assert n_ids(build_region_table(seq.views, local, circular=False, evidence="geometric", nonadjacent=False)) == 2
+    # x hidden in views 2-3 of an open sequence: found again by comparing non-adjacent views
+    hidden = [np.where(t == x, 0, t) if i in (2, 3) else t for i, t in enumerate(truth)]
+    local = [permute_labels(t, seed=30 + i)[0] for i, t in enumerate(hidden)]
+    table = build_region_table(seq.views, local, circular=False, evidence="geometric")
+    ids = {table.global_of(v, int(np.bincount(local[v][truth[v] == x]).argmax())) for v in (0, 1, 4, 5)}
+    assert len(ids) == 1 and 0 not in ids
+
+
+def test_bad_arguments_raise(seq):
+    v = seq.views[0]
+    with pytest.raises(ConfigError, match="evidence"):
+        map_two_views(v, v.labels, v, v.labels, evidence="colour")
+    with pytest.raises(ConfigError, match="label image"):
+        region_cues(v, v.labels[:10], "geometric")
+    with pytest.raises(ConfigError):
+        build_region_table(seq.views, [v.labels], circular=True)

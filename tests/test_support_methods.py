@@ -1,0 +1,105 @@
+"""The three support inference methods recover the support graphs of the hand-built scenes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from supportmap.datasets.errors import ConfigError
+from supportmap.datasets.native import read_sequence
+from supportmap.datasets.types import StructureClass, SupportRelation, SupportType
+from supportmap.inference.hierarchical import hierarchical_support
+from supportmap.inference.regions import compute_regions
+from supportmap.inference.structure import load_model
+from supportmap.inference.support import infer_support, infer_support_calls, infer_view_support
+
+SCENES = ("stack3", "plate_on_two_boxes", "leaning_book", "basket_two_bottles")
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory) -> dict:
+    """The four hand-built scenes (one frontal view each), read back with their regions."""
+    from supportmap.datasets.synthetic import hand_built
+
+    root = tmp_path_factory.mktemp("handbuilt")
+    out = {}
+    for name in SCENES:
+        seq = read_sequence(hand_built(name, root / name, n_views=1))
+        view = seq.views[0]
+        out[name] = (seq, view, compute_regions(view, view.labels))
+    return out
+
+
+def prop_truth(seq) -> set[tuple[int, int, int]]:
+    """Ground-truth triplets whose supported object is a prop."""
+    props = {o.id for o in seq.annotations.objects if o.cls == StructureClass.PROP}
+    return {tuple(r.as_triplet()) for r in seq.annotations.support if r.supported in props}
+
+
+def prop_relations(rels: list[SupportRelation], seq) -> set[tuple[int, int, int]]:
+    """Predicted triplets of the props."""
+    props = {o.id for o in seq.annotations.objects if o.cls == StructureClass.PROP}
+    return {tuple(r.as_triplet()) for r in rels if r.supported in props}
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_rules_recover_hand_built_graph(scenes, name):
+    seq, view, _ = scenes[name]
+    vs = infer_view_support(view, view.labels, method="rules")
+    assert prop_relations(vs.relations, seq) == prop_truth(seq)
+    # Procedure 2: the table (furniture) stands on the visible floor
+    assert SupportRelation(4, 1, SupportType.BELOW) in vs.relations
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_hierarchical_all_pairs_recovers_hand_built_graph(scenes, name):
+    seq, view, regions = scenes[name]
+    classes = {o.id: o.cls for o in seq.annotations.objects if o.id in regions}
+    rels, calls = infer_support_calls(regions, classes, "hierarchical")
+    assert prop_relations(rels, seq) == prop_truth(seq)
+    n_props = sum(c == StructureClass.PROP for c in classes.values())
+    assert calls == n_props * (len(regions) - 1)
+
+
+@pytest.mark.parametrize("name", SCENES)
+def test_map_picks_one_true_supporter_per_region(scenes, name):
+    seq, view, regions = scenes[name]
+    classes = {o.id: o.cls for o in seq.annotations.objects if o.id in regions}
+    rels = infer_support(regions, classes, "map")
+    truth = prop_truth(seq)
+    props = {a for a, _, _ in truth}
+    got = prop_relations(rels, seq)
+    assert {a for a, _, _ in got} == props and len(got) == len(props)  # one supporter each
+    assert got <= truth
+
+
+def test_hierarchical_breadth_first_from_target(scenes):
+    seq, view, regions = scenes["stack3"]
+    classes = {o.id: o.cls for o in seq.annotations.objects if o.id in regions}
+    rels, calls = hierarchical_support(regions, classes, 10, load_model("support_mlp"))
+    assert set(rels) == {SupportRelation(11, 10, SupportType.BELOW), SupportRelation(12, 11, SupportType.BELOW)}
+    # 10 vs {11, 12}; 11 vs {12} (its parent 10 excluded); 12 vs {} (parent 11, grandparent 10)
+    assert calls == 3
+
+
+def test_hierarchical_finds_contents_of_basket(scenes):
+    seq, view, regions = scenes["basket_two_bottles"]
+    classes = {o.id: o.cls for o in seq.annotations.objects if o.id in regions}
+    rels = infer_support(regions, classes, "hierarchical", target=10)
+    assert set(rels) == {SupportRelation(11, 10, SupportType.CONTAINMENT),
+                         SupportRelation(12, 10, SupportType.CONTAINMENT)}
+
+
+def test_unknown_method_is_a_config_error(scenes):
+    _, _, regions = scenes["stack3"]
+    with pytest.raises(ConfigError, match="unknown support inference method"):
+        infer_support(regions, {i: StructureClass.PROP for i in regions}, "magic")
+
+
+def test_view_support_without_pose_uses_dominant_plane(scenes):
+    seq, view, _ = scenes["stack3"]
+    up = view.pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    no_pose = type(view)(view.color, view.depth, view.intrinsics, None, None, view.name)
+    vs = infer_view_support(no_pose, view.labels, method="rules", up=up)
+    assert prop_relations(vs.relations, seq) == prop_truth(seq)
+    assert vs.classes[1] == StructureClass.FLOOR and vs.classes[4] == StructureClass.FURNITURE

@@ -1,0 +1,177 @@
+"""Registration benchmark: supportmap's backends vs Open3D's RGB-D odometry and multiway-registration recipes.
+
+Runs on the first 12 and all 40 7-Scenes kitchen frames, the TUM fr1/xyz pair and
+(optionally) generated 10-view circular scenes, and prints markdown tables.
+
+    .venv/bin/python tools/bench_registration.py [--frames 12,40] [--colmap] [--synthetic 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+from supportmap.registration import register_sequence
+from supportmap.registration.metrics import ate_rmse, pose_errors, rotation_angle_deg, rpe
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+reg = o3d.pipelines.registration
+
+
+def _intr(view) -> o3d.camera.PinholeCameraIntrinsic:
+    k = view.intrinsics
+    return o3d.camera.PinholeCameraIntrinsic(k.width, k.height, k.fx, k.fy, k.cx, k.cy)
+
+
+def _rgbd(view) -> o3d.geometry.RGBDImage:
+    return o3d.geometry.RGBDImage.create_from_color_and_depth(
+        o3d.geometry.Image(np.ascontiguousarray(view.color)), o3d.geometry.Image(view.depth.astype(np.float32)),
+        depth_scale=1.0, depth_trunc=4.0, convert_rgb_to_intensity=True)
+
+
+def open3d_odometry(views) -> list[np.ndarray]:
+    """Open3D chained RGB-D odometry, hybrid (photometric + geometric) term."""
+    poses = [np.eye(4)]
+    imgs = [_rgbd(v) for v in views]
+    for a in range(len(views) - 1):
+        ok, t, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
+            imgs[a + 1], imgs[a], _intr(views[a]), np.eye(4),
+            o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm(), o3d.pipelines.odometry.OdometryOption())
+        poses.append(poses[-1] @ (t if ok else np.eye(4)))
+    return poses
+
+
+def open3d_multiway(views, voxel: float = 0.05, seed: int = 0) -> list[np.ndarray]:
+    """Open3D's multiway-registration recipe: FPFH + RANSAC, point-to-plane ICP, pose graph with a loop edge."""
+    o3d.utility.random.seed(seed)
+    pcs = []
+    for v in views:
+        pc = o3d.geometry.PointCloud.create_from_rgbd_image(_rgbd(v), _intr(v)).voxel_down_sample(voxel / 5)
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel / 5 * 2, max_nn=30))
+        down = pc.voxel_down_sample(voxel)
+        down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel * 2, max_nn=30))
+        feat = reg.compute_fpfh_feature(down, o3d.geometry.KDTreeSearchParamHybrid(radius=voxel * 5, max_nn=100))
+        pcs.append((pc, down, feat))
+    n = len(views)
+    edges = [(a, a + 1) for a in range(n - 1)] + [(n - 1, 0)]
+    graph = reg.PoseGraph()
+    odo = np.eye(4)
+    graph.nodes.append(reg.PoseGraphNode(odo))
+    for s, t in edges:  # register source s onto target t
+        (ps, ds, fs), (pt, dt, ft) = pcs[s], pcs[t]
+        g = reg.registration_ransac_based_on_feature_matching(
+            ds, dt, fs, ft, True, 1.5 * voxel, reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel)],
+            reg.RANSACConvergenceCriteria(100000, 0.999))
+        fine = voxel / 5
+        icp = reg.registration_icp(ps, pt, 1.5 * fine, g.transformation, reg.TransformationEstimationPointToPlane())
+        info = reg.get_information_matrix_from_point_clouds(ps, pt, 1.5 * fine, icp.transformation)
+        if t == s + 1:
+            odo = icp.transformation @ odo
+            graph.nodes.append(reg.PoseGraphNode(np.linalg.inv(odo)))
+        graph.edges.append(reg.PoseGraphEdge(s, t, icp.transformation, info, uncertain=t != s + 1))
+    reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
+                            reg.GlobalOptimizationConvergenceCriteria(),
+                            reg.GlobalOptimizationOption(max_correspondence_distance=1.5 * voxel / 5,
+                                                         edge_prune_threshold=0.25, reference_node=0))
+    return [np.asarray(nd.pose) for nd in graph.nodes]
+
+
+def row(name: str, poses, gt, seconds: float) -> str:
+    rd, rt = rpe(poses, gt)
+    lost = sum(p is None for p in poses)
+    return (f"| {name} | {100 * ate_rmse(poses, gt):.1f} | {rd:.2f} / {100 * rt:.1f} | {seconds:.2f} | {lost} |")
+
+
+def timed(fn, *a, **kw):
+    t = time.perf_counter()
+    out = fn(*a, **kw)
+    return out, time.perf_counter() - t
+
+
+def bench_kitchen(n: int, colmap: bool) -> None:
+    from supportmap.datasets.loaders.sevenscenes import load_sevenscenes
+
+    views = load_sevenscenes(DATA / "sevenscenes-kitchen", max_views=n).views
+    gt = [v.pose for v in views]
+    print(f"\n### 7-Scenes kitchen, first {n} frames\n")
+    print("| method | ATE cm | RPE deg / cm | seconds | lost views |\n|---|---|---|---|---|")
+    ours, s_ours = timed(register_sequence, views, False)
+    print(row("supportmap sift-icp", ours.poses, gt, s_ours))
+    kiss, s = timed(register_sequence, views, False, "kiss-icp")
+    print(row("supportmap kiss-icp", kiss.poses, gt, s))
+    if colmap:
+        cm, s = timed(register_sequence, views, False, "colmap")
+        print(row("supportmap colmap (pycolmap SfM, depth scale)", cm.poses, gt, s))
+    odo, s_odo = timed(open3d_odometry, views)
+    print(row("Open3D RGB-D odometry (hybrid)", odo, gt, s_odo))
+    mw, s_mw = timed(open3d_multiway, views)
+    print(row("Open3D multiway (FPFH+RANSAC, ICP, pose graph)", mw, gt, s_mw))
+    print(f"\nsift-icp vs odometry: ATE x{ate_rmse(odo, gt) / ate_rmse(ours.poses, gt):.1f} lower, "
+          f"{s_odo / s_ours:.1f}x the speed; vs multiway: ATE x{ate_rmse(mw, gt) / ate_rmse(ours.poses, gt):.1f} "
+          f"lower, {s_mw / s_ours:.1f}x the speed. sift-icp stages: "
+          + ", ".join(f"{k} {v:.2f}" for k, v in ours.seconds.items()))
+
+
+def bench_tum() -> None:
+    from supportmap.datasets.loaders.tum import load_tum
+
+    seq = load_tum(DATA / "tum-fr1-xyz-pair")
+    truth = np.linalg.inv(seq.views[0].pose) @ seq.views[1].pose
+    print("\n### TUM fr1/xyz pair: relative motion vs motion capture\n")
+    print("| method | translation error mm | rotation error deg | seconds |\n|---|---|---|---|")
+    for name in ("sift-icp", "kiss-icp"):
+        res, s = timed(register_sequence, seq.views, False, name, gravity=False)
+        e = np.linalg.inv(truth) @ (np.linalg.inv(res.poses[0]) @ res.poses[1])
+        print(f"| supportmap {name} | {1000 * np.linalg.norm(e[:3, 3]):.1f} | "
+              f"{rotation_angle_deg(e[:3, :3]):.2f} | {s:.2f} |")
+    odo, s = timed(open3d_odometry, seq.views)
+    e = np.linalg.inv(truth) @ odo[1]
+    print(f"| Open3D RGB-D odometry (hybrid) | {1000 * np.linalg.norm(e[:3, 3]):.1f} | "
+          f"{rotation_angle_deg(e[:3, :3]):.2f} | {s:.2f} |")
+
+
+def bench_synthetic(n_scenes: int, n_views: int = 10) -> None:
+    from supportmap.datasets.native import read_sequence
+    from supportmap.datasets.synthetic import generate_sequence
+
+    print(f"\n### Synthetic circular scenes ({n_scenes} scenes x {n_views} views)\n")
+    print("| backend | median rot deg | median trans mm | scenes with no view lost | mean seconds |\n|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        seqs = [read_sequence(generate_sequence(Path(tmp) / f"s{k}", seed=100 + k, n_views=n_views))
+                for k in range(n_scenes)]
+        for name in ("sift-icp", "kiss-icp"):
+            rots, trans, complete, secs = [], [], 0, []
+            for seq in seqs:
+                res, s = timed(register_sequence, seq.views, seq.circular, name)
+                r, t = pose_errors(res.poses, [v.pose for v in seq.views])
+                rots += list(r)
+                trans += list(t)
+                complete += not res.failed_views
+                secs.append(s)
+            print(f"| {name} | {np.median(rots):.2f} | {1000 * np.median(trans):.1f} | "
+                  f"{100 * complete / n_scenes:.0f} % | {np.mean(secs):.2f} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", default="12,40", help="comma-separated numbers of 7-Scenes frames")
+    ap.add_argument("--colmap", action="store_true", help="also run the pycolmap backend (slow)")
+    ap.add_argument("--synthetic", type=int, default=0, help="number of generated 10-view scenes")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.ERROR)
+    for n in (int(x) for x in args.frames.split(",") if x):
+        bench_kitchen(n, args.colmap)
+    bench_tum()
+    if args.synthetic:
+        bench_synthetic(args.synthetic)
+
+
+if __name__ == "__main__":
+    main()
