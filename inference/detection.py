@@ -50,13 +50,25 @@ def _gray(img: np.ndarray) -> np.ndarray:
     return img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
 
 
-def sift_features(image: np.ndarray, n_features: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """SIFT keypoint positions (N x 2, u v) and descriptors (N x 128 float32) of an RGB or grey image."""
-    sift = cv2.SIFT_create(nfeatures=n_features)
-    kps, desc = sift.detectAndCompute(_gray(image), None)
+def sift_features(image: np.ndarray, n_features: int = 0, contrast: float = 0.04,
+                  upscale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT keypoint positions (N x 2, u v, in ``image`` pixels) and descriptors (N x 128 float32).
+
+    ``contrast`` is SIFT's contrast threshold (Lowe's 0.04 in OpenCV units; lower finds
+    more keypoints on weakly textured surfaces); ``upscale`` enlarges the image first
+    so that small objects yield keypoints.
+    """
+    sift = cv2.SIFT_create(nfeatures=n_features, contrastThreshold=contrast)
+    gray = _gray(image)
+    if upscale != 1.0:
+        gray = cv2.resize(gray, None, fx=upscale, fy=upscale, interpolation=cv2.INTER_LINEAR)
+    kps, desc = sift.detectAndCompute(gray, None)
     if desc is None:
         return np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32)
-    return np.array([k.pt for k in kps], np.float32), desc.astype(np.float32)
+    pts = np.array([k.pt for k in kps], np.float32)
+    if upscale != 1.0:
+        pts = (pts + 0.5) / upscale - 0.5
+    return pts, desc.astype(np.float32)
 
 
 def match_template(t_pts: np.ndarray, t_desc: np.ndarray, v_pts: np.ndarray, v_desc: np.ndarray,
@@ -139,7 +151,8 @@ def merge_inlier_segments(labels: np.ndarray, inliers: np.ndarray, th_contri: fl
 
 def detect_target(view: View, labels: np.ndarray, templates: list[np.ndarray], th_contri: float = 0.1,
                   th_inliers: int = 10, th_distance: float = 100.0, *, ratio: float = 0.75,
-                  geometry: str = "homography", ransac_px: float = 5.0, seed: int = 0) -> Detection:
+                  geometry: str = "homography", ransac_px: float = 5.0, contrast: float = 0.04,
+                  upscale: float = 1.0, seed: int = 0) -> Detection:
     """Detect the object of ``templates`` in ``view`` over the segmentation ``labels`` (Procedure 1).
 
     Every template is tried; the one whose merged region keeps the most inliers wins.
@@ -147,10 +160,10 @@ def detect_target(view: View, labels: np.ndarray, templates: list[np.ndarray], t
     """
     if labels.shape != view.shape:
         raise DataFormatError(view.name or "view", f"labels {labels.shape} do not match the view {view.shape}")
-    v_pts, v_desc = sift_features(view.color)
+    v_pts, v_desc = sift_features(view.color, contrast=contrast, upscale=upscale)
     best = Detection(False)
     for i, tpl in enumerate(templates):
-        t_pts, t_desc = sift_features(tpl)
+        t_pts, t_desc = sift_features(tpl, contrast=contrast)
         inl = match_template(t_pts, t_desc, v_pts, v_desc, ratio=ratio, geometry=geometry,
                              ransac_px=ransac_px, seed=seed)
         det = merge_inlier_segments(labels, inl, th_contri, th_inliers, th_distance)

@@ -184,7 +184,7 @@ def height_difference(a: Region, b: Region) -> float:
     return float(a.centroid[2] - b.centroid[2])
 
 
-def vertical_gap(a: Region, b: Region, *, reach: float = 0.03) -> float:
+def vertical_gap(a: Region, b: Region, *, reach: float = 0.03, max_points: int = 600) -> float:
     """a's bottom minus b's top next to a (b's points within ``reach`` horizontally of a), metres.
 
     reach: 3 cm, a couple of Kinect pixels at 2 m plus the hidden strip under a's edge.
@@ -192,8 +192,9 @@ def vertical_gap(a: Region, b: Region, *, reach: float = 0.03) -> float:
     tree = a.extra.get("kd_xy")
     if tree is None:
         tree = a.extra["kd_xy"] = cKDTree(a.points[:, :2])
-    dist, _ = tree.query(b.points[:, :2], k=1, distance_upper_bound=reach)
-    near = b.points[np.isfinite(dist), 2]
+    pts = b.points[:: max(1, len(b.points) // max_points)]
+    dist, _ = tree.query(pts[:, :2], k=1, distance_upper_bound=reach)
+    near = pts[np.isfinite(dist), 2]
     top = np.percentile(near, 95) if len(near) >= 3 else b.z_max
     return float(a.z_min - top)
 

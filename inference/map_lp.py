@@ -46,8 +46,9 @@ def prior_energy(ci: int, cj: int, t: int, *, penalty: float = 6.0) -> float:
 
 
 def map_support(regions: dict[int, Region], classes: dict[int, StructureClass], model: dict, *,
-                class_prob: np.ndarray | None = None, max_candidates: int = 6,
-                floor_present: bool | None = None) -> tuple[list[SupportRelation], dict[int, StructureClass]]:
+                class_prob: np.ndarray | None = None, max_candidates: int = 5,
+                floor_present: bool | None = None,
+                integral: bool = False) -> tuple[list[SupportRelation], dict[int, StructureClass]]:
     """MAP supporter, type and class of every region; returns relations (local ids) and classes.
 
     class_prob: P(M_i) rows in sorted-id order (CLASSES columns); one-hot of ``classes`` when None.
@@ -73,7 +74,9 @@ def map_support(regions: dict[int, Region], classes: dict[int, StructureClass], 
     for i in ids:
         cands = [j for j in ids if j != i] + ([] if floor_present else [FLOOR])
         prob = pair_probabilities(regions, [(i, j) for j in cands], model)
-        keep = np.argsort(prob[:, NOT_RELATED], kind="stable")[:max_candidates]
+        keep = list(np.argsort(prob[:, NOT_RELATED], kind="stable")[:max_candidates])
+        keep += [k for k, j in enumerate(cands) if (j == FLOOR or classes.get(j) == StructureClass.FLOOR)
+                 and k not in keep]  # the floor can always hold structure and furniture
         for k in keep:
             for t in (1, 2, 3):
                 options.append((pos[i], cands[k], t, -np.log(max(prob[k, t], 1e-6))))

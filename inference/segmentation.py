@@ -292,7 +292,7 @@ def _default_model() -> dict | None:
 
 
 def _grid(view: View, up: np.ndarray | None, factor: int, seed: int, plane_params: dict, edge_params: dict,
-          min_segment: int, chroma: float | None = 14.0) -> dict:
+          min_segment: int, chroma: float = 14.0) -> dict:
     """Half-resolution geometry, planes and over-segmentation of ``view``."""
     depth, color, pts = half_resolution(view, factor)
     normals, ok = grid_normals(pts, depth)
@@ -310,15 +310,16 @@ def _grid(view: View, up: np.ndarray | None, factor: int, seed: int, plane_param
 
 def segment_view(view: View, up: np.ndarray | None = None, model: dict | None = None, *,
                  factor: int = 2, seed: int = 0, merge_threshold: float = 0.5, merge_rounds: int = 3,
-                 min_pixels: int = 200, min_segment: int = 15, plane_params: dict | None = None,
-                 edge_params: dict | None = None) -> np.ndarray:
+                 min_pixels: int = 200, min_segment: int = 4, chroma: float = 14.0,
+                 plane_params: dict | None = None, edge_params: dict | None = None) -> np.ndarray:
     """Int32 label image of ``view``: 0 = no depth, regions 1..n in raster order of first pixel.
 
     ``up`` is gravity's opposite in the camera frame (optional); ``model`` a merge
-    model (default: the shipped one). ``min_pixels`` (full resolution) is the smallest
+    model (default: the shipped one; ``{}`` = no merging). ``min_segment`` (half-resolution
+    cells) is the smallest over-segment kept, ``chroma`` the colour-edge threshold (0 = off). ``min_pixels`` (full resolution) is the smallest
     region kept; smaller ones join their nearest neighbour.
     """
-    g = _grid(view, up, factor, seed, plane_params or {}, edge_params or {}, min_segment)
+    g = _grid(view, up, factor, seed, plane_params or {}, edge_params or {}, min_segment, chroma)
     seg = g["seg"]
     model = model if model is not None else _default_model()
     if model:
@@ -372,7 +373,7 @@ def regions_from_labels(labels: np.ndarray, min_pixels: int = 200) -> tuple[np.n
 # ---------------------------------------------------------------- training the merge step
 
 def merge_training_pairs(view: View, up: np.ndarray | None = None, *, factor: int = 2, seed: int = 0,
-                         min_segment: int = 15, purity: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
+                         min_segment: int = 4, purity: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
     """Pair features and same-object labels of one labelled view (over-segmentation and oracle-merged)."""
     if view.labels is None:
         raise DataFormatError(view.name or "view", "has no label image; cannot train the merge step")
@@ -406,7 +407,8 @@ def merge_training_pairs(view: View, up: np.ndarray | None = None, *, factor: in
     return np.concatenate(Xs), np.concatenate(ys)
 
 
-def train_merge_model(sequences: list[Sequence], seed: int = 0, max_views: int | None = None) -> dict[str, np.ndarray]:
+def train_merge_model(sequences: list[Sequence], seed: int = 0, max_views: int | None = None,
+                      dull_colors: bool = True) -> dict[str, np.ndarray]:
     """Train the merge classifier on labelled views of ``sequences`` (deterministic for a seed)."""
     Xs, ys = [], []
     for seq in sequences:
@@ -419,19 +421,23 @@ def train_merge_model(sequences: list[Sequence], seed: int = 0, max_views: int |
             ys.append(y)
     if not Xs:
         raise NotBuiltError("no labelled views to train the merge classifier on")
-    return fit_merge_classifier(np.concatenate(Xs), np.concatenate(ys), seed=seed)
+    return fit_merge_classifier(np.concatenate(Xs), np.concatenate(ys), seed=seed, dull_colors=dull_colors)
 
 
 # ---------------------------------------------------------------- accuracy
 
-def best_overlap(pred: np.ndarray, truth: np.ndarray, min_pixels: int = 0) -> tuple[float, float, dict[int, float]]:
+def best_overlap(pred: np.ndarray, truth: np.ndarray, min_pixels: int = 0,
+                 valid: np.ndarray | None = None) -> tuple[float, float, dict[int, float]]:
     """Average best overlap of Hoiem et al. (thesis 3.3.1): per ground-truth region, the best IoU
     over predicted regions; returns (unweighted mean, pixel-weighted mean, {truth id: best IoU}).
 
     Ground-truth regions under ``min_pixels`` pixels are left out; predicted label 0 never matches.
+    With ``valid`` (e.g. ``view.valid``) only those pixels count: regions are defined where depth is.
     """
     pred = np.asarray(pred, np.int64).ravel()
     truth = np.asarray(truth, np.int64).ravel()
+    if valid is not None:
+        truth = np.where(np.asarray(valid).ravel(), truth, 0)
     if pred.shape != truth.shape:
         raise DataFormatError("labels", f"prediction and truth differ in size ({pred.size} vs {truth.size})")
     pa = np.bincount(pred)

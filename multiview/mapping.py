@@ -93,14 +93,14 @@ def region_neighbours(labels: np.ndarray) -> set[tuple[int, int]]:
 
 
 def region_cues(view: View, labels: np.ndarray, evidence: str = DEFAULT_EVIDENCE, voxel_size: float = 0.02,
-                stride: int = 2, n_features: int = 1500, features: ViewFeatures | None = None) -> RegionCues:
+                stride: int = 3, n_features: int = 1500, features: ViewFeatures | None = None) -> RegionCues:
     """Per-view cache: SIFT keypoints with their region, world voxels with their region, neighbours."""
     _check_evidence(evidence)
     labels = np.asarray(labels).astype(np.int32)
     if labels.shape != view.depth.shape:
         raise ConfigError(f"view {view.name!r}: label image {labels.shape} does not match depth {view.depth.shape}")
     ids = np.nonzero(np.bincount(labels.ravel()))[0] if labels.size else np.zeros(0, int)
-    small = labels[::stride, ::stride]  # every other pixel: ~1 cm apart at 1 m, well under the voxel
+    small = labels[::stride, ::stride]  # every third pixel: ~6 mm apart at 1 m, under the 2 cm voxel
     cues = RegionCues(labels=labels, ids=ids[ids > 0], pose=view.pose, neighbours=region_neighbours(small))
     if evidence in ("sift", "both"):
         f = features if features is not None else extract_features(view, n_features=n_features)
@@ -226,11 +226,11 @@ def map_two_views(view_a: View | RegionCues, labels_a: np.ndarray | None, view_b
                   labels_b: np.ndarray | None, evidence: str = DEFAULT_EVIDENCE, min_matches: int = 4,
                   min_points: int = 10, min_share: float = 0.5, ratio: float = 0.75,
                   inlier_threshold: float = 0.03, depth_tolerance: float = 0.02, behind: float = 0.0,
-                  voxel_size: float = 0.02, seed: int = 0) -> RegionMatch:
+                  split_share: float = 0.8, voxel_size: float = 0.02, seed: int = 0) -> RegionMatch:
     """Region correspondence between views A and B (thesis 4.3.1); views may be given as cached RegionCues.
 
     min_matches: SIFT matches a region needs before it speaks (thesis: "empirically chosen");
-    min_points: co-visible 3D points a region needs (10 of every-other pixel ~ a 2x2 cm patch at 1 m);
+    min_points: co-visible 3D points a region needs (10 of every third pixel ~ a 2x2 cm patch at 1 m);
     min_share: fraction of a region's evidence that must land in one region of the other view (a majority);
     depth_tolerance: depth agreement for co-visibility (2 cm ~ Kinect noise at 1.5 m);
     behind: a point this far behind the other view's surface still votes for the region seen there
@@ -250,13 +250,17 @@ def map_two_views(view_a: View | RegionCues, labels_a: np.ndarray | None, view_b
         mats_ba.append((projective_counts(b, a, depth_tolerance, behind), min_points))
     a2b = _direction(mats_ab, a.ids, b.ids, min_share)
     b2a = _direction(mats_ba, b.ids, a.ids, min_share)
-    return reconcile(a2b, b2a, a.ids, b.ids, a.neighbours, b.neighbours)
+    return reconcile(a2b, b2a, a.ids, b.ids, a.neighbours, b.neighbours, split_share)
 
 
 def reconcile(a2b: dict[int, tuple[int, float]], b2a: dict[int, tuple[int, float]], ids_a: np.ndarray,
               ids_b: np.ndarray, neighbours_a: set[tuple[int, int]],
-              neighbours_b: set[tuple[int, int]]) -> RegionMatch:
-    """Combine match_{A->B} and match_{B->A} into match_AB by the rules of thesis 4.3.1."""
+              neighbours_b: set[tuple[int, int]], split_share: float = 0.8) -> RegionMatch:
+    """Combine match_{A->B} and match_{B->A} into match_AB by the rules of thesis 4.3.1.
+
+    Two touching regions are merged as one split object only when the evidence of the
+    merged one is clear (share >= ``split_share``; 0.8 kept a half-hidden neighbour out).
+    """
     pairs: dict[tuple[int, int], float] = {}
     notes: list[str] = []
     for i, (j, s) in a2b.items():  # mutual matches are the robust ones
@@ -270,7 +274,7 @@ def reconcile(a2b: dict[int, tuple[int, float]], b2a: dict[int, tuple[int, float
         k = b2a.get(j, (None, 0.0))[0]
         if k is None:  # B is silent about j: trust A -> B
             pairs[(i, j)] = s
-        elif tuple(sorted((i, k))) in neighbours_a and a2b.get(k, (j,))[0] == j:
+        elif tuple(sorted((i, k))) in neighbours_a and a2b.get(k, (j,))[0] == j and s >= split_share:
             # i and k touch and both point to j: one object split in A, merge
             pairs[(i, j)] = s
             notes.append(f"regions {i} and {k} of A merged (both map to {j} of B)")
@@ -289,7 +293,7 @@ def reconcile(a2b: dict[int, tuple[int, float]], b2a: dict[int, tuple[int, float
             continue
         others = [k] if k is not None else [jj for ii, jj in pairs if ii == i]
         others = [o for o in others if b2a.get(o, (i,))[0] == i]  # the partner must point to i as well
-        if any(tuple(sorted((j, o))) in neighbours_b for o in others):  # one object split in B: merge
+        if s >= split_share and any(tuple(sorted((j, o))) in neighbours_b for o in others):  # split in B
             pairs[(i, j)] = s
             notes.append(f"region {j} of B merged with {others} (all map to {i} of A)")
     pa = {i for i, _ in pairs}

@@ -258,15 +258,21 @@ def _merge_reappearing(comps: _Components, cues: list, notes: list[str], max_gap
 def build_region_table(views: list[View], labels: list[np.ndarray], circular: bool = False,
                        evidence: str = DEFAULT_EVIDENCE, poses: list[np.ndarray | None] | None = None,
                        nonadjacent: bool = True, min_overlap: float = 0.5, max_gap: float = 0.08,
-                       voxel_size: float = 0.02,
-                       features: list | None = None, **params) -> RegionTable:
+                       voxel_size: float = 0.02, min_matches: int = 4, min_points: int = 10,
+                       min_share: float = 0.5, depth_tolerance: float = 0.02, split_share: float = 0.8,
+                       seed: int = 0, features: list | None = None, **params) -> RegionTable:
     """Build T_R over N views (thesis 4.3.2) from each view's local label image.
 
-    ``poses`` (camera-to-world) override the views' own; ``min_overlap``: shared-voxel fraction of
-    the smaller region for joining regions of non-adjacent views (a majority: 0.5); ``max_gap``:
-    3D gap (10th percentile of nearest-neighbour distances) under which a reappearing region joins one that left (8 cm: opposite faces of a small prop);
-    ``params`` go to ``map_two_views``.
+    ``poses`` (camera-to-world) override the views' own. Pairs of views are matched by
+    ``map_two_views`` (min_matches, min_points, min_share, depth_tolerance, split_share and
+    ``params`` are its thresholds). With poses, ``nonadjacent`` also joins columns of regions
+    from views that are not neighbours: ``min_overlap`` is the shared-voxel fraction of the
+    smaller region (a majority: 0.5); ``max_gap`` the 3D gap (10th percentile of
+    nearest-neighbour distances) under which a region that reappears joins one that left
+    (8 cm: opposite faces of a small prop). ``features``: per-view SIFT features to reuse.
     """
+    params = dict(params, min_matches=min_matches, min_points=min_points, min_share=min_share,
+                  depth_tolerance=depth_tolerance, split_share=split_share, seed=seed)
     if len(views) != len(labels):
         raise ConfigError(f"{len(views)} views but {len(labels)} label images")
     if poses is not None:

@@ -60,7 +60,7 @@ def estimate_gravity(cloud: o3d.geometry.PointCloud, poses: list[np.ndarray | No
     for _ in range(max_planes):
         if len(rest.points) < min_points:
             break
-        plane, idx = rest.segment_plane(distance_threshold, 3, 500)
+        plane, idx = rest.segment_plane(distance_threshold, 3, 300)
         if len(idx) < min_points:
             break
         n, d = fit_plane(np.asarray(rest.points)[idx])

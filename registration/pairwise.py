@@ -110,6 +110,32 @@ def free_space_violation(view: View, points: np.ndarray, margin: float = 0.03) -
     return float(np.mean(zz[seen] < d[seen] - margin)), n
 
 
+def overlap_fraction(view: View, points: np.ndarray, margin: float = 0.03) -> float:
+    """Fraction of ``points`` (Nx3, in ``view``'s camera frame) that land within ``margin`` of its depth reading."""
+    if len(points) == 0:
+        return 0.0
+    k = view.intrinsics
+    z = points[:, 2]
+    zs = np.where(z > 1e-6, z, 1.0)
+    u = np.rint(points[:, 0] * k.fx / zs + k.cx).astype(int)
+    v = np.rint(points[:, 1] * k.fy / zs + k.cy).astype(int)
+    h, w = view.depth.shape
+    inside = (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    d = view.depth[v[inside], u[inside]]
+    return float(np.sum((d > 0) & (np.abs(z[inside] - d) < margin)) / len(points))
+
+
+def register_pair_from_poses(i: int, j: int, ci: o3d.geometry.PointCloud, cj: o3d.geometry.PointCloud,
+                             init: np.ndarray, view_i: View | None = None, voxel_size: float = 0.01,
+                             min_fitness: float = 0.2, colored_icp: bool = False, max_violation: float = 0.15,
+                             icp_stages: tuple[float, ...] = (4.0, 1.5), icp_backend: str = "open3d",
+                             **_unused: object) -> PairReport:
+    """An extra pose-graph edge between overlapping views: ICP started from the current pose estimate."""
+    report = PairReport(i, j, method="overlap-icp")
+    return _finish(report, ci, cj, init, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages, view_i,
+                   max_violation)
+
+
 def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
                voxel_size: float = 0.01, colored: bool = False, iterations: int = 30,
                stages: tuple[float, ...] = (4.0, 1.5)) -> reg.RegistrationResult:

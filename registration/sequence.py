@@ -14,8 +14,8 @@ from supportmap.datasets.types import View
 from supportmap.registration.features import extract_all
 from supportmap.registration.fusion import fuse_map
 from supportmap.registration.gravity import estimate_gravity
-from supportmap.registration.pairwise import (PairReport, icp_source, register_pair, register_pair_global,
-                                              view_cloud)
+from supportmap.registration.pairwise import (PairReport, icp_source, overlap_fraction, register_pair,
+                                              register_pair_from_poses, register_pair_global, view_cloud)
 from supportmap.registration.posegraph import connected_views, optimise_pose_graph
 
 log = logging.getLogger(__name__)
@@ -44,6 +44,14 @@ class RegistrationResult:
                 "pairs": [p.as_json() for p in self.pairs]}
 
 
+def _map(fn, items: list, workers: int) -> list:
+    """``[fn(x) for x in items]``, on ``workers`` threads when more than one (Open3D and OpenCV release the GIL)."""
+    if workers <= 1 or len(items) <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(fn, items))
+
+
 def candidate_pairs(n: int, circular: bool, extra_edges: int = 1) -> list[tuple[int, int]]:
     """Adjacent pairs, pairs up to ``extra_edges`` further apart, and the loop closure last -> first."""
     pairs = [(i, i + 1) for i in range(n - 1)]
@@ -56,6 +64,30 @@ def candidate_pairs(n: int, circular: bool, extra_edges: int = 1) -> list[tuple[
     return list(dict.fromkeys(pairs))
 
 
+def overlap_candidates(views: list[View], clouds: list, poses: dict[int, np.ndarray], done: set[tuple[int, int]],
+                       per_view: int = 2, min_overlap: float = 0.3, sample: int = 300) -> list[tuple[int, int]]:
+    """Non-adjacent view pairs whose clouds overlap by at least ``min_overlap`` under ``poses``, best first.
+
+    Each view j gets at most ``per_view`` partners i < j - 1.
+    """
+    pts = {}
+    for b in poses:
+        p = np.asarray(clouds[b].points)
+        pts[b] = p[:: max(1, len(p) // sample)]
+    chosen = []
+    for b in sorted(poses):
+        scored = []
+        for a in sorted(poses):
+            if a >= b - 1 or (a, b) in done or (b, a) in done:
+                continue
+            rel = np.linalg.inv(poses[a]) @ poses[b]
+            f = overlap_fraction(views[a], pts[b] @ rel[:3, :3].T + rel[:3, 3])
+            if f >= min_overlap:
+                scored.append((f, a))
+        chosen += [(a, b) for f, a in sorted(scored, reverse=True)[:per_view]]
+    return chosen
+
+
 def register_sequence(views: list[View], circular: bool, backend: str = "sift-icp", *,
                       voxel_size: float = 0.01, sift_features: int = 1500, sift_scale: float = 0.5,
                       ratio_test: float = 0.75, ransac_iterations: int = 1000, ransac_threshold: float = 0.02,
@@ -63,7 +95,8 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                       relaxed_ratio_test: float = 0.9,
                       colored_icp: bool = False,
                       cloud_stride: int = 4, icp_points: int = 3000, max_depth: float = 4.0,
-                      icp_stages: tuple[float, ...] = (4.0, 1.5), extra_edges: int = 0,
+                      icp_stages: tuple[float, ...] = (4.0, 1.5), extra_edges: int = 0, overlap_edges: int = 2,
+                      min_overlap: float = 0.3,
                       global_fallback: bool = True, colmap_fallback: bool = False, gravity: bool = True,
                       gravity_voxel_size: float = 0.04, workers: int = 2, seed: int = 0) -> RegistrationResult:
     """Register ``views`` into one frame: poses from view 0 (or the first registered view), then +z up."""
@@ -88,8 +121,7 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
         feats = extract_all(views, workers=workers, n_features=sift_features, scale=sift_scale)
         seconds["features"] = time.perf_counter() - t
         t = time.perf_counter()
-        with ThreadPoolExecutor(max(1, workers)) as pool:
-            clouds = list(pool.map(lambda v: view_cloud(v, voxel_size, cloud_stride, max_depth), views))
+        clouds = _map(lambda v: view_cloud(v, voxel_size, cloud_stride, max_depth), views, workers)
         sources = [icp_source(c, icp_points) for c in clouds]
         seconds["clouds"] = time.perf_counter() - t
 
@@ -101,9 +133,8 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                   colored_icp=colored_icp, seed=seed, icp_backend=icp_backend, icp_stages=icp_stages,
                   max_violation=max_violation)
         todo = candidate_pairs(n, circular, extra_edges)
-        with ThreadPoolExecutor(max(1, workers)) as pool:
-            pairs = list(pool.map(lambda ij: register_pair(ij[0], ij[1], feats[ij[0]], feats[ij[1]], clouds[ij[0]],
-                                                           sources[ij[1]], view_i=views[ij[0]], **kw), todo))
+        pairs = _map(lambda ij: register_pair(ij[0], ij[1], feats[ij[0]], feats[ij[1]], clouds[ij[0]],
+                                              sources[ij[1]], view_i=views[ij[0]], **kw), todo, workers)
         seconds["pairs"] = time.perf_counter() - t
 
         # 3. fallbacks for failed adjacent pairs: looser matching, next-but-one, then FPFH global registration
@@ -141,6 +172,17 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
         if len(main) > 1 or n == 1:
             ref = min(main)
             opt = optimise_pose_graph(main, pairs, ref, voxel_size)
+            if overlap_edges > 0 and len(main) > 2:
+                # extra edges between other overlapping views, started from the optimised poses
+                todo = overlap_candidates(views, sources, opt, {(p.i, p.j) for p in pairs}, overlap_edges,
+                                          min_overlap)
+                extra = _map(lambda ab: register_pair_from_poses(
+                    ab[0], ab[1], clouds[ab[0]], sources[ab[1]], np.linalg.inv(opt[ab[0]]) @ opt[ab[1]],
+                    view_i=views[ab[0]], **dict(kw, icp_stages=icp_stages[-1:])), todo, workers)
+                extra = [p for p in extra if not p.failed]
+                if extra:
+                    pairs += extra
+                    opt = optimise_pose_graph(main, pairs, ref, voxel_size)
             for v, pose in opt.items():
                 raw[v] = pose
         else:

@@ -71,9 +71,20 @@ class InferenceConfig(_Section):
 
 
 class MappingConfig(_Section):
-    """Region mapping across views (multiview/)."""
+    """Region mapping across views (multiview/mapping.py, region_table.py; thesis 4.3)."""
 
-    evidence: Literal["sift", "geometric", "both"] = "both"
+    evidence: Literal["sift", "geometric", "both"] = Field(
+        "geometric", description="geometric measured best by tools/bench_mapping.py (unique 1.00, purity 1.00 "
+        "on generated circular scenes; SIFT finds too few matches on props)")
+    min_matches: int = Field(4, description="SIFT matches a region needs to speak (thesis: empirically chosen)")
+    min_points: int = Field(10, description="co-visible 3D points a region needs (every third pixel)")
+    min_share: float = Field(0.5, description="share of a region's evidence that must land in one region")
+    depth_tolerance: float = Field(0.02, description="depth agreement for co-visibility, metres (Kinect noise)")
+    split_share: float = Field(0.8, description="evidence share needed to merge touching regions as one split object")
+    nonadjacent: bool = Field(True, description="also join regions of non-adjacent views (registered views)")
+    min_overlap: float = Field(0.5, description="shared-voxel fraction joining regions of non-adjacent views")
+    max_gap: float = Field(0.08, description="3D gap under which a reappearing region joins one that left, metres")
+    voxel_size: float = Field(0.02, description="voxel edge for 3D overlap, metres")
 
 
 class FusionConfig(_Section):
@@ -96,8 +107,9 @@ class OutputConfig(_Section):
     overlays: bool = True
     report: bool = True
     map: bool = Field(True, description="write the fused map.ply (an empty cloud when off)")
-    map_stride: int = Field(2, ge=1, description="use every n-th pixel for map.ply: at 1 m a Kinect pixel "
-                            "covers ~2 mm, so 2 still fills the 5 mm voxels of registration.map_voxel_size")
+    map_stride: int = Field(3, ge=1, description="use every n-th pixel for map.ply: at 1 m a Kinect pixel "
+                            "covers ~2 mm, so 3 (~6 mm) with overlapping views about fills the 5 mm voxels of "
+                            "registration.map_voxel_size from a ninth of the pixels")
 
 
 class Config(_Section):

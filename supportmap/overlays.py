@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import cv2
 import numpy as np
 
@@ -23,13 +25,20 @@ def palette(n: int, seed: int = 0) -> np.ndarray:
     return rgb
 
 
+@lru_cache(maxsize=4)
+def _pixel_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flat row and column index of every pixel of an h x w image (shared by all views of one size)."""
+    ys, xs = np.divmod(np.arange(h * w, dtype=np.float64), w)
+    return ys, xs
+
+
 def region_centroids(regions: np.ndarray) -> dict[int, tuple[int, int]]:
     """{region id: (x, y) pixel centroid} for every non-zero id of a label image."""
     flat = regions.ravel().astype(np.int64)
     if flat.size == 0 or flat.max(initial=0) <= 0:
         return {}
     n = int(flat.max()) + 1
-    ys, xs = np.divmod(np.arange(flat.size), regions.shape[1])
+    ys, xs = _pixel_grid(*regions.shape)
     cnt = np.bincount(flat, minlength=n)
     sx = np.bincount(flat, weights=xs, minlength=n)
     sy = np.bincount(flat, weights=ys, minlength=n)
@@ -49,11 +58,8 @@ def draw_overlay(color: np.ndarray, regions: np.ndarray, relations: list[dict],
     names = names or {}
     reg = np.asarray(regions, dtype=np.int64)
     pal = palette(int(reg.max(initial=0)))
-    tint = pal[reg]
-    img = color.astype(np.float32)
-    mask = (reg > 0)[..., None]
-    img = np.where(mask, (1 - alpha) * img + alpha * tint, img).astype(np.uint8)
-    img = np.ascontiguousarray(img)
+    img = cv2.addWeighted(np.ascontiguousarray(color), 1 - alpha, pal[reg], alpha, 0)
+    np.copyto(img, color, where=(reg == 0)[..., None])
     # Region borders, so touching regions stay apart.
     edges = cv2.morphologyEx(reg.astype(np.uint16), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
     img[edges] = (255, 255, 255)
@@ -120,3 +126,20 @@ def _panel(height: int, steps: list[dict], hidden: list[tuple[int, int]], target
         for k, rid in hidden:
             put(f"x {k}. {rid} {names.get(rid, '')}", (180, 0, 0))
     return panel
+
+
+def result_overlays(colors: list[np.ndarray], regions: list[np.ndarray], relations: list[dict], orders: list[dict],
+                    view_ids: list[int], names: dict[int, str], first_is_main: bool = False) -> list[np.ndarray]:
+    """One overlay per view with the fused relations and the order of the main target.
+
+    The main target is the first order when ``first_is_main`` (a requested target), else the one with
+    the longest order (the most interesting pile).
+    """
+    main = None
+    if orders:
+        main = orders[0] if first_is_main else max(orders, key=lambda o: (len(o["order"]), -o["target"]))
+    out = []
+    for i, color, reg in zip(view_ids, colors, regions):
+        steps = next((pv["steps"] for pv in main["per_view"] if pv["view"] == i), None) if main else None
+        out.append(draw_overlay(color, reg, relations, steps, main["target"] if main else None, names))
+    return out

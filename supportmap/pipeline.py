@@ -317,41 +317,24 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
     tick = progress or (lambda label: None)
     timer = _Timer()
     t_start = time.perf_counter()
-    ids = list(range(len(seq))) if views is None else list(dict.fromkeys(int(v) for v in views))
-    bad = [v for v in ids if not 0 <= v < len(seq)]
-    if not ids or bad:
-        raise ConfigError(f"--views: {bad or 'none'} not among the sequence's views 0..{len(seq) - 1}")
-    for spec in targets or []:
-        _check_target(spec, ids, seq)
-    selected = [seq.views[i] for i in ids]
+    ids = _select_views(seq, views, targets)
     circular = seq.circular and len(ids) == len(seq)
     cache = _Cache(cache_dir, read=resume)
-    warnings: list[str] = []
 
     # 1. registration: camera-to-world poses, +z up; views that fail are reported and left out
     with timer("registration"):
-        poses, pairs, reg_warnings = _register(selected, circular, config, cache)
-    warnings += reg_warnings
-    keep = [k for k, p in enumerate(poses) if p is not None]
-    if not keep:
-        raise RegistrationError("no view could be registered")
-    for k in range(len(ids)):
-        if poses[k] is None:
-            warnings.append(f"view {selected[k].name or ids[k]} left out: it could not be registered")
-    ids = [ids[k] for k in keep]
-    vws = [dataclasses.replace(selected[k], pose=poses[k]) for k in keep]
+        ids, vws, pairs, warnings = _registered_views(seq, ids, circular, config, cache, tick)
     tick("registration")
 
     # 2. per view: regions and support relations in local ids (cached for --resume)
     labels, classes, local_rels = [], [], []
-    for i, view in zip(ids, vws):
-        t = time.perf_counter()
-        lab, cls, rels = _view_stage(view, i, config, cache)
-        timer.seconds["per_view"] = timer.seconds.get("per_view", 0.0) + time.perf_counter() - t
-        labels.append(lab)
-        classes.append(cls)
-        local_rels.append(rels)
-        tick(f"view {view.name or i}")
+    with timer("per_view"):
+        for i, view in zip(ids, vws):
+            lab, cls, rels = _view_stage(view, i, config, cache)
+            labels.append(lab)
+            classes.append(cls)
+            local_rels.append(rels)
+            tick(f"view {view.name or i}")
 
     # 3. region-mapping table T_R (thesis 4.3); ground-truth labels never reach the mapper
     stage_views = [dataclasses.replace(v, labels=None) for v in vws]
@@ -361,13 +344,12 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
             "poses": [v.pose for v in vws], "circular": circular, "evidence": config.mapping.evidence,
             "seed": config.seed}))
         table, region_ids = _table_arrays(rt)
-        luts = [rt.lookup(v) for v in range(len(vws))]       # includes the extra local ids of split regions
-        regions = [rt.relabel(v, lab) for v, lab in enumerate(labels)]
+        regions = [rt.relabel(v, lab) for v, lab in enumerate(labels)]   # split regions included
     tick("mapping")
 
     # 4. global support matrix with frequency-based conflict resolution (thesis 4.4.2)
     with timer("fusion"):
-        per_view = [_to_global(rels, lut) for rels, lut in zip(local_rels, luts)]
+        per_view = [_to_global(rels, rt.lookup(v)) for v, rels in enumerate(local_rels)]
         fuse_support = _stage("supportmap.multiview.fusion", "fuse_support")
         fused = fuse_support(per_view, margin=config.fusion.partial_support_margin, known_ids=set(region_ids))
         gclass = _global_classes(table, region_ids, classes)
@@ -375,16 +357,10 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
 
     # 5. support order per target on the global graph, projected back to each view (thesis 4.5)
     with timer("order"):
-        support_order = _stage("supportmap.inference.order", "support_order")
-        project_order = _stage("supportmap.multiview.projection", "project_order")
         props = {g for g in region_ids if gclass[g] == StructureClass.PROP.value}
         wanted = sorted(props) if not targets else _resolve_targets(targets, regions, ids, stage_views, labels,
                                                                    set(region_ids))
-        orders = []
-        for tgt in wanted:
-            so = support_order(fused.support, tgt, removable=props | {tgt}, weights=fused.weights)
-            orders.append({"target": int(tgt), "order": [int(x) for x in so.order],
-                           "per_view": _per_view_steps(project_order(so, rt), ids)})
+        orders = _orders(fused, rt, wanted, props, ids)
     tick("order")
 
     # 6. outputs: fused map, overlays, report (the folder itself is written by results.write_results)
@@ -392,14 +368,8 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
     res = Results(
         view_names=[v.name or f"{i:06d}" for i, v in zip(ids, vws)], view_ids=ids, poses=[v.pose for v in vws],
         regions=regions, region_ids=region_ids, table=table,
-        support={"regions": [{"id": int(g), "class": gclass[g],
-                              "views": [ids[v] for v in np.nonzero(table[:, c] > 0)[0]]}
-                             for c, g in enumerate(region_ids)],
-                 "global": [{k: d[k] for k in ("supported", "supporter", "type", "frequency")}
-                            for d in (r.as_dict() for r in fused.relations)],
-                 "views": [{"view": i, "relations": _relations_json(r)} for i, r in zip(ids, per_view)],
-                 "resolution": fused.log},
-        orders=orders, config=config.model_dump(mode="json"), registration=pairs, warnings=warnings, names=names)
+        support=_support_json(table, region_ids, gclass, ids, per_view, fused), orders=orders,
+        config=config.model_dump(mode="json"), registration=pairs, warnings=warnings, names=names)
     if config.output.map:
         with timer("map"):
             fuse_map = _stage("supportmap.registration.fusion", "fuse_map")
@@ -408,19 +378,73 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
             res.map_points = np.asarray(cloud.points, dtype=np.float32)
             res.map_colors = np.clip(np.asarray(cloud.colors) * 255 + 0.5, 0, 255).astype(np.uint8)
     if config.output.overlays:
+        from supportmap.overlays import result_overlays
+
         with timer("overlays"):
-            res.overlays = _overlays(vws, regions, fused.relations, orders, ids, names, targets)
+            res.overlays = result_overlays([v.color for v in vws], regions, res.support["global"], orders, ids,
+                                           names, first_is_main=bool(targets))
     res.cache = {"hits": cache.hits, "misses": cache.misses}
-    res.timings = dict(timer.seconds)
-    res.timings["total"] = time.perf_counter() - t_start
+    res.timings = {**timer.seconds, "total": time.perf_counter() - t_start}
     if config.output.report:
         from supportmap.report import build_report
 
         with timer("report"):
             res.report_html = build_report(res, title=f"supportmap: {seq.root.name if seq.root else 'sequence'}")
-        res.timings["report"] = timer.seconds["report"]
+        res.timings = {**timer.seconds, "total": time.perf_counter() - t_start}
     tick("outputs")
     return res
+
+
+def _select_views(seq: Sequence, views: list[int] | None, targets: list[Target] | None) -> list[int]:
+    """The input view indices to process; bad indices and bad target specs fail before any work."""
+    ids = list(range(len(seq))) if views is None else list(dict.fromkeys(int(v) for v in views))
+    bad = [v for v in ids if not 0 <= v < len(seq)]
+    if not ids or bad:
+        raise ConfigError(f"--views: {bad or 'none'} not among the sequence's views 0..{len(seq) - 1}")
+    for spec in targets or []:
+        _check_target(spec, ids, seq)
+    return ids
+
+
+def _registered_views(seq: Sequence, ids: list[int], circular: bool, config: Config, cache: _Cache,
+                      tick: Progress) -> tuple[list[int], list[View], list[dict], list[str]]:
+    """The registered views (pose set) and their indices; pair reports; registration warnings."""
+    selected = [seq.views[i] for i in ids]
+    poses, pairs, warnings = _register(selected, circular, config, cache)
+    keep = [k for k, p in enumerate(poses) if p is not None]
+    if not keep:
+        raise RegistrationError(f"{seq.root or 'sequence'}: no view could be registered")
+    for k in range(len(ids)):
+        if poses[k] is None:     # registration's warnings already name it
+            log.info("view %s left out: it could not be registered", selected[k].name or ids[k])
+            tick(f"view {selected[k].name or ids[k]} left out")
+    return [ids[k] for k in keep], [dataclasses.replace(selected[k], pose=poses[k]) for k in keep], pairs, warnings
+
+
+def _orders(fused, rt, wanted: list[int], props: set[int], ids: list[int]) -> list[dict]:
+    """order.json entries: the global order of each target and its projection onto every view."""
+    support_order = _stage("supportmap.inference.order", "support_order")
+    project_order = _stage("supportmap.multiview.projection", "project_order")
+    out = []
+    for tgt in wanted:
+        # only props are ever removed; furniture, structure and floor stay where they are
+        so = support_order(fused.support, tgt, removable=props | {tgt}, weights=fused.weights)
+        out.append({"target": int(tgt), "order": [int(x) for x in so.order],
+                    "per_view": _per_view_steps(project_order(so, rt), ids)})
+    return out
+
+
+def _support_json(table: np.ndarray, region_ids: list[int], gclass: dict[int, str], ids: list[int],
+                  per_view: list[list[SupportRelation]], fused) -> dict:
+    """support.json: regions, fused relations with f_o, per-view relations (global ids), resolution log."""
+    return {
+        "regions": [{"id": int(g), "class": gclass[g], "views": [ids[v] for v in np.nonzero(table[:, c] > 0)[0]]}
+                    for c, g in enumerate(region_ids)],
+        "global": [{k: d[k] for k in ("supported", "supporter", "type", "frequency")}
+                   for d in (r.as_dict() for r in fused.relations)],
+        "views": [{"view": i, "relations": _relations_json(r)} for i, r in zip(ids, per_view)],
+        "resolution": fused.log,
+    }
 
 
 # ---------------------------------------------------------------- adapters between stage outputs and the result
@@ -471,21 +495,4 @@ def _names(seq: Sequence, table: np.ndarray, region_ids: list[int], ids: list[in
         src = [s for s in src if s in known]
         if src:
             out[g] = known[Counter(src).most_common(1)[0][0]]
-    return out
-
-
-def _overlays(vws: list[View], regions: list[np.ndarray], fused: list, orders: list[dict], ids: list[int],
-              names: dict[int, str], targets: list[Target] | None) -> list[np.ndarray]:
-    """One overlay per view: fused relations, and the order of the main target (the requested one, else
-    the target with the longest order)."""
-    from supportmap.overlays import draw_overlay
-
-    main = None
-    if orders:
-        main = orders[0] if targets else max(orders, key=lambda o: (len(o["order"]), -o["target"]))
-    rels = [{"supported": r.supported, "supporter": r.supporter, "type": SupportType(r.type).label} for r in fused]
-    out = []
-    for i, view, reg in zip(ids, vws, regions):
-        steps = next((pv["steps"] for pv in main["per_view"] if pv["view"] == i), None) if main else None
-        out.append(draw_overlay(view.color, reg, rels, steps, main["target"] if main else None, names))
     return out

@@ -20,6 +20,7 @@ import shutil
 import signal
 import tempfile
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +34,7 @@ from supportmap.datasets.errors import DataFormatError
 from supportmap.datasets.native import read_png, read_poses, write_poses
 
 PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # level 1: ~5x faster than the default 3, files ~20% larger
+WRITE_THREADS = 2  # PNG encoding in parallel: the target machine has 2 cores
 RESULT_FILES = ("poses.txt", "map.ply", "region_table.csv", "support.json", "order.json", "config.yaml")
 
 
@@ -131,18 +133,21 @@ def _write_into(root: Path, res: Results) -> None:
     ids = [int(i) for i in res.view_ids]
     write_poses(root / "poses.txt", dict(zip(ids, res.poses)))
     write_ply(root / "map.ply", res.map_points, res.map_colors)
+    images: list[tuple[Path, np.ndarray]] = []
     (root / "regions").mkdir()
     for i, reg in enumerate(res.regions):
         if reg.max(initial=0) > 65535 or reg.min(initial=0) < 0:
             raise DataFormatError(root / "regions", f"view {i}: global ids must fit in 16 bits")
-        _imwrite(root / "regions" / f"{ids[i]:06d}.png", reg.astype(np.uint16))
+        images.append((root / "regions" / f"{ids[i]:06d}.png", reg.astype(np.uint16)))
+    if res.overlays is not None:
+        (root / "overlays").mkdir()
+        images += [(root / "overlays" / f"{ids[i]:06d}.png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+                   for i, img in enumerate(res.overlays)]
+    with ThreadPoolExecutor(WRITE_THREADS) as pool:   # cv2 releases the GIL while encoding
+        list(pool.map(lambda item: _imwrite(*item), images))
     (root / "region_table.csv").write_text(format_region_table(res.region_ids, res.table, ids))
     (root / "support.json").write_text(json.dumps(res.support, indent=1) + "\n")
     (root / "order.json").write_text(json.dumps({"orders": res.orders}, indent=1) + "\n")
-    if res.overlays is not None:
-        (root / "overlays").mkdir()
-        for i, img in enumerate(res.overlays):
-            _imwrite(root / "overlays" / f"{ids[i]:06d}.png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     if res.report_html is not None:
         (root / "report.html").write_text(res.report_html, encoding="utf-8")
     (root / "config.yaml").write_text(yaml.safe_dump(res.config, sort_keys=False))

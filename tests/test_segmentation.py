@@ -97,3 +97,48 @@ def test_osd_clutter_overlap(osd_views):
 def test_segmentation_is_deterministic(osd_views):
     v = osd_views["test16"]
     np.testing.assert_array_equal(segment_view(v, seed=3), segment_view(v, seed=3))
+
+
+# ---------------------------------------------------------------- generated scenes
+
+@pytest.fixture(scope="module")
+def stack3(tmp_path_factory):
+    from supportmap.datasets.native import read_sequence
+    from supportmap.datasets.synthetic import hand_built
+
+    return read_sequence(hand_built("stack3", tmp_path_factory.mktemp("seg") / "stack3", n_views=1))
+
+
+def test_generated_stack_is_split(stack3):
+    v = stack3.views[0]
+    lab = segment_view(v)
+    _, _, per = best_overlap(lab, v.labels, min_pixels=200, valid=v.valid)
+    boxes = [10, 11, 12]  # bottom, middle, top (handbuilt.py)
+    assert all(per[b] > 0.7 for b in boxes), per
+    best = {}
+    for b in boxes:
+        ids, counts = np.unique(lab[v.labels == b], return_counts=True)
+        best[b] = int(ids[np.argmax(counts)])
+    assert len(set(best.values())) == 3  # three boxes, three regions
+    table = v.labels == 4
+    ids, counts = np.unique(lab[table], return_counts=True)
+    assert counts.max() / table.sum() > 0.9 and ids[np.argmax(counts)] not in best.values()
+
+
+def test_generated_scene_overlap(frontal_scene):
+    from supportmap.datasets.native import read_sequence
+
+    v = read_sequence(frontal_scene).views[0]
+    u, w, _ = best_overlap(segment_view(v), v.labels, min_pixels=200, valid=v.valid)
+    merged_off = best_overlap(segment_view(v, model={}), v.labels, min_pixels=200, valid=v.valid)
+    assert w > 0.85 and u > 0.65
+    assert u >= merged_off[0] - 0.02  # the learned merge step does not make it worse
+
+
+def test_train_merge_model_is_deterministic(stack3):
+    from supportmap.inference.segmentation import train_merge_model
+
+    a = train_merge_model([stack3], seed=0)
+    b = train_merge_model([stack3], seed=0)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert a["feature"].shape[0] == 120

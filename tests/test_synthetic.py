@@ -61,6 +61,9 @@ def test_circular_scene_loads_and_agrees(circular_scene: Path) -> None:
     assert set(seq.annotations.must_remove) == props
     assert seq.templates and set(seq.templates) <= props and all(len(f) >= 1 for f in seq.templates.values())
     assert any(r.supporter == 1 and r.supported == 4 for r in seq.annotations.support)
+    supported = {r.supported for r in seq.annotations.support}
+    assert props <= supported  # every prop rests on something
+    assert all(seq.annotations.object(r.supported).cls != StructureClass.FLOOR for r in seq.annotations.support)
 
 
 def test_labels_match_settled_object_positions(circular_scene: Path) -> None:
@@ -171,3 +174,26 @@ def test_kinect_noise_model() -> None:
     assert not glossy.any()  # specular surface seen head-on
     dark = kinect_noise(np.full(shape, 1.0, np.float32), facing, grey * 0.05, no_spec, rng)
     assert 0.3 < float((dark == 0).mean()) < 0.7
+
+
+def test_forced_arrangements_give_their_support_cases(tmp_path: Path) -> None:
+    path = generate_sequence(tmp_path / "forced", seed=4, n_views=1, templates=0, noise=False,
+                             arrangements=["stack3", "leaning", "containment2", "two_level"])
+    scene = _scene(path)
+    props = {o["id"] for o in scene["objects"] if o["class"] == "prop"}
+    assert len(props) == 3 + 2 + 3 + 4
+    types = {t for a, b, t in scene["support"] if a in props and b in props}
+    assert types == {1, 2, 3}
+    assert sum(t == 3 for _, _, t in scene["support"]) == 2  # two objects in the basket
+    supporters = {}
+    for a, b, _ in scene["support"]:
+        supporters.setdefault(a, set()).add(b)
+    assert any(len(s & props) == 2 for s in supporters.values())  # the two-level plank
+    assert max(len(v) for v in scene["must_remove"].values()) >= 2
+
+
+def test_unknown_arrangement_is_an_error(tmp_path: Path) -> None:
+    from supportmap.datasets.errors import SupportMapError
+
+    with pytest.raises(SupportMapError, match="unknown arrangement"):
+        generate_sequence(tmp_path / "x", seed=0, n_views=1, arrangements=["pyramid"])

@@ -262,7 +262,8 @@ def markdown(data: dict) -> str:
     """The benchmark tables as markdown."""
     m = data["machine"]
     lines = [f"# supportmap benchmark", "", f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']:.1f} GiB, "
-             f"{m['platform']}, Python {m['python']}. Command: `{data['command']}`", ""]
+             f"{m['platform']}, Python {m['python']}, load average {m.get('load_average_at_start', 0):.1f} at start "
+             f"(other work shares the machine: times are upper bounds). Command: `{data['command']}`", ""]
     for key, title in (("views", "Views sweep (seconds per stage)"), ("objects", "Objects sweep (seconds per stage)")):
         lines += [f"## {title}", "", "| scene | views | objects | " + " | ".join(STAGES) +
                   " | traced peak MiB | maxrss MiB |", "|" + "---|" * (len(STAGES) + 5)]
@@ -315,7 +316,7 @@ def machine() -> dict:
         pass
     mem = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 1024 ** 3
     return {"cpu": cpu, "cores": os.cpu_count(), "memory_gib": mem, "platform": platform.platform(),
-            "python": platform.python_version()}
+            "python": platform.python_version(), "load_average_at_start": os.getloadavg()[0]}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -81,6 +81,7 @@ def main() -> None:
     mmodel = load_model("support_mlp", args.models / "support_mlp.npz" if args.models else None)
     methods = args.methods.split(",")
     tally = {m: [0, 0, 0] for m in methods + ["baseline", "rules+gt-classes"]}
+    props_tally = {m: [0, 0, 0] for m in tally}
     cls_right = cls_total = 0
     times: dict[str, list[float]] = {m: [] for m in methods}
     calls = {"pairs": [], "union": [], "target": [], "n_props": []}
@@ -99,6 +100,7 @@ def main() -> None:
         cls_total += sum(1 for i in regions if i in gt_cls)
         cls_right += sum(1 for i in regions if i in gt_cls and classes[i] == gt_cls[i])
         truth = truth_for_view(ann, regions)
+        prop_truth = {i: t for i, t in truth.items() if gt_cls.get(i) == StructureClass.PROP}
         for m in methods:
             for r in regions.values():
                 r.extra.clear()  # time every method from the same cold feature cache
@@ -107,24 +109,31 @@ def main() -> None:
             times[m].append(t_regions + time.process_time() - t1)
             s = score(rels, truth)
             tally[m] = [a + b for a, b in zip(tally[m], s)]
+            props_tally[m] = [a + b for a, b in zip(props_tally[m], score(rels, prop_truth))]
             if m == "hierarchical":
                 calls["pairs"].append(n)
                 props = [i for i, c in classes.items() if c == StructureClass.PROP]
                 calls["n_props"].append(len(props))
                 calls["union"].append(union_support(regions, classes, mmodel)[1])
                 calls["target"].extend(hierarchical_support(regions, classes, t, mmodel)[1] for t in props)
-        s = score(baseline(regions, classes, ann), truth)
-        tally["baseline"] = [a + b for a, b in zip(tally["baseline"], s)]
-        s = score(infer_support_calls(regions, {i: gt_cls.get(i, classes[i]) for i in regions}, "rules")[0], truth)
-        tally["rules+gt-classes"] = [a + b for a, b in zip(tally["rules+gt-classes"], s)]
+        extra = {"baseline": baseline(regions, classes, ann),
+                 "rules+gt-classes": infer_support_calls(regions, {i: gt_cls.get(i, classes[i]) for i in regions},
+                                                         "rules")[0]}
+        for m, rels in extra.items():
+            tally[m] = [a + b for a, b in zip(tally[m], score(rels, truth))]
+            props_tally[m] = [a + b for a, b in zip(props_tally[m], score(rels, prop_truth))]
     res = {"scenes": len(scenes), "mean_regions": statistics.mean(n_regions) if n_regions else 0,
            "structure_accuracy": cls_right / max(cls_total, 1), "support": {}, "ms_per_view": {}}
     print(f"{len(scenes)} scenes, {res['mean_regions']:.1f} regions per view (ground-truth labels)")
     print(f"structure classes: {100 * res['structure_accuracy']:.1f}% of {cls_total} regions")
-    print(f"{'method':<20}{'agnostic %':>12}{'aware %':>10}{'regions':>9}")
+    print(f"{'method':<20}{'agnostic %':>12}{'aware %':>10}{'regions':>9}   props: {'agnostic %':>10}"
+          f"{'aware %':>9}{'props':>7}")
     for m, (n, agn, awr) in tally.items():
-        res["support"][m] = {"n": n, "type_agnostic": agn / max(n, 1), "type_aware": awr / max(n, 1)}
-        print(f"{m:<20}{100 * agn / max(n, 1):>12.1f}{100 * awr / max(n, 1):>10.1f}{n:>9}")
+        pn, pagn, pawr = props_tally[m]
+        res["support"][m] = {"n": n, "type_agnostic": agn / max(n, 1), "type_aware": awr / max(n, 1),
+                             "props": {"n": pn, "type_agnostic": pagn / max(pn, 1), "type_aware": pawr / max(pn, 1)}}
+        print(f"{m:<20}{100 * agn / max(n, 1):>12.1f}{100 * awr / max(n, 1):>10.1f}{n:>9}   props: "
+              f"{100 * pagn / max(pn, 1):>10.1f}{100 * pawr / max(pn, 1):>9.1f}{pn:>7}")
     for m, ts in times.items():
         res["ms_per_view"][m] = {"median": 1e3 * statistics.median(ts), "max": 1e3 * max(ts)}
         print(f"time {m}: median {1e3 * statistics.median(ts):.0f} ms, max {1e3 * max(ts):.0f} ms per view "

@@ -26,9 +26,28 @@ from supportmap.multiview.mapping_eval import mapping_scores, permute_labels
 from supportmap.multiview.region_table import build_region_table
 
 
-def bench_scene(root: Path, evidences: tuple[str, ...] = EVIDENCE, seed: int = 0) -> list[dict]:
+def perturb(pose: np.ndarray, rng: np.random.Generator, metres: float, degrees: float) -> np.ndarray:
+    """A pose moved by a random translation of ``metres`` and rotation of ``degrees`` (registration error)."""
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    a = np.radians(degrees)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    r = np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
+    step = rng.normal(size=3)
+    out = pose.copy()
+    out[:3, :3] = r @ pose[:3, :3]
+    out[:3, 3] = pose[:3, 3] + metres * step / np.linalg.norm(step)
+    return out
+
+
+def bench_scene(root: Path, evidences: tuple[str, ...] = EVIDENCE, seed: int = 0,
+                pose_noise: tuple[float, float] = (0.0, 0.0)) -> list[dict]:
     """Scores and seconds of build_region_table on one scene for each evidence kind."""
     seq = read_sequence(root)
+    if pose_noise != (0.0, 0.0):
+        rng = np.random.default_rng(seed)
+        for v in seq.views[1:]:
+            v.pose = perturb(v.pose, rng, *pose_noise)
     truth = [v.labels for v in seq.views]
     local = [permute_labels(t, seed + i)[0] for i, t in enumerate(truth)]
     rows = []
@@ -49,7 +68,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scene-dir", type=Path, action="append", default=[])
     ap.add_argument("--evidence", default=",".join(EVIDENCE))
+    ap.add_argument("--pose-noise", default="0,0", help="registration error to simulate: metres,degrees")
     args = ap.parse_args()
+    noise = tuple(float(x) for x in args.pose_noise.split(","))
     scenes = list(args.scene_dir)
     if not scenes:
         from supportmap.datasets.synthetic import generate_sequence, scene_seed
@@ -61,7 +82,7 @@ def main() -> None:
             scenes.append(out)
     rows = []
     for root in scenes:
-        rows += bench_scene(root, tuple(args.evidence.split(",")), args.seed)
+        rows += bench_scene(root, tuple(args.evidence.split(",")), args.seed, noise)
         for r in rows[-len(args.evidence.split(",")):]:
             print(json.dumps(r))
     print("mean over scenes:")

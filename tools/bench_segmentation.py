@@ -4,7 +4,8 @@
     .venv/bin/python tools/bench_segmentation.py --generate 10 --seed 1000 --frontal --detection
 
 DIR holds native scene folders (e.g. from `generate_dataset`). Overlap is pooled
-over every ground-truth region of at least --min-pixels pixels of every view.
+over every ground-truth region of at least --min-pixels pixels of every view,
+counted over the pixels with a depth reading (labels are 0 elsewhere by contract).
 Detection: every prop with templates and at least --min-visible pixels in a view
 is searched for (precision/recall of the detected mask against its true mask;
 a miss counts as recall 0), and the templates of every prop of the next scene
@@ -34,14 +35,15 @@ def scene_dirs(root: Path) -> list[Path]:
 
 def bench_segmentation(seqs: list, model: dict | None, min_pixels: int, max_views: int | None) -> dict:
     """Pooled best overlaps and per-view times over every view of ``seqs``."""
-    ious, areas, times, per_view = [], [], [], []
+    ious, areas, times, cpu, per_view = [], [], [], [], []
     for seq in seqs:
         for v in seq.views[:max_views]:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             lab = segment_view(v, model=model)
             times.append(time.perf_counter() - t0)
-            u, w, per = best_overlap(lab, v.labels, min_pixels=min_pixels)
-            counts = {i: int(np.sum(v.labels == i)) for i in per}
+            cpu.append(time.process_time() - c0)
+            u, w, per = best_overlap(lab, v.labels, min_pixels=min_pixels, valid=v.valid)
+            counts = {i: int(np.sum((v.labels == i) & v.valid)) for i in per}
             ious += list(per.values())
             areas += [counts[i] for i in per]
             per_view.append((u, w, int(lab.max())))
@@ -51,7 +53,8 @@ def bench_segmentation(seqs: list, model: dict | None, min_pixels: int, max_view
             "per_view_unweighted": float(np.mean([p[0] for p in per_view])),
             "per_view_weighted": float(np.mean([p[1] for p in per_view])),
             "regions_per_view": float(np.mean([p[2] for p in per_view])),
-            "ms_median": 1000 * float(np.median(times)), "ms_max": 1000 * float(np.max(times))}
+            "ms_median": 1000 * float(np.median(times)), "ms_max": 1000 * float(np.max(times)),
+            "cpu_ms_median": 1000 * float(np.median(cpu))}
 
 
 def bench_detection(seqs: list, model: dict | None, min_visible: int, use_truth: bool) -> dict:
@@ -126,7 +129,7 @@ def main() -> None:
             t0 = time.perf_counter()
             lab = segment_view(v, model=model)
             ms = 1000 * (time.perf_counter() - t0)
-            u, w, _ = best_overlap(lab, v.labels, min_pixels=args.min_pixels)
+            u, w, _ = best_overlap(lab, v.labels, min_pixels=args.min_pixels, valid=v.valid)
             out["osd"][pcd.stem] = {"unweighted": round(u, 3), "weighted": round(w, 3), "regions": int(lab.max()),
                                    "gt_regions": int(len(np.unique(v.labels)) - 1), "ms": round(ms, 1)}
     print(json.dumps(out, indent=1))

@@ -15,9 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from supportmap.datasets.synthetic.bodies import SceneLayout
+from supportmap.datasets.synthetic.bodies import Geom, SceneLayout
 from supportmap.datasets.synthetic.layout import GAP, _box_geom, _Ids, _prop, basket_geoms, leaning, room
-from supportmap.datasets.synthetic.bodies import Geom
 
 TABLE_H = 0.72
 HAND_BUILT = ("stack3", "plate_on_two_boxes", "leaning_book", "basket_two_bottles", "isolated", "two_level")
@@ -27,7 +26,7 @@ def hand_built_layout(name: str, seed: int = 0) -> SceneLayout:
     """The layout of hand-built scene ``name`` (one of HAND_BUILT); ``seed`` only changes textures."""
     rng = np.random.default_rng(seed)
     bodies = room(rng, TABLE_H, walls=1, furniture=False)
-    ids = _Ids(rng)
+    ids = _Ids(rng, dark_share=0.0)
     z = TABLE_H
     if name == "stack3":
         for hx, hy, hz in ((0.08, 0.07, 0.04), (0.065, 0.055, 0.035), (0.05, 0.045, 0.03)):

@@ -33,16 +33,17 @@ COLOUR_NAMES = ("red", "orange", "yellow", "lime", "green", "teal", "cyan", "blu
 class _Ids:
     """Hands out prop ids from PROP_ID0 and a colour per prop."""
 
-    def __init__(self, rng: np.random.Generator) -> None:
+    def __init__(self, rng: np.random.Generator, dark_share: float = 0.1) -> None:
         self.next = PROP_ID0
         self.rng = rng
         self.hue0 = float(rng.random())
+        self.dark_share = dark_share  # share of dark props (few depth readings on them, like a real Kinect)
 
     def take(self) -> tuple[int, tuple[float, float, float], str, int]:
         i = self.next
         self.next += 1
         hue = (self.hue0 + 0.618034 * (i - PROP_ID0)) % 1.0  # golden-ratio hues: distinct but not trivially so
-        val = float(self.rng.uniform(0.55, 0.92)) if self.rng.random() > 0.1 else 0.22  # a few dark props
+        val = float(self.rng.uniform(0.55, 0.92)) if self.rng.random() >= self.dark_share else 0.22
         rgb = colorsys.hsv_to_rgb(hue, float(self.rng.uniform(0.4, 0.85)), val)
         name = COLOUR_NAMES[int(hue * len(COLOUR_NAMES)) % len(COLOUR_NAMES)]
         return i, rgb, name, int(self.rng.integers(0, 2**31 - 1))
@@ -235,9 +236,29 @@ def _sizes(name: str) -> list[int]:
             "leaning": [2], "occlusion": [2], "single": [1]}[name]
 
 
+def parse_arrangement(text: str) -> tuple[str, int]:
+    """'stack3' -> ('stack', 3 boxes); 'containment2' -> ('containment', 3 props: basket + 2 inside); 'leaning' -> 2."""
+    name = text.rstrip("0123456789")
+    if name not in ARRANGEMENTS:
+        raise ValueError(f"unknown arrangement {text!r} (known: {', '.join(ARRANGEMENTS)})")
+    digits = text[len(name):]
+    if not digits:
+        return name, max(_sizes(name))
+    k = int(digits) + (1 if name == "containment" else 0)
+    if k not in _sizes(name):
+        raise ValueError(f"arrangement {text!r}: size out of range")
+    return name, k
+
+
 def random_layout(rng: np.random.Generator, n_props: int | tuple[int, int] | None = None,
-                  furniture: bool | None = None, walls: int | None = None) -> SceneLayout:
-    """A room and 4-14 props (or ``n_props``) in arrangements chosen at random, one per table slot."""
+                  furniture: bool | None = None, walls: int | None = None,
+                  arrangements: list[str] | None = None) -> SceneLayout:
+    """A room and 4-14 props (or ``n_props``) in arrangements chosen at random, one per table slot.
+
+    ``arrangements`` (at most 6, e.g. ["stack3", "leaning", "containment2"]) places exactly those instead.
+    """
+    if arrangements is not None:
+        return _fixed_layout(rng, arrangements, furniture, walls)
     if n_props is None:
         n_props = (4, 14)
     target = int(rng.integers(n_props[0], n_props[1] + 1)) if isinstance(n_props, tuple) else int(n_props)
@@ -276,6 +297,27 @@ def random_layout(rng: np.random.Generator, n_props: int | tuple[int, int] | Non
         remaining -= sum(1 for b in made if b.free)
         shelf_used |= name == "shelf"
         used.append(f"stack{k}" if name == "stack" else name)
+    return SceneLayout(bodies, used, (0.0, 0.0, table_h + 0.08), table_h)
+
+
+def _fixed_layout(rng: np.random.Generator, arrangements: list[str], furniture: bool | None,
+                  walls: int | None) -> SceneLayout:
+    """A room with the named arrangements in random slots."""
+    parsed = [parse_arrangement(a) for a in arrangements]
+    slots = [(sx, sy) for sy in SLOT_Y for sx in SLOT_X]
+    if len(parsed) > len(slots) or sum(n == "shelf" for n, _ in parsed) > 1:
+        raise ValueError(f"at most {len(slots)} arrangements and one shelf, got {arrangements}")
+    table_h = float(rng.uniform(0.7, 0.76))
+    walls = int(rng.integers(1, 3)) if walls is None else walls
+    furniture = bool(rng.random() < 0.7) if furniture is None else furniture
+    bodies = room(rng, table_h, walls, furniture)
+    ids = _Ids(rng)
+    order = rng.permutation(len(slots))
+    for (name, k), s in zip(parsed, order):
+        x, y = slots[s]
+        bodies += _arrange(name, ids, rng, x + float(rng.uniform(-0.02, 0.02)), y + float(rng.uniform(-0.015, 0.015)),
+                           table_h, k)
+    used = [f"stack{k}" if n == "stack" else n for n, k in parsed]
     return SceneLayout(bodies, used, (0.0, 0.0, table_h + 0.08), table_h)
 
 

@@ -107,10 +107,15 @@ class Frame:
     labels: np.ndarray  # HxW int32 global ids, 0 = nothing
     cos_view: np.ndarray  # HxW cosine between the surface normal and the ray back to the camera
     specular: np.ndarray  # HxW bool, surface is glossy
+    shadow: np.ndarray | None = None  # HxW bool, surface not lit by the depth camera's projector
 
 
-def render(r: Renderer, intr: CameraIntrinsics, pose: np.ndarray) -> Frame:
-    """Cast one ray per pixel from camera-to-world ``pose`` and shade the hits."""
+def render(r: Renderer, intr: CameraIntrinsics, pose: np.ndarray, projector: float | None = None) -> Frame:
+    """Cast one ray per pixel from camera-to-world ``pose`` and shade the hits.
+
+    ``projector``: offset in metres along the camera's x axis of a structured-light projector
+    (Kinect v1: 0.075 m); hits it cannot see are marked in ``Frame.shadow``.
+    """
     o, d = camera_rays(intr, pose)
     ans = r.scene.cast_rays(o3d.core.Tensor(np.concatenate([o, d], axis=1)))
     t = ans["t_hit"].numpy()
@@ -152,8 +157,16 @@ def render(r: Renderer, intr: CameraIntrinsics, pose: np.ndarray) -> Frame:
     spec = np.zeros(n_pix, bool)
     spec[hit] = spec_h
     h, w = intr.height, intr.width
+    shadow = None
+    if projector is not None:
+        src = (pose[:3, 3] + projector * pose[:3, 0]).astype(np.float32)
+        back = np.concatenate([p, src - p], axis=1)  # from each hit towards the projector, t in [0, 1]
+        occluded = r.scene.test_occlusions(o3d.core.Tensor(back), tnear=2e-3, tfar=0.999).numpy()
+        shadow = np.zeros(n_pix, bool)
+        shadow[hit] = occluded
+        shadow = shadow.reshape(h, w)
     return Frame(color.reshape(h, w, 3), depth.reshape(h, w), labels.reshape(h, w), cos_view.reshape(h, w),
-                 spec.reshape(h, w))
+                 spec.reshape(h, w), shadow)
 
 
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:

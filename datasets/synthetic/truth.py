@@ -115,7 +115,13 @@ def physics_truth(sim: Sim, layout: SceneLayout, qpos: np.ndarray, seconds: floa
     """Support triplets, must_remove and precedence of a settled scene, found by removing each prop in turn."""
     touch = _touching(sim, qpos)
     props = sim.free_ids
-    moved = {b: sorted(moved_props(sim, qpos, [b], seconds, move_tol, turn_tol_deg)) for b in props}
+    moved = {}
+    for b in props:
+        # a prop that touches nothing but what it rests on cannot move anything when removed
+        if _rests_only(b, touch, set(props), vertical_cos):
+            moved[b] = []
+        else:
+            moved[b] = sorted(moved_props(sim, qpos, [b], seconds, move_tol, turn_tol_deg))
     contained = {b: sorted(a for a in props if a != b and _inside(layout, sim, qpos, a, b)) for b in props}
     support: set[SupportRelation] = set()
     for b in props:
@@ -155,6 +161,21 @@ def physics_truth(sim: Sim, layout: SceneLayout, qpos: np.ndarray, seconds: floa
     precedence = sorted(graph.edges())
     return Truth(support_list, moved, contained, must_remove, precedence,
                  {k: v[0] for k, v in touch.items()})
+
+
+def _rests_only(b: int, touch: dict[tuple[int, int], tuple[float, float]], props: set[int],
+                vertical_cos: float) -> bool:
+    """True when every prop that ``b`` touches lies below it (b only rests on them)."""
+    for (lo, hi), (nz, signed) in touch.items():
+        if b not in (lo, hi):
+            continue
+        other = hi if b == lo else lo
+        if other not in props:
+            continue
+        b_above = signed > 0 if b == hi else signed < 0
+        if nz < vertical_cos or not b_above:
+            return False
+    return True
 
 
 def _leaves_with(target: int, contained: dict[int, list[int]], support: list[SupportRelation]) -> set[int]:

@@ -32,6 +32,7 @@ from supportmap.datasets.types import CameraIntrinsics, ObjectInfo, SceneAnnotat
 log = logging.getLogger(__name__)
 
 MAX_ATTEMPTS = 12  # layouts redrawn when the props do not come to rest
+PROJECTOR_OFFSET = 0.075  # metres, Kinect v1 IR projector beside the IR camera (Khoshelham & Elberink 2012)
 TEMPLATE_SIZE = 160  # template images are rendered in a 160x160 window with the Kinect focal length
 
 
@@ -47,12 +48,16 @@ class BuiltScene:
 
 
 def build_scene(seed: int, n_props: tuple[int, int] | int | None = None, settle_seconds: float = 1.0,
-                truth_seconds: float = 1.5, max_attempts: int = MAX_ATTEMPTS) -> BuiltScene:
+                truth_seconds: float = 1.5, max_attempts: int = MAX_ATTEMPTS,
+                arrangements: list[str] | None = None) -> BuiltScene:
     """Draw a random layout, settle it and compute its physics ground truth (redrawn while unstable)."""
     last = None
     for attempt in range(max_attempts):
         rng = np.random.default_rng([seed, attempt])
-        layout = random_layout(rng, n_props)
+        try:
+            layout = random_layout(rng, n_props, arrangements=arrangements)
+        except ValueError as exc:
+            raise SupportMapError(str(exc)) from None
         try:
             return settle_layout(layout, settle_seconds, truth_seconds, attempt + 1)
         except UnstableSceneError as exc:
@@ -140,9 +145,9 @@ def write_scene(scene: BuiltScene, out: Path, seed: int, n_views: int = 10, fron
         for sub in ("color", "depth", "labels"):
             (tmp / sub).mkdir()
         for i, pose in enumerate(cams):
-            frame: Frame = render(renderer, intr, pose)
-            depth = (kinect_noise(frame.depth, frame.cos_view, frame.color, frame.specular, rng) if noise
-                     else frame.depth)
+            frame: Frame = render(renderer, intr, pose, projector=PROJECTOR_OFFSET if noise else None)
+            depth = (kinect_noise(frame.depth, frame.cos_view, frame.color, frame.specular, rng, frame.shadow)
+                     if noise else frame.depth)
             color = color_noise(frame.color, rng) if noise else np.clip(np.rint(frame.color * 255), 0, 255).astype(np.uint8)
             write_png(tmp / "color" / f"{i:06d}.png", color)
             write_png(tmp / "depth" / f"{i:06d}.png", metres_to_depth(depth, intr.depth_scale))
@@ -173,9 +178,14 @@ def write_scene(scene: BuiltScene, out: Path, seed: int, n_views: int = 10, fron
 
 def generate_sequence(out: Path, seed: int, n_views: int = 10, frontal: bool = False,
                       n_props: tuple[int, int] | int | None = None, radius: float = 1.05, height: float = 0.6,
-                      jitter: float = 0.03, noise: bool = True, templates: int = 4) -> Path:
-    """Generate one physics-settled clutter scene and write it as a native folder at ``out``."""
-    scene = build_scene(seed, n_props)
+                      jitter: float = 0.03, noise: bool = True, templates: int = 4,
+                      arrangements: list[str] | None = None) -> Path:
+    """Generate one physics-settled clutter scene and write it as a native folder at ``out``.
+
+    ``n_props`` fixes the prop count (or a range); ``arrangements`` (e.g. ["stack3", "leaning"]) fixes what is
+    placed; ``radius``/``height``/``jitter`` shape the circular capture path; ``templates`` views per prop.
+    """
+    scene = build_scene(seed, n_props, arrangements=arrangements)
     return write_scene(scene, out, seed, n_views, frontal, radius, height, jitter, noise, templates)
 
 

@@ -125,7 +125,7 @@ def add_commands(app: typer.Typer) -> None:
     @app.command()
     def demo(
         out: Path = typer.Option(Path("results/demo"), "--out", "-o", help="Result folder."),
-        n_views: int = typer.Option(6, "--views", help="Views around the generated pile."),
+        n_views: int = typer.Option(8, "--views", help="Views around the generated pile (8 = 45 degrees apart)."),
         seed: int = typer.Option(0, "--seed", help="Scene seed."),
         regions: str = typer.Option("labels", "--regions", help="segment | labels."),
     ) -> None:

@@ -48,8 +48,8 @@ def training_samples(seq: Sequence, max_views: int | None = None) -> dict[str, l
         out["sx"].extend(x[known])
         out["sy"].extend(cls[ids[k]].value for k in known)
         floor_seen = any(i in floors for i in regions)
-        for a in ids:
-            if cls.get(a) != StructureClass.PROP:
+        for a in ids:  # every supported-region candidate: the MAP baseline scores all classes
+            if cls.get(a) in (None, StructureClass.FLOOR):
                 continue
             cands = [b for b in ids if b != a] + ([] if floor_seen else [FLOOR])
             for b in cands:
@@ -61,7 +61,7 @@ def training_samples(seq: Sequence, max_views: int | None = None) -> dict[str, l
                 out["px"].append(pair_features(regions, a, b))
                 out["py"].append(t)
                 out["pd"].append(np.nan if d is None else d)
-                if d is not None:  # contact model of eq. 2.2: related pairs touch, others need not
+                if d is not None and cls.get(a) == StructureClass.PROP:  # contact model of eq. 2.2 (props)
                     out["dd"].append(d)
                     out["dy"].append(int(t > 0 or truth.get((b, a), 0) > 0))
     return out

@@ -186,6 +186,8 @@ def summarise(results: list[dict]) -> dict:
                     "mapping_purity": _mean(e["mapping"]["purity"] for e in multi),
                     "structure_accuracy": _ratio(sum(e["structure"]["correct"] for e in multi),
                                                  sum(e["structure"]["n"] for e in multi)),
+                    "structure_baseline": _ratio(sum(e.get("structure_baseline", {}).get("correct", 0) for e in multi),
+                                                 sum(e.get("structure_baseline", {}).get("n", 0) for e in multi)),
                     "ate": _mean(e.get("ate") for e in multi), "rpe_deg": _mean(e.get("rpe_deg") for e in multi),
                     "rpe_m": _mean(e.get("rpe_m") for e in multi)}
     singles = [s for r in good for s in r.get("single", {}).values() if "error" not in s]

@@ -121,6 +121,7 @@ def evaluate_result(seq: Sequence, res, views: list[int] | None = None, truth: d
     out["mapping"] = m.region_mapping_scores(pred_regions, gt_labels)
     true_cls = {r: truth["classes"].get(o) for r, o in owner.items() if o in truth["classes"]}
     out["structure"] = m.structure_class_accuracy(classes, true_cls)
+    out["structure_baseline"] = m.structure_class_accuracy({r: "prop" for r in classes}, true_cls)  # all props
     orders = predicted_orders(res.orders, relations, owner, areas, truth["must_remove"])
     out["orders"] = {int(k): v for k, v in orders.items()}
     out["order_score"] = om.order_score(orders, truth["must_remove"], truth["precedence"])

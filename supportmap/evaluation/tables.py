@@ -115,7 +115,8 @@ def other_table(run: dict) -> str:
             ("segmentation overlap, unweighted", pct(m.get("segmentation_unweighted"))),
             ("objects with exactly one global region", pct(m.get("mapping_single"))),
             ("global region purity", pct(m.get("mapping_purity"))),
-            ("structure-class accuracy (regions)", pct(m.get("structure_accuracy"))),
+            ("structure-class accuracy (regions)", f"{pct(m.get('structure_accuracy'))} (all-prop baseline "
+             f"{pct(m.get('structure_baseline'))})"),
             ("registration ATE RMSE (m)", num(m.get("ate"))),
             ("registration RPE (deg / m)", f"{num(m.get('rpe_deg'), '{:.2f}')} / {num(m.get('rpe_m'))}")]
     g = s.get("fusion_gain")
