@@ -150,13 +150,15 @@ def merge_inlier_segments(labels: np.ndarray, inliers: np.ndarray, th_contri: fl
 
 
 def detect_target(view: View, labels: np.ndarray, templates: list[np.ndarray], th_contri: float = 0.1,
-                  th_inliers: int = 10, th_distance: float = 100.0, *, ratio: float = 0.75,
-                  geometry: str = "homography", ransac_px: float = 5.0, contrast: float = 0.04,
-                  upscale: float = 1.0, seed: int = 0) -> Detection:
+                  th_inliers: int = 7, th_distance: float = 100.0, *, ratio: float = 0.85,
+                  geometry: str = "homography", ransac_px: float = 5.0, contrast: float = 0.01,
+                  upscale: float = 2.0, seed: int = 0) -> Detection:
     """Detect the object of ``templates`` in ``view`` over the segmentation ``labels`` (Procedure 1).
 
     Every template is tried; the one whose merged region keeps the most inliers wins.
-    ``th_distance`` is in pixels of the view.
+    ``th_distance`` is in pixels of the view. ``ratio``, ``contrast`` and ``upscale``
+    (SIFT on weakly textured, small props) were measured on generated scenes with
+    tools/bench_segmentation.py --detection; the thesis used dense SIFT.
     """
     if labels.shape != view.shape:
         raise DataFormatError(view.name or "view", f"labels {labels.shape} do not match the view {view.shape}")

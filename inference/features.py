@@ -90,19 +90,23 @@ def _inside_hull(eq: np.ndarray, pts: np.ndarray, tol: float = 1e-9) -> np.ndarr
     return (pts @ eq[:, :-1].T + eq[:, -1]).max(axis=1) <= tol
 
 
-def _boxes_apart(a: Region, b: Region, dims: int) -> bool:
-    """True when the axis-aligned bounding boxes of a and b (first ``dims`` axes) do not meet."""
-    for r in (a, b):
-        if "aabb" not in r.extra:
-            r.extra["aabb"] = (r.points.min(axis=0), r.points.max(axis=0)) if len(r.points) else \
-                (np.full(3, np.inf), np.full(3, -np.inf))
-    (alo, ahi), (blo, bhi) = a.extra["aabb"], b.extra["aabb"]
-    return bool(np.any(alo[:dims] > bhi[:dims]) or np.any(blo[:dims] > ahi[:dims]))
+def _aabb(r: Region) -> tuple[list[float], list[float]]:
+    """Axis-aligned bounding box of the region's points as plain floats (cached)."""
+    if "aabb" not in r.extra:
+        r.extra["aabb"] = (r.points.min(axis=0).tolist(), r.points.max(axis=0).tolist()) if len(r.points) else \
+            ([np.inf] * 3, [-np.inf] * 3)
+    return r.extra["aabb"]
+
+
+def _boxes_apart(a: Region, b: Region, dims: int, pad: float = 0.0) -> bool:
+    """True when the bounding boxes of a and b (first ``dims`` axes, grown by ``pad``) do not meet."""
+    (alo, ahi), (blo, bhi) = _aabb(a), _aabb(b)
+    return any(alo[k] - pad > bhi[k] or blo[k] - pad > ahi[k] for k in range(dims))
 
 
 def containment(a: Region, b: Region, *, max_points: int = 500) -> float:
     """f_cnt (eq. 2.4): fraction of a's points inside the 3D convex hull of b (on <= max_points of a)."""
-    if b.hull is None or len(a.points) == 0 or _boxes_apart(a, b, 3):
+    if len(a.points) == 0 or _boxes_apart(a, b, 3) or b.hull is None:
         return 0.0
     pts = a.points[:: max(1, len(a.points) // max_points)]
     return float(_inside_hull(b.hull.equations, pts).mean())
@@ -162,7 +166,7 @@ def _hull_xy(r: Region) -> np.ndarray | None:
     """Facet equations of the region's horizontal footprint (2D convex hull), cached."""
     if "hull_xy" not in r.extra:
         try:
-            eq = ConvexHull(r.points[:, :2]).equations
+            eq = ConvexHull(r.points[:: max(1, len(r.points) // 500), :2]).equations
         except (QhullError, ValueError):
             eq = None
         r.extra["hull_xy"] = eq
@@ -189,14 +193,21 @@ def vertical_gap(a: Region, b: Region, *, reach: float = 0.03, max_points: int =
 
     reach: 3 cm, a couple of Kinect pixels at 2 m plus the hidden strip under a's edge.
     """
-    tree = a.extra.get("kd_xy")
-    if tree is None:
-        tree = a.extra["kd_xy"] = cKDTree(a.points[:, :2])
-    pts = b.points[:: max(1, len(b.points) // max_points)]
-    dist, _ = tree.query(pts[:, :2], k=1, distance_upper_bound=reach)
-    near = pts[np.isfinite(dist), 2]
-    top = np.percentile(near, 95) if len(near) >= 3 else b.z_max
-    return float(a.z_min - top)
+    key = ("gap", b.id, reach)
+    if key in a.extra:
+        return a.extra[key]
+    if _boxes_apart(a, b, 2, pad=reach):
+        top = b.z_max  # b nowhere near a horizontally
+    else:
+        tree = a.extra.get("kd_xy")
+        if tree is None:
+            tree = a.extra["kd_xy"] = cKDTree(a.points[:, :2])
+        pts = b.points[:: max(1, len(b.points) // max_points)]
+        dist, _ = tree.query(pts[:, :2], k=1, distance_upper_bound=reach)
+        near = pts[np.isfinite(dist), 2]
+        top = np.percentile(near, 95) if len(near) >= 3 else b.z_max
+    a.extra[key] = gap = float(a.z_min - top)
+    return gap
 
 
 def pair_features(regions: dict[int, Region], a: int, b: int, *, beta1: float = -150.0,

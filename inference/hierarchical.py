@@ -8,6 +8,8 @@ related. It is trained with scikit-learn (``train_support_mlp``), exported to
 
 from __future__ import annotations
 
+import logging
+import warnings
 from collections import deque
 
 import numpy as np
@@ -15,6 +17,8 @@ import numpy as np
 from supportmap.datasets.types import StructureClass, SupportRelation, SupportType
 from supportmap.inference.features import FLOOR, PAIR_FEATURES, pair_features
 from supportmap.inference.regions import Region
+
+log = logging.getLogger(__name__)
 
 NOT_RELATED = 0  # output 0; outputs 1, 2, 3 are SupportType values
 
@@ -47,6 +51,7 @@ def train_support_mlp(x: np.ndarray, y: np.ndarray, *, seed: int = 0, hidden: in
 
     hidden: the thesis keeps hidden nodes at a tenth of the training set size; capped at 32 here.
     """
+    from sklearn.exceptions import ConvergenceWarning
     from sklearn.neural_network import MLPClassifier
 
     x = np.asarray(x, float)
@@ -56,7 +61,11 @@ def train_support_mlp(x: np.ndarray, y: np.ndarray, *, seed: int = 0, hidden: in
     hidden = hidden or int(np.clip(len(x) // 10, 4, 32))
     clf = MLPClassifier(hidden_layer_sizes=(hidden,), activation="logistic", solver="adam", alpha=1e-3,
                         learning_rate_init=0.01, max_iter=max_iter, random_state=seed, tol=1e-5)
-    clf.fit((x - mean) / scale, y)
+    with warnings.catch_warnings():  # a small training set may stop at max_iter; the weights are still usable
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        clf.fit((x - mean) / scale, y)
+    if clf.n_iter_ >= max_iter:
+        log.info("support MLP stopped at max_iter=%d (loss %.4f)", max_iter, clf.loss_)
     w2, b2 = clf.coefs_[1], clf.intercepts_[1]
     if w2.shape[1] == 1:  # two classes: sklearn keeps one logit; make it a two-way softmax
         w2, b2 = np.hstack([np.zeros_like(w2), w2]), np.concatenate([[0.0], b2])

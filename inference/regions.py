@@ -33,7 +33,6 @@ class Region:
     points: np.ndarray  # Nx3 subsampled 3D points, gravity frame
     centroid: np.ndarray
     radius: float  # circumscribing sphere radius about the centroid
-    hull: ConvexHull | None  # 3D convex hull, None when degenerate
     perimeter: int  # number of visible boundary pixels, perim(i) of eq. 2.3
     boundary_length: dict[int, int]  # L(i, j): boundary pixels of i touching region j
     border: dict[int, np.ndarray]  # 3D points of i's boundary pixels touching j
@@ -50,6 +49,13 @@ class Region:
     image_shape: tuple[int, int] = (0, 0)
     camera: np.ndarray = field(default_factory=lambda: np.zeros(3))  # camera centre, gravity frame
     extra: dict = field(default_factory=dict)
+
+    @property
+    def hull(self) -> ConvexHull | None:
+        """3D convex hull of the points (of at most 500 of them), None when degenerate; computed once."""
+        if "hull" not in self.extra:
+            self.extra["hull"] = _hull(self.points[:: max(1, len(self.points) // 500)])
+        return self.extra["hull"]
 
     @property
     def height(self) -> float:
@@ -176,14 +182,14 @@ def compute_regions(view: View, labels: np.ndarray, up: np.ndarray | None = None
         radius = float(np.sqrt(((pts - centroid) ** 2).sum(axis=1).max()))
         zlo, zhi = np.percentile(pts[:, 2], [1, 99])
         rows, cols = pix // w, pix % w
-        nrm = _pixel_normals(world, valid, flat_lab, h, w, sel)
+        nrm = _pixel_normals(world, valid, flat_lab, h, w, sel[:: max(1, len(sel) // 500)])
         mean_n = nrm.mean(axis=0) if len(nrm) else np.array([0.0, 0.0, 1.0])
         mean_n /= max(np.linalg.norm(mean_n), 1e-9)
         cont = contacts.get(int(rid), {})
         regions[int(rid)] = Region(
             id=int(rid), n_pixels=int(len(pix)),
             bbox=(int(rows.min()), int(cols.min()), int(rows.max()) + 1, int(cols.max()) + 1),
-            pixels=pix, points=pts, centroid=centroid, radius=radius, hull=_hull(pts[:: max(1, len(pts) // 500)]),
+            pixels=pix, points=pts, centroid=centroid, radius=radius,
             perimeter=int(cont.get("perimeter", 0)),
             boundary_length=cont.get("length", {}), border=cont.get("border", {}), band=cont.get("band", {}),
             baseline=pts[pts[:, 2] <= zlo + baseline_tol], z_min=float(zlo), z_max=float(zhi),
@@ -219,7 +225,8 @@ def _pixel_normals(world, valid: np.ndarray, lab: np.ndarray, h: int, w: int,
     for q in nb:
         same &= valid[q] & (lab[q] == lab[pix])
     pix = pix[same]
-    n = np.cross(world(pix + 1) - world(pix - 1), world(pix + w) - world(pix - w))
+    p = world(np.concatenate([pix + 1, pix - 1, pix + w, pix - w])).reshape(4, len(pix), 3)  # one call
+    n = np.cross(p[0] - p[1], p[2] - p[3])
     norm = np.linalg.norm(n, axis=1)
     n = n[norm > 1e-12] / norm[norm > 1e-12, None]
     n[n[:, 2] < 0] *= -1  # sign ambiguity: horizontal surfaces point up, others keep |n_z|
@@ -252,6 +259,7 @@ def _contacts(labels: np.ndarray, world, valid: np.ndarray, boundary_px: int,
         out.setdefault(int(i), {"length": {}, "border": {}, "band": {}})["perimeter"] = int(n)
     # touching pairs: (boundary pixel of i, label j) within boundary_px
     cand, r, c, own = cand[edge], r[edge], c[edge], own[edge]
+    base = int(flat.max()) + 1
     pairs = []
     for dr in range(-boundary_px, boundary_px + 1):
         for dc in range(-boundary_px, boundary_px + 1):
@@ -261,36 +269,47 @@ def _contacts(labels: np.ndarray, world, valid: np.ndarray, boundary_px: int,
             inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
             nb = np.zeros_like(own)
             nb[inside] = flat[rr[inside] * w + cc[inside]]
-            hit = (nb > 0) & (nb != own)
-            pairs.append(np.stack([cand[hit], nb[hit]], axis=1))
-    pairs = np.concatenate(pairs)
-    if len(pairs) == 0:
+            hit = np.flatnonzero((nb > 0) & (nb != own))
+            pairs.append(hit * base + nb[hit])
+    code = np.concatenate(pairs)
+    if len(code) == 0:
         return out
-    base = int(flat.max()) + 1
-    code = np.unique(pairs[:, 0] * base + pairs[:, 1])
-    pairs = np.stack([code // base, code % base], axis=1)
+    if len(cand) * base <= 50_000_000:  # unique (candidate, neighbour) codes through a bitmap: no sort
+        seen = np.zeros(len(cand) * base, bool)
+        seen[code] = True
+        code = np.flatnonzero(seen)
+    else:
+        code = np.unique(code)
+    pairs = np.stack([cand[code // base], code % base], axis=1)
     owner = flat[pairs[:, 0]]
-    key = owner * (int(flat.max()) + 1) + pairs[:, 1]
+    key = owner * base + pairs[:, 1]
     order = np.argsort(key, kind="stable")
     key, pairs, owner = key[order], pairs[order], owner[order]
     uniq, starts = np.unique(key, return_index=True)
     ends = np.append(starts[1:], len(key))
     kern_band = np.ones((2 * band_px + 1, 2 * band_px + 1), np.uint8)
+    valid2d = valid.reshape(h, w)
+    wanted: list[tuple[dict, int, np.ndarray]] = []  # (border or band dict, neighbour, pixels)
     for s, e in zip(starts, ends):
         i, j = int(owner[s]), int(pairs[s, 1])
         pix = pairs[s:e, 0]
         entry = out.setdefault(i, {"length": {}, "border": {}, "band": {}, "perimeter": 0})
         entry["length"][j] = int(len(pix))
-        entry["border"][j] = world(pix[valid[pix]])
+        wanted.append((entry["border"], j, pix[valid[pix]]))
         # band: pixels of i within band_px of its border with j (cropped dilation)
         pr, pc = pix // w, pix % w
         r0, r1 = max(pr.min() - band_px, 0), min(pr.max() + band_px + 1, h)
         c0, c1 = max(pc.min() - band_px, 0), min(pc.max() + band_px + 1, w)
         m = np.zeros((r1 - r0, c1 - c0), np.uint8)
         m[pr - r0, pc - c0] = 1
-        m = cv2.dilate(m, kern_band).astype(bool) & (labels[r0:r1, c0:c1] == i) & valid.reshape(h, w)[r0:r1, c0:c1]
+        m = cv2.dilate(m, kern_band).astype(bool) & (labels[r0:r1, c0:c1] == i) & valid2d[r0:r1, c0:c1]
         br, bc = np.nonzero(m)
-        entry["band"][j] = world((br + r0) * w + (bc + c0))
+        wanted.append((entry["band"], j, (br + r0) * w + (bc + c0)))
+    # back-project every border and band in one call
+    pts = world(np.concatenate([p for _, _, p in wanted])) if wanted else np.empty((0, 3))
+    cuts = np.cumsum([len(p) for _, _, p in wanted])[:-1]
+    for (dest, j, _), chunk in zip(wanted, np.split(pts, cuts)):
+        dest[j] = chunk
     return out
 
 
@@ -320,6 +339,5 @@ def _extent(pts: np.ndarray) -> np.ndarray:
         proj = xy @ vecs[:, ::-1]
     else:
         proj = xy
-    lo, hi = np.percentile(proj, [2, 98], axis=0)
-    zlo, zhi = np.percentile(pts[:, 2], [2, 98])
-    return np.array([hi[0] - lo[0], hi[1] - lo[1], zhi - zlo])
+    lo, hi = np.percentile(np.column_stack([proj, pts[:, 2]]), [2, 98], axis=0)
+    return hi - lo

@@ -56,11 +56,10 @@ def _support_from_below(regions: dict[int, Region], classes: dict[int, Structure
             continue
         if F.proximity(a, b) > F.FAR and j != floor:
             continue
-        contained = F.containment(a, b) >= cnt_min
         # footprints overlap either way: one view may see only the front face of the lower region
         overlap = max(F.horizontal_overlap(a, b), F.horizontal_overlap(b, a))
-        resting = abs(F.vertical_gap(a, b)) <= gap_tol and overlap >= overlap_min
-        if contained or resting:
+        resting = overlap >= overlap_min and abs(F.vertical_gap(a, b)) <= gap_tol
+        if resting or F.containment(a, b) >= cnt_min:
             cands.append(j)
     if not cands:
         # nothing visible below: the floor if i is at floor height, else the closest lower region

@@ -8,11 +8,13 @@ boundary classifier; it names segmentation as its main weakness. Here:
 2. the rest is over-segmented by cutting the pixel grid at depth
    discontinuities and at concave creases (objects touch each other along
    concave edges, while an object's own edges are convex — the
-   local-convexity idea of Stein et al., CVPR 2014);
+   local-convexity idea of Stein et al., CVPR 2014), at steps between parallel
+   faces and at chroma edges (two objects side by side with flush faces);
 3. adjacent segments are merged by a learned boundary classifier
    (``supportmap.inference.merge``) trained on generated scenes.
 
 Everything runs at half resolution and is vectorised with numpy/opencv.
+Thresholds scale with the Kinect noise model (``kinect_sigma``).
 """
 
 from __future__ import annotations
@@ -84,13 +86,14 @@ def grid_normals(pts: np.ndarray, depth: np.ndarray, step: int = 1, smooth: int 
 # ---------------------------------------------------------------- support planes
 
 def find_planes(pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, focal: float, up: np.ndarray | None = None,
-                seed: int = 0, max_planes: int = 8, hypotheses: int = 150, sample: int = 2000,
+                seed: int = 0, max_planes: int = 8, hypotheses: int = 120, sample: int = 1200,
                 distance: float = 0.012, normal_angle: float = 20.0, min_area: float = 0.1,
                 axis_angle: float = 15.0) -> tuple[np.ndarray, list[np.ndarray]]:
     """Large planes (floor, walls, table top) as an int label grid (0 = none, 1..k) and their [n, d].
 
-    ``focal`` is fx * fy of the grid (for areas). One-point RANSAC: each hypothesis is a pixel's point and smoothed normal.
-    ``distance`` ~ Kinect noise at 1.5 m (Khoshelham & Elberink 2012: sigma ~ 4 mm, x3);
+    ``focal`` is fx * fy of the grid (for areas). One-point RANSAC: each hypothesis is a
+    pixel's point and smoothed normal. Inliers lie within max(``distance``, 3 kinect_sigma(z))
+    (12 mm ~ 3 sigma at 1.2 m) with normals within ``normal_angle`` (loosened beyond 1.5 m);
     ``min_area`` (m^2) separates furniture and room planes from props' faces
     (a 30 x 30 cm box face is 0.09 m^2); with ``up`` known, planes must be
     horizontal or vertical within ``axis_angle`` degrees.
@@ -129,7 +132,7 @@ def find_planes(pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, focal: flo
         best = int(np.argmax(score))
         n, d = hn[best], hd[best]
         # refine on the free inliers by least squares (smallest eigenvector of the scatter), then re-test
-        for _refine in range(2):
+        for _refine in range(1):
             inl = free & (np.abs(pts @ n + d) < dist_thr) & (np.abs(normals @ n) > cos_grid)
             q = pts[inl].astype(np.float64)
             if q.shape[0] < 50:
@@ -310,7 +313,8 @@ def _grid(view: View, up: np.ndarray | None, factor: int, seed: int, plane_param
 
 def segment_view(view: View, up: np.ndarray | None = None, model: dict | None = None, *,
                  factor: int = 2, seed: int = 0, merge_threshold: float = 0.5, merge_rounds: int = 3,
-                 min_pixels: int = 200, min_segment: int = 4, chroma: float = 14.0,
+                 min_pixels: int = 200, min_segment: int = 4, chroma: float = 14.0, plane_jump: float = 0.5,
+                 min_boundary: int = 4,
                  plane_params: dict | None = None, edge_params: dict | None = None) -> np.ndarray:
     """Int32 label image of ``view``: 0 = no depth, regions 1..n in raster order of first pixel.
 
@@ -326,6 +330,12 @@ def segment_view(view: View, up: np.ndarray | None = None, model: dict | None = 
         for _ in range(merge_rounds):
             pairs, X = pair_features(seg, g["pts"], g["normals"], g["ok"], g["color"], g["n_planes"])
             prob = gbt_probability(model, X)
+            # a support plane and a surface behind a depth jump along most of their boundary are two
+            # objects (wall behind a table top): such pairs are never merged, nor chained together
+            cut = (X[:, FEATURES.index("plane_any")] > 0) & (X[:, FEATURES.index("jump_frac")] > plane_jump)
+            # nor are segments touching at a few cells only (no boundary evidence to judge by)
+            cut |= X[:, FEATURES.index("log_boundary")] < np.log(min_boundary)
+            prob[cut] = 0.0
             if not np.any(prob > merge_threshold):
                 break
             seg = merge_pairs(seg, pairs, prob, merge_threshold)
@@ -409,14 +419,14 @@ def merge_training_pairs(view: View, up: np.ndarray | None = None, *, factor: in
 
 def train_merge_model(sequences: list[Sequence], seed: int = 0, max_views: int | None = None,
                       dull_colors: bool = True) -> dict[str, np.ndarray]:
-    """Train the merge classifier on labelled views of ``sequences`` (deterministic for a seed)."""
+    """Train the merge classifier on labelled views of ``sequences`` (deterministic; ``seed`` seeds boosting)."""
     Xs, ys = [], []
     for seq in sequences:
         views = seq.views if max_views is None else seq.views[:max_views]
         for v in views:
             if v.labels is None:
                 continue
-            X, y = merge_training_pairs(v, seed=seed)
+            X, y = merge_training_pairs(v)  # segmented as segment_view does by default (seed 0)
             Xs.append(X)
             ys.append(y)
     if not Xs:

@@ -89,7 +89,8 @@ def classify_structure(regions: dict[int, Region], model: dict | None = None) ->
     return {i: CLASSES[int(k)] for i, k in zip(ids, p.argmax(axis=1))}
 
 
-def train_structure(x: np.ndarray, y: list[str] | np.ndarray, *, seed: int = 0, c: float = 10.0) -> dict[str, np.ndarray]:
+def train_structure(x: np.ndarray, y: list[str] | np.ndarray, *, seed: int = 0,
+                    c: float = 10.0) -> dict[str, np.ndarray]:
     """Fit the multinomial logistic regression on features ``x`` and class names ``y`` (deterministic).
 
     c: inverse L2 strength; 10 keeps the rare classes (floor, structure) separable.

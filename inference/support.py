@@ -60,7 +60,8 @@ def infer_support_calls(regions: dict[int, Region], classes: dict[int, Structure
             prob = None
         rels, _ = map_support(regions, classes, m, class_prob=prob)
         n = len(regions)
-        return rels, n * n
+        floor_seen = any(c == StructureClass.FLOOR for c in classes.values())
+        return rels, n * (n - 1) + (0 if floor_seen else n)  # every region against every candidate
     raise ConfigError(f"unknown support inference method {method!r}; choose one of {', '.join(METHODS)}")
 
 

@@ -3,8 +3,9 @@
 For a pair (A, B): each region of A is matched into B (SIFT matches of its
 keypoints, outliers removed by RANSAC or, for registered views, by the poses;
 filtered by match count and share), and each region of B into A. Registered
-views add geometric evidence the thesis did not have: the overlap of the
-regions' 3D points, voxelised in the common (world) frame. The two directions
+views add geometric evidence the thesis did not have: the regions' 3D points
+in the common (world) frame, projected into the other view, vote for the region
+that view sees at the same depth (co-visibility). The two directions
 are then reconciled as in 4.3.1: mutual matches kept, a one-directional match
 trusted when the other direction is silent, a region of A that B maps back to a
 neighbouring region of A merged with it (a region split in one view), otherwise
@@ -157,24 +158,8 @@ def sift_counts(a: RegionCues, b: RegionCues, ratio: float = 0.75, inlier_thresh
     return counts
 
 
-def overlap_counts(a: RegionCues, b: RegionCues) -> np.ndarray:
-    """(1+nA)x(1+nB) counts of world voxels shared by region i of A and region j of B."""
-    ia, ib = _dense(a.ids), _dense(b.ids)
-    counts = np.zeros((len(ia), len(ib)), dtype=np.int64)
-    if a.voxels is None or b.voxels is None:
-        return counts
-    ka, la = a.voxels[:, 0], a.voxels[:, 1]
-    order = np.argsort(b.voxels[:, 0], kind="stable")
-    kb, lb = b.voxels[order, 0], b.voxels[order, 1]
-    lo, hi = np.searchsorted(kb, ka, "left"), np.searchsorted(kb, ka, "right")
-    n = hi - lo
-    rows = np.repeat(np.arange(len(ka)), n)
-    cols = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n) + np.repeat(lo, n)
-    np.add.at(counts, (_index(la[rows], a.ids), _index(lb[cols], b.ids)), 1)
-    return counts
-
-
-def projective_counts(a: RegionCues, b: RegionCues, tolerance: float = 0.02, behind: float = 0.0) -> np.ndarray:
+def projective_counts(a: RegionCues, b: RegionCues, tolerance: float = 0.02, behind: float = 0.0,
+                      search: int = 0) -> np.ndarray:
     """(1+nA)x(1+nB) counts of A's region points that B sees at the same depth, by B's region there.
 
     A's points are projected into B's camera; a point counts only when B's depth at that
@@ -182,6 +167,8 @@ def projective_counts(a: RegionCues, b: RegionCues, tolerance: float = 0.02, beh
     does not see (occluded, or the far side of an object) give no evidence either way.
     With ``behind`` > 0, a point up to ``behind`` metres behind B's surface also counts for
     the region B sees there: the far side of an object is hidden by the object itself.
+    With ``search`` > 0, the projection is first shifted by the image offset (within
+    +-``search`` pixels) under which most depths agree, absorbing a small registration error.
     """
     counts = np.zeros((len(a.ids) + 1, len(b.ids) + 1), dtype=np.int64)
     if a.points is None or b.depth is None or b.pose is None or not len(a.points):
@@ -194,10 +181,22 @@ def projective_counts(a: RegionCues, b: RegionCues, tolerance: float = 0.02, beh
     u = np.rint(cam[:, 0] * k.fx / zs + k.cx).astype(np.int64)
     v = np.rint(cam[:, 1] * k.fy / zs + k.cy).astype(np.int64)
     h, w = b.depth.shape
+    slack_all = tolerance + 0.01 * z
+    if search > 0:  # absorb a small pose error: the image shift that best aligns the depths
+        sub = np.nonzero(front)[0][::4]
+        best, shift = -1, (0, 0)
+        for du in range(-search, search + 1, 2):
+            for dv in range(-search, search + 1, 2):
+                uu, vv = u[sub] + du, v[sub] + dv
+                ok = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+                agree = int((np.abs(b.depth[vv[ok], uu[ok]] - z[sub][ok]) < slack_all[sub][ok]).sum())
+                if agree > best or (agree == best and abs(du) + abs(dv) < abs(shift[0]) + abs(shift[1])):
+                    best, shift = agree, (du, dv)
+        u, v = u + shift[0], v + shift[1]
     inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
     u, v, z, la = u[inside], v[inside], z[inside], a.point_labels[inside]
     zb = b.depth[v, u]
-    slack = tolerance + 0.01 * z
+    slack = slack_all[inside]
     seen = (zb > 0) & (np.abs(zb - z) < slack) | ((zb > 0) & (z > zb) & (z - zb < behind + slack))
     np.add.at(counts, (_index(la[seen], a.ids), _index(b.labels[v[seen], u[seen]], b.ids)), 1)
     return counts
@@ -226,7 +225,8 @@ def map_two_views(view_a: View | RegionCues, labels_a: np.ndarray | None, view_b
                   labels_b: np.ndarray | None, evidence: str = DEFAULT_EVIDENCE, min_matches: int = 4,
                   min_points: int = 10, min_share: float = 0.5, ratio: float = 0.75,
                   inlier_threshold: float = 0.03, depth_tolerance: float = 0.02, behind: float = 0.0,
-                  split_share: float = 0.8, voxel_size: float = 0.02, seed: int = 0) -> RegionMatch:
+                  split_share: float = 0.8, search: int = 8, voxel_size: float = 0.02,
+                  seed: int = 0) -> RegionMatch:
     """Region correspondence between views A and B (thesis 4.3.1); views may be given as cached RegionCues.
 
     min_matches: SIFT matches a region needs before it speaks (thesis: "empirically chosen");
@@ -234,7 +234,8 @@ def map_two_views(view_a: View | RegionCues, labels_a: np.ndarray | None, view_b
     min_share: fraction of a region's evidence that must land in one region of the other view (a majority);
     depth_tolerance: depth agreement for co-visibility (2 cm ~ Kinect noise at 1.5 m);
     behind: a point this far behind the other view's surface still votes for the region seen there
-    (0 by default: on generated circular scenes any slack merged touching objects).
+    (0 by default: on generated circular scenes any slack merged touching objects);
+    search: pixels of image shift tried to absorb registration error (8 px ~ 1 deg at 525 px focal).
     """
     _check_evidence(evidence)
     a = view_a if isinstance(view_a, RegionCues) else region_cues(view_a, labels_a, evidence, voxel_size)
@@ -246,8 +247,8 @@ def map_two_views(view_a: View | RegionCues, labels_a: np.ndarray | None, view_b
         mats_ab.append((s_ab, min_matches))
         mats_ba.append((s_ba, min_matches))
     if evidence in ("geometric", "both"):
-        mats_ab.append((projective_counts(a, b, depth_tolerance, behind), min_points))
-        mats_ba.append((projective_counts(b, a, depth_tolerance, behind), min_points))
+        mats_ab.append((projective_counts(a, b, depth_tolerance, behind, search), min_points))
+        mats_ba.append((projective_counts(b, a, depth_tolerance, behind, search), min_points))
     a2b = _direction(mats_ab, a.ids, b.ids, min_share)
     b2a = _direction(mats_ba, b.ids, a.ids, min_share)
     return reconcile(a2b, b2a, a.ids, b.ids, a.neighbours, b.neighbours, split_share)

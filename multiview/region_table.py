@@ -260,11 +260,11 @@ def build_region_table(views: list[View], labels: list[np.ndarray], circular: bo
                        nonadjacent: bool = True, min_overlap: float = 0.5, max_gap: float = 0.08,
                        voxel_size: float = 0.02, min_matches: int = 4, min_points: int = 10,
                        min_share: float = 0.5, depth_tolerance: float = 0.02, split_share: float = 0.8,
-                       seed: int = 0, features: list | None = None, **params) -> RegionTable:
+                       search: int = 8, seed: int = 0, features: list | None = None, **params) -> RegionTable:
     """Build T_R over N views (thesis 4.3.2) from each view's local label image.
 
     ``poses`` (camera-to-world) override the views' own. Pairs of views are matched by
-    ``map_two_views`` (min_matches, min_points, min_share, depth_tolerance, split_share and
+    ``map_two_views`` (min_matches, min_points, min_share, depth_tolerance, split_share, search and
     ``params`` are its thresholds). With poses, ``nonadjacent`` also joins columns of regions
     from views that are not neighbours: ``min_overlap`` is the shared-voxel fraction of the
     smaller region (a majority: 0.5); ``max_gap`` the 3D gap (10th percentile of
@@ -272,7 +272,7 @@ def build_region_table(views: list[View], labels: list[np.ndarray], circular: bo
     (8 cm: opposite faces of a small prop). ``features``: per-view SIFT features to reuse.
     """
     params = dict(params, min_matches=min_matches, min_points=min_points, min_share=min_share,
-                  depth_tolerance=depth_tolerance, split_share=split_share, seed=seed)
+                  depth_tolerance=depth_tolerance, split_share=split_share, search=search, seed=seed)
     if len(views) != len(labels):
         raise ConfigError(f"{len(views)} views but {len(labels)} label images")
     if poses is not None:

@@ -65,11 +65,14 @@ def candidate_pairs(n: int, circular: bool, extra_edges: int = 1) -> list[tuple[
 
 
 def overlap_candidates(views: list[View], clouds: list, poses: dict[int, np.ndarray], done: set[tuple[int, int]],
-                       per_view: int = 2, min_overlap: float = 0.3, sample: int = 300) -> list[tuple[int, int]]:
+                       per_view: int = 2, min_overlap: float = 0.3, max_angle_deg: float = 45.0,
+                       sample: int = 300) -> list[tuple[int, int]]:
     """Non-adjacent view pairs whose clouds overlap by at least ``min_overlap`` under ``poses``, best first.
 
-    Each view j gets at most ``per_view`` partners i < j - 1.
+    Each view j gets at most ``per_view`` partners i < j - 1 whose optical axes are within
+    ``max_angle_deg`` of its own (views from opposite sides see different faces of the pile).
     """
+    cos_max = np.cos(np.radians(max_angle_deg))
     pts = {}
     for b in poses:
         p = np.asarray(clouds[b].points)
@@ -78,7 +81,7 @@ def overlap_candidates(views: list[View], clouds: list, poses: dict[int, np.ndar
     for b in sorted(poses):
         scored = []
         for a in sorted(poses):
-            if a >= b - 1 or (a, b) in done or (b, a) in done:
+            if a >= b - 1 or (a, b) in done or (b, a) in done or poses[a][:3, 2] @ poses[b][:3, 2] < cos_max:
                 continue
             rel = np.linalg.inv(poses[a]) @ poses[b]
             f = overlap_fraction(views[a], pts[b] @ rel[:3, :3].T + rel[:3, 3])

@@ -53,10 +53,47 @@ class RegistrationConfig(_Section):
 
 
 class SegmentationConfig(_Section):
-    """Per-view regions (inference/segmentation)."""
+    """Per-view regions (inference/segmentation.py, merge.py)."""
 
-    regions: Literal["segment", "labels"] = "segment"
-    min_region_pixels: int = Field(200, description="regions smaller than this are dropped")
+    regions: Literal["segment", "labels"] = Field(
+        "segment", description="segment = RGB-D segmentation; labels = ground-truth label images (thesis' "
+        "ground-truth regions setting)")
+    min_region_pixels: int = Field(200, description="regions smaller than this are dropped (labels) or join "
+                                   "their nearest neighbour (segment)")
+    merge: bool = Field(True, description="run the learned merge step (models/segmentation_merge.npz)")
+    merge_model: str | None = Field(None, description="merge model .npz; None = the shipped one")
+    merge_threshold: float = Field(0.5, description="P(same object) above which adjacent segments merge")
+    merge_rounds: int = Field(3, description="merge rounds, features recomputed after each")
+    min_segment: int = Field(4, description="smallest over-segment kept, half-resolution cells (measured "
+                             "by tools/bench_segmentation.py)")
+    chroma: float = Field(14.0, description="colour-edge threshold, CIE a*b* distance (ΔE 10-15 is clearly "
+                          "visible); 0 = geometry only")
+    factor: int = Field(2, description="work at 1/factor resolution (speed)")
+    seed: int = 0
+
+    def segment_kwargs(self) -> dict:
+        """Keyword arguments of supportmap.inference.segmentation.segment_view (without ``model``)."""
+        return {"merge_threshold": self.merge_threshold, "merge_rounds": self.merge_rounds,
+                "min_pixels": self.min_region_pixels, "min_segment": self.min_segment, "chroma": self.chroma,
+                "factor": self.factor, "seed": self.seed}
+
+
+class DetectionConfig(_Section):
+    """Target detection from templates (inference/detection.py; thesis 2.4, Procedure 1)."""
+
+    th_contri: float = Field(0.1, description="segments holding under this share of the inliers are dropped "
+                             "(thesis: 10 %)")
+    th_inliers: int = Field(7, description="fewer inliers = not found (thesis: 7; measured on generated "
+                            "scenes: 10 loses recall, no absent object is found with 7)")
+    th_distance: float = Field(100.0, description="blobs farther than this from the main blob are dropped, "
+                               "pixels (thesis: 100)")
+    ratio: float = Field(0.85, description="Lowe's ratio test (Lowe 2004: 0.8; 0.85 measured on generated "
+                         "scenes: recall up, no absent object found)")
+    geometry: Literal["homography", "fundamental", "both"] = Field("homography", description="RANSAC model")
+    contrast: float = Field(0.01, description="SIFT contrast threshold (OpenCV default 0.04; lower for weak "
+                            "textures, measured by tools/bench_segmentation.py --detection)")
+    upscale: float = Field(2.0, description="enlarge the view before SIFT so small props yield keypoints")
+    seed: int = 0
 
 
 class InferenceConfig(_Section):
@@ -81,6 +118,7 @@ class MappingConfig(_Section):
     min_share: float = Field(0.5, description="share of a region's evidence that must land in one region")
     depth_tolerance: float = Field(0.02, description="depth agreement for co-visibility, metres (Kinect noise)")
     split_share: float = Field(0.8, description="evidence share needed to merge touching regions as one split object")
+    search: int = Field(8, description="image shift (pixels) tried to absorb registration error (~1 deg)")
     nonadjacent: bool = Field(True, description="also join regions of non-adjacent views (registered views)")
     min_overlap: float = Field(0.5, description="shared-voxel fraction joining regions of non-adjacent views")
     max_gap: float = Field(0.08, description="3D gap under which a reappearing region joins one that left, metres")
@@ -117,6 +155,7 @@ class Config(_Section):
 
     registration: RegistrationConfig = RegistrationConfig()
     segmentation: SegmentationConfig = SegmentationConfig()
+    detection: DetectionConfig = DetectionConfig()
     inference: InferenceConfig = InferenceConfig()
     mapping: MappingConfig = MappingConfig()
     fusion: FusionConfig = FusionConfig()

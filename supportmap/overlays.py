@@ -49,11 +49,13 @@ def region_centroids(regions: np.ndarray) -> dict[int, tuple[int, int]]:
 
 def draw_overlay(color: np.ndarray, regions: np.ndarray, relations: list[dict],
                  steps: list[dict] | None = None, target: int | None = None,
-                 names: dict[int, str] | None = None, alpha: float = 0.45) -> np.ndarray:
+                 names: dict[int, str] | None = None, alpha: float = 0.45,
+                 props: set[int] | None = None) -> np.ndarray:
     """The overlay of one view (RGB uint8, image plus side panel).
 
     ``relations`` are {"supported", "supporter", "type"} in the ids of ``regions``; ``steps`` the projected
-    order of this view ({"region", "visible"}); hidden steps are listed in the side panel.
+    order of this view ({"region", "visible"}); hidden steps are listed in the side panel. With ``props``,
+    arrows to anything that is not a prop (furniture on the floor, ...) are drawn thin.
     """
     names = names or {}
     reg = np.asarray(regions, dtype=np.int64)
@@ -70,7 +72,8 @@ def draw_overlay(color: np.ndarray, regions: np.ndarray, relations: list[dict],
         a, b = cent.get(int(rel["supporter"])), cent.get(int(rel["supported"]))
         if a is None or b is None or a == b:
             continue
-        cv2.arrowedLine(img, a, b, TYPE_COLORS.get(rel["type"], (255, 255, 255)), thick + 1, cv2.LINE_AA,
+        width = thick + 1 if props is None or int(rel["supported"]) in props else 1
+        cv2.arrowedLine(img, a, b, TYPE_COLORS.get(rel["type"], (255, 255, 255)), width, cv2.LINE_AA,
                         tipLength=0.15)
     hidden = []
     for k, step in enumerate(steps or [], 1):
@@ -129,7 +132,8 @@ def _panel(height: int, steps: list[dict], hidden: list[tuple[int, int]], target
 
 
 def result_overlays(colors: list[np.ndarray], regions: list[np.ndarray], relations: list[dict], orders: list[dict],
-                    view_ids: list[int], names: dict[int, str], first_is_main: bool = False) -> list[np.ndarray]:
+                    view_ids: list[int], names: dict[int, str], first_is_main: bool = False,
+                    props: set[int] | None = None) -> list[np.ndarray]:
     """One overlay per view with the fused relations and the order of the main target.
 
     The main target is the first order when ``first_is_main`` (a requested target), else the one with
@@ -141,5 +145,6 @@ def result_overlays(colors: list[np.ndarray], regions: list[np.ndarray], relatio
     out = []
     for i, color, reg in zip(view_ids, colors, regions):
         steps = next((pv["steps"] for pv in main["per_view"] if pv["view"] == i), None) if main else None
-        out.append(draw_overlay(color, reg, relations, steps, main["target"] if main else None, names))
+        out.append(draw_overlay(color, reg, relations, steps, main["target"] if main else None, names,
+                                props=props))
     return out

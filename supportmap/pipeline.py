@@ -344,7 +344,8 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
             "poses": [v.pose for v in vws], "circular": circular, "evidence": config.mapping.evidence,
             "seed": config.seed}))
         table, region_ids = _table_arrays(rt)
-        regions = [rt.relabel(v, lab) for v, lab in enumerate(labels)]   # split regions included
+        # global-id images (split regions included); 16 bits as in regions/*.png, half the memory of int32
+        regions = [rt.relabel(v, lab).astype(np.uint16) for v, lab in enumerate(labels)]
     tick("mapping")
 
     # 4. global support matrix with frequency-based conflict resolution (thesis 4.4.2)
@@ -382,7 +383,7 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
 
         with timer("overlays"):
             res.overlays = result_overlays([v.color for v in vws], regions, res.support["global"], orders, ids,
-                                           names, first_is_main=bool(targets))
+                                           names, first_is_main=bool(targets), props=props)
     res.cache = {"hits": cache.hits, "misses": cache.misses}
     res.timings = {**timer.seconds, "total": time.perf_counter() - t_start}
     if config.output.report:

@@ -17,6 +17,7 @@ from supportmap.overlays import TYPE_COLORS
 from supportmap.results import Results
 
 IMAGE_WIDTH = 480  # overlays are downscaled to this width in the report (keeps the file small and fast)
+MAX_IMAGES = 24    # at most this many views' overlays embedded (evenly spaced); all are in overlays/
 
 _CSS = """body{font-family:sans-serif;margin:1.5em;color:#222}table{border-collapse:collapse;margin:.5em 0}
 td,th{border:1px solid #bbb;padding:2px 6px;text-align:right}th{background:#eee}
@@ -166,8 +167,12 @@ def build_report(res: Results, title: str = "supportmap result") -> str:
     out.append(_table(["stage", "seconds"], [[k, f"{v:.3f}"] for k, v in res.timings.items()]))
     out.append(f"<p>per-view cache: {int(res.cache.get('hits', 0))} hits, {int(res.cache.get('misses', 0))} misses</p>")
     if res.overlays:
-        out.append("<h2>Views</h2><div class='views'>")
-        for name, img in zip(res.view_names, res.overlays):
+        n = len(res.overlays)
+        pick = np.unique(np.linspace(0, n - 1, min(MAX_IMAGES, n)).round().astype(int))
+        note = "" if len(pick) == n else f" ({len(pick)} of {n}; all in overlays/)"
+        out.append(f"<h2>Views{note}</h2><div class='views'>")
+        for k in pick:
+            name, img = res.view_names[k], res.overlays[k]
             out.append(f"<figure><img src='{png_base64(img)}' alt='{esc(name)}'><figcaption>{esc(name)}"
                        f"</figcaption></figure>")
         out.append("</div>")

@@ -102,21 +102,23 @@ def atomic_folder(out: str | Path) -> Iterator[Path]:
     if out.exists() and not out.is_dir():
         raise DataFormatError(out, "exists and is not a folder")
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    old = out.with_name(f".{out.name}.old-{os.getpid()}")
     try:
         with interrupt_guard():
             yield tmp
             if out.exists():
-                old = out.with_name(f".{out.name}.old-{os.getpid()}")
                 if old.exists():
                     shutil.rmtree(old)
                 out.rename(old)
                 tmp.rename(out)
-                shutil.rmtree(old, ignore_errors=True)
             else:
                 tmp.rename(out)
     except BaseException:
+        if old.exists() and not out.exists():   # stopped between the two renames: put the earlier OUT back
+            old.rename(out)
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    shutil.rmtree(old, ignore_errors=True)
 
 
 # ---------------------------------------------------------------- writing

@@ -9,6 +9,9 @@ import pytest
 from supportmap.datasets.types import CameraIntrinsics, View
 from supportmap.inference.detection import detect_target, merge_inlier_segments
 
+GENERATED: dict = {}  # the defaults of detect_target, measured on generated scenes
+FAST = {"upscale": 1.0, "contrast": 0.04, "ratio": 0.75}  # strongly textured hand-built views need no more
+
 
 def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     """A blob texture SIFT can hold on to: noise blurred at two scales, in colour."""
@@ -49,7 +52,7 @@ def _template(tex: np.ndarray, angle: float, scale: float) -> np.ndarray:
 
 def test_detects_textured_object_and_merges_its_segments(textured_view):
     view, labels, truth, textures, _ = textured_view
-    det = detect_target(view, labels, [_template(textures[3], 15.0, 1.2)])
+    det = detect_target(view, labels, [_template(textures[3], 15.0, 1.2)], **FAST)
     assert det.found
     assert det.regions == [3, 5]  # both segments of the box are merged
     true = truth == 3
@@ -61,13 +64,13 @@ def test_detects_textured_object_and_merges_its_segments(textured_view):
 
 def test_best_template_wins(textured_view):
     view, labels, truth, textures, absent = textured_view
-    det = detect_target(view, labels, [absent, _template(textures[2], -10.0, 0.9)])
+    det = detect_target(view, labels, [absent, _template(textures[2], -10.0, 0.9)], **FAST)
     assert det.found and det.template_index == 1 and det.regions == [2]
 
 
 def test_absent_object_is_not_found(textured_view):
     view, labels, _, _, absent = textured_view
-    det = detect_target(view, labels, [absent, _template(absent, 30.0, 1.1)])
+    det = detect_target(view, labels, [absent, _template(absent, 30.0, 1.1)], **FAST)
     assert not det.found and det.mask is None and det.regions == []
 
 
@@ -88,3 +91,32 @@ def test_procedure1_thresholds():
     assert det.found and det.regions == [1, 2]
     assert det.score == 40  # inliers of the dropped segments are removed ("update n")
     assert not merge_inlier_segments(labels, inl[:9], th_inliers=10).found
+
+
+# ---------------------------------------------------------------- a generated scene
+
+def test_generated_scene_detection(frontal_scene, tmp_path):
+    from supportmap.datasets.native import read_sequence
+    from supportmap.datasets.synthetic import hand_built
+    from supportmap.inference.detection import load_templates
+    from supportmap.inference.segmentation import regions_from_labels
+
+    seq = read_sequence(frontal_scene)
+    v = seq.views[0]
+    labels, mapping = regions_from_labels(v.labels)
+    found = []
+    for oid in sorted(seq.templates):
+        true = v.labels == oid
+        if true.sum() < 1500:
+            continue
+        det = detect_target(v, labels, load_templates(seq, oid), **GENERATED)
+        if det.found:
+            inter = (det.mask & true).sum()
+            found.append((oid, inter / det.mask.sum(), inter / true.sum()))
+    assert found, "no prop of the generated scene was detected"
+    assert all(p > 0.8 for _, p, _ in found), found  # what is found is the right object
+    assert np.mean([r for _, _, r in found]) > 0.7, found
+    # the props of another scene are absent from this view
+    other = read_sequence(hand_built("isolated", tmp_path / "isolated", n_views=1))
+    for oid in other.templates:
+        assert not detect_target(v, labels, load_templates(other, oid), **GENERATED).found

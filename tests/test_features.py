@@ -64,13 +64,13 @@ WALL_BOX = (2, (0.0, 1.0, 0.5), (2.0, 0.05, 1.0))
 
 def region_from_points(rid: int, pts: np.ndarray) -> Region:
     """A Region built directly from a point set (no image), for the purely 3D features."""
-    from supportmap.inference.regions import _extent, _hull, _planarity
+    from supportmap.inference.regions import _extent, _planarity
 
     pts = np.asarray(pts, float)
     c = pts.mean(axis=0)
     zlo = pts[:, 2].min()
     return Region(rid, len(pts), (0, 0, 1, 1), np.arange(len(pts)), pts, c,
-                  float(np.linalg.norm(pts - c, axis=1).max()), _hull(pts), 0, {}, {}, {},
+                  float(np.linalg.norm(pts - c, axis=1).max()), 0, {}, {}, {},
                   pts[pts[:, 2] <= zlo + 0.01], float(zlo), float(pts[:, 2].max()), 0.0,
                   np.array([0.0, 0.0, 1.0]), _planarity(pts), _extent(pts), np.zeros(2), False,
                   camera=np.array([0.0, -5.0, 1.0]))
@@ -95,7 +95,7 @@ def test_proximity_known_value():
 # ---------------------------------------------------------------- eq. 2.4 containment
 
 def test_containment_known_fraction():
-    container = region_from_points(1, box_points((0, 0, 0.5), (0.5, 0.5, 0.5)))  # cube z in [0, 1]
+    container = region_from_points(1, box_points((0, 0, 0.5), (0.5, 0.5, 0.5), n=7))  # cube z in [0, 1]
     xs = np.linspace(-0.2, 0.2, 5)
     zs = np.linspace(0.1, 1.9, 10)  # 10 heights; the 5 with z < 1 fall inside
     pts = np.stack(np.meshgrid(xs, [0.0], zs, indexing="ij"), -1).reshape(-1, 3)

@@ -64,6 +64,17 @@ def test_ground_truth_on_segmented_region_covering_two_objects():
     assert (c.num_match, c.correct_agnostic, c.correct_aware) == (3, 3, 2)
 
 
+def test_floor_rows_only_for_regions_mostly_floor_counting_unlabelled():
+    # region 7 is 2 px floor and 3 px unlabelled: its majority label is "missing", so no floor row
+    gt = np.array([1, 1, 0, 0, 0, 2, 2, 0, 0, 0])
+    seg = np.array([5, 5, 5, 5, 5, 7, 7, 7, 7, 7])
+    cls = np.array([3, 3, 0, 0, 0, 11, 11, 0, 0, 0])
+    out = m.ground_truth_on_regions(gt, seg, [[1, 0, 1]], cls, floor_labels=[11], threshold=0.0)
+    assert out.tolist() == [[5, 0, 1]]
+    assert m.majority_labels(seg, cls) == {5: 0, 7: 0}
+    assert m.majority_labels(seg, cls, count_missing=False) == {5: 3, 7: 11}
+
+
 def test_ground_truth_on_identical_regions_is_identity_and_keeps_hidden():
     gt = np.array([[1, 1, 2, 2, 3, 3]])
     out = m.ground_truth_on_regions(gt, gt * 10, [[1, 2, 1], [3, -1, 2]])

@@ -305,3 +305,22 @@ def test_template_target(circular_scene, tmp_path):
 
     with pytest.raises(DataFormatError, match="no template images"):
         run_pipeline(seq, cfg, views=[0], targets=[TemplateTarget(tmp_path / "empty")])
+
+
+def test_segmented_regions_single_view(circular_scene):
+    from supportmap.datasets.native import read_sequence
+    from supportmap.pipeline import run_pipeline
+
+    seq = read_sequence(circular_scene)
+    cfg = load_config(segmentation={"regions": "segment"}, pipeline={"use_given_poses": True},
+                      output={"map": False, "report": False})
+    res = run_pipeline(seq, cfg, views=[1])
+    ids = set(np.unique(res.regions[0]).tolist()) - {0}
+    assert len(ids) >= 5 and ids <= set(res.region_ids)
+    assert {r["id"] for r in res.support["regions"]} == set(res.region_ids)
+    assert res.names == {}                     # names come only from ground-truth regions
+    # segments follow the objects: the largest object is mostly one region
+    gt = seq.views[1].labels
+    big = np.bincount(gt[gt > 0]).argmax()
+    share = np.bincount(res.regions[0][gt == big]).max() / (gt == big).sum()
+    assert share > 0.6

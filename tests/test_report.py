@@ -72,3 +72,15 @@ def test_overlay_draws_arrow_numbers_and_hidden_panel():
 
     assert red(draw_overlay(color, reg, rel, steps))             # the hidden list (red) is drawn
     assert not red(draw_overlay(color, reg, rel, steps[:1]))     # nothing hidden: no red list
+
+
+def test_report_embeds_at_most_max_images():
+    from supportmap.report import MAX_IMAGES
+
+    res = small_results()
+    res.overlays = [np.full((6, 8, 3), k, np.uint8) for k in range(MAX_IMAGES + 6)]
+    res.view_names = [f"v{k}" for k in range(len(res.overlays))]
+    page = build_report(res)
+    assert page.count("data:image/png;base64,") == MAX_IMAGES
+    assert f"({MAX_IMAGES} of {MAX_IMAGES + 6}; all in overlays/)" in page
+    assert "alt='v0'" in page and f"alt='v{MAX_IMAGES + 5}'" in page    # first and last view kept

@@ -138,3 +138,24 @@ def test_view_indices_survive(tmp_path):
     assert back.view_ids == [0, 3]
     np.testing.assert_allclose(back.poses[1], res.poses[1], atol=1e-7)
     assert (out / "region_table.csv").read_text().splitlines()[2] == "3,1,2,0"
+
+
+def test_interrupt_between_renames_restores_earlier_out(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    out = write_results(tmp_path / "out", small_results())
+    real_rename = Path.rename
+
+    def rename(self, target):
+        if ".tmp-" in self.name:          # the new folder moving into place: interrupted right here
+            raise KeyboardInterrupt
+        return real_rename(self, target)
+
+    monkeypatch.setattr(Path, "rename", rename)
+    res = small_results()
+    res.orders = []
+    with pytest.raises(KeyboardInterrupt):
+        write_results(out, res)
+    monkeypatch.undo()
+    assert read_results(out).orders == small_results().orders
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]

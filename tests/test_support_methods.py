@@ -103,3 +103,15 @@ def test_view_support_without_pose_uses_dominant_plane(scenes):
     vs = infer_view_support(no_pose, view.labels, method="rules", up=up)
     assert prop_relations(vs.relations, seq) == prop_truth(seq)
     assert vs.classes[1] == StructureClass.FLOOR and vs.classes[4] == StructureClass.FURNITURE
+
+
+@pytest.mark.parametrize("method", ["rules", "hierarchical", "map"])
+def test_real_osd_stack_box_on_box_on_table(shared_data, method):
+    from supportmap.datasets.loaders.osd import read_osd_view
+
+    view = read_osd_view(shared_data / "osd" / "test18.pcd")  # no pose: gravity from the dominant plane
+    vs = infer_view_support(view, view.labels, method=method)
+    props = {i for i, c in vs.classes.items() if c == StructureClass.PROP}
+    assert props == {2, 3}
+    got = {tuple(r.as_triplet()) for r in vs.relations if r.supported in props}
+    assert got == {(2, 1, 1), (3, 2, 1)}  # the table (1) holds box 2, box 2 holds box 3

@@ -197,3 +197,19 @@ def test_unknown_arrangement_is_an_error(tmp_path: Path) -> None:
 
     with pytest.raises(SupportMapError, match="unknown arrangement"):
         generate_sequence(tmp_path / "x", seed=0, n_views=1, arrangements=["pyramid"])
+
+
+def test_noise_free_render_is_exact(tmp_path: Path) -> None:
+    path = hand_built("isolated", tmp_path / "iso", n_views=3, noise=False)
+    seq = read_sequence(path)
+    state = json.loads((path / "simulation.json").read_text())
+    centre = np.asarray(state["qpos"][:3])
+    half = np.asarray([b for b in state["layout"]["bodies"] if b["id"] == 10][0]["geoms"][0]["size"])
+    for view in seq.views:
+        pts = view.points(view.labels == 10, world=True) - centre
+        assert pts.shape[0] > 500
+        # the settled box is axis-aligned to well under a degree: its points fill its half extents
+        assert np.all(np.abs(pts) <= half + 0.003)
+        assert pts[:, 2].max() == pytest.approx(half[2], abs=0.003)
+        top = view.points(view.labels == 4, world=True)
+        assert np.median(top[top[:, 2] > 0.6, 2]) == pytest.approx(0.72, abs=0.002)  # table top height

@@ -33,3 +33,9 @@ def test_synth_writes_scenes(tmp_path: Path) -> None:
     assert len(seq) == 2 and seq.annotations is not None
     state = json.loads((tmp_path / "ds" / "scene_000" / "simulation.json").read_text())
     assert state["seed"] == scene_seed(5, 0)
+    res = runner.invoke(app, ["--quiet", "synth", "--out", str(tmp_path / "ds2"), "--views", "1", "--workers", "1",
+                              "--arrangement", "stack3", "--arrangement", "leaning"])
+    assert res.exit_code == 0, res.output
+    scene = json.loads((tmp_path / "ds2" / "scene_000" / "scene.json").read_text())
+    assert scene["arrangements"] == ["stack3", "leaning"]
+    assert sum(o["class"] == "prop" for o in scene["objects"]) == 5

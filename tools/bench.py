@@ -214,8 +214,9 @@ def measure_registration(path: Path) -> dict:
         try:
             poses = list(fn())
             dt = time.perf_counter() - t
+            n_reg = sum(p is not None for p in poses)
             ate = ate_rmse(poses, gt) if name != "pycolmap sfm" else sim3_ate(poses, gt)
-            out[name] = {"seconds": dt, "ate": ate, "registered": sum(p is not None for p in poses)}
+            out[name] = {"seconds": dt, "ate": ate if n_reg >= 2 else float("nan"), "registered": n_reg}
         except Exception as exc:  # noqa: BLE001 - a reference that fails is reported, not fatal
             out[name] = {"error": f"{type(exc).__name__}: {exc}", "seconds": time.perf_counter() - t}
     out["maxrss_mib"] = maxrss_mib()

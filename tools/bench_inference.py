@@ -142,6 +142,11 @@ def main() -> None:
         res["classifier_calls"] = {k: float(np.mean(v)) for k, v in calls.items() if v}
         print("hierarchical classifier calls per view: all pairs {pairs:.1f}, union over props {union:.1f}, "
               "one target {target:.1f} (props {n_props:.1f})".format(**res["classifier_calls"]))
+    big = [k for k, n in enumerate(n_regions) if n >= 15]
+    if big:
+        res["ms_per_view_15_regions"] = {m: 1e3 * statistics.median([ts[k] for k in big]) for m, ts in times.items()}
+        print(f"views with >= 15 regions ({len(big)}): median ms " +
+              ", ".join(f"{m} {v:.0f}" for m, v in res["ms_per_view_15_regions"].items()))
     if args.json:
         args.json.write_text(json.dumps(res, indent=1) + "\n")
 

@@ -105,19 +105,19 @@ def capture_poses(scene: BuiltScene, n_views: int, frontal: bool, rng: np.random
 def _templates(scene: BuiltScene, poses: dict, textures: dict, intr: CameraIntrinsics, root: Path,
                n: int = 4) -> None:
     """templates/<id>/NN.png: each prop rendered alone from ``n`` viewpoints around it, cropped to the object."""
+    half = TEMPLATE_SIZE / 2 - 0.5
+    window = CameraIntrinsics(TEMPLATE_SIZE, TEMPLATE_SIZE, intr.fx, intr.fy, half, half, intr.depth_scale)
     for b in scene.layout.props:
         r = make_renderer([b], poses, textures)
-        half = TEMPLATE_SIZE / 2 - 0.5
-        intr = CameraIntrinsics(TEMPLATE_SIZE, TEMPLATE_SIZE, intr.fx, intr.fy, half, half, intr.depth_scale)
         pos = poses[b.id][0]
         extent = max(max(g.size) + float(np.linalg.norm(g.pos)) for g in b.geoms)
-        dist = max(0.5, intr.fx * 2.6 * extent / TEMPLATE_SIZE)
+        dist = max(0.5, window.fx * 2.6 * extent / TEMPLATE_SIZE)  # the object fills about 3/4 of the window
         tdir = root / "templates" / str(b.id)
         tdir.mkdir(parents=True)
         for k in range(n):
             ang = 2 * np.pi * k / n + 0.3
             eye = pos + dist * np.array([np.cos(ang) * 0.82, np.sin(ang) * 0.82, 0.57])
-            frame = render(r, intr, look_at(eye, pos))
+            frame = render(r, window, look_at(eye, pos))
             v, u = np.nonzero(frame.labels)
             if v.size == 0:
                 continue
@@ -205,15 +205,17 @@ def scene_seed(seed: int, index: int) -> int:
 
 
 def _one(args: tuple) -> str:
-    out, seed, n_views, frontal = args
-    return str(generate_sequence(Path(out), seed, n_views, frontal))
+    out, seed, n_views, frontal, arrangements = args
+    return str(generate_sequence(Path(out), seed, n_views, frontal, arrangements=arrangements))
 
 
 def generate_dataset(out: Path, n_scenes: int, n_views: int, seed: int, frontal: bool = False, workers: int = 2,
-                     on_done: Callable[[Path], None] | None = None) -> list[Path]:
+                     on_done: Callable[[Path], None] | None = None,
+                     arrangements: list[str] | None = None) -> list[Path]:
     """Generate scenes out/scene_000 ... in ``workers`` processes; scene i uses scene_seed(seed, i)."""
     out = Path(out)
-    jobs = [(str(out / f"scene_{i:03d}"), scene_seed(seed, i), n_views, frontal) for i in range(n_scenes)]
+    jobs = [(str(out / f"scene_{i:03d}"), scene_seed(seed, i), n_views, frontal, arrangements)
+            for i in range(n_scenes)]
     if workers <= 1:
         paths = []
         for job in jobs:

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import typer
 
 from supportmap.commands.common import progress_bar, state
 from supportmap.datasets.errors import ConfigError
+
+if TYPE_CHECKING:
+    from supportmap.config import Config
 
 
 def cache_dir_for(out: Path) -> Path:
@@ -55,8 +58,8 @@ def parse_targets(target: int | None, pixel: str | None, template: Path | None) 
     return None
 
 
-def run_and_write(seq_path: Path, out: Path, config, targets=None, views=None, resume: bool = False,
-                  fmt: str | None = None) -> Path:
+def run_and_write(seq_path: Path, out: Path, config: "Config", targets: list | None = None,
+                  views: list[int] | None = None, resume: bool = False, fmt: str | None = None) -> Path:
     """Load, run, write atomically; an interrupt leaves an earlier OUT untouched. Returns OUT."""
     import time
 

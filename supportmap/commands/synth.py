@@ -28,13 +28,16 @@ def add_commands(app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", help="Dataset seed (scene i uses a seed derived from it and i)."),
         frontal: bool = typer.Option(False, "--frontal", help="Frontal capture (one view or a short arc)."),
         workers: int = typer.Option(2, "--workers", min=1, help="Parallel processes."),
+        arrangement: list[str] = typer.Option(None, "--arrangement",
+                                              help="Place exactly these (repeatable): stack2-4, two_supporters, "
+                                                   "two_level, leaning, containment1-3, occlusion, shelf1-2, single."),
     ) -> None:
         """Generate physics-settled synthetic clutter scenes."""
         from supportmap.datasets.synthetic import generate_dataset
 
         with progress_bar(f"synthesising {scenes} scene(s)", scenes) as advance:
             paths = generate_dataset(out, scenes, views, seed, frontal=frontal, workers=workers,
-                                     on_done=lambda _p: advance())
+                                     on_done=lambda _p: advance(), arrangements=list(arrangement or []) or None)
         typer.echo(f"wrote {len(paths)} scene(s) to {out}")
 
     @app.command()

@@ -83,14 +83,23 @@ def _flat(maps: np.ndarray | list) -> np.ndarray:
     return np.asarray(maps).ravel().astype(np.int64)
 
 
-def majority_labels(regions: np.ndarray | list, labels: np.ndarray | list) -> dict[int, int]:
-    """The most frequent non-zero label under each region (get_labels_from_regions.m); 0 when none."""
-    ov = region_overlap(regions, labels)
-    out = {}
-    for k, rid in enumerate(ov.gt_ids):
-        row = ov.intersection[k]
-        out[int(rid)] = int(ov.pred_ids[np.argmax(row)]) if row.size and row.max() > 0 else 0
-    return out
+def majority_labels(regions: np.ndarray | list, labels: np.ndarray | list, count_missing: bool = True) -> dict[int, int]:
+    """The most frequent label under each region (get_labels_from_regions.m).
+
+    With ``count_missing`` the unlabelled value 0 competes like any label, as in the MATLAB
+    code (``imgLabels + 1``); ties go to the smaller label (MATLAB's ``max``). Without it, a
+    region takes its most frequent non-zero label (0 only when it has none).
+    """
+    r, lab = _flat(regions), _flat(labels)
+    if r.shape != lab.shape:
+        raise ValueError(f"region and label maps differ in size: {r.shape} vs {lab.shape}")
+    ru, ri = np.unique(r, return_inverse=True)
+    lu, li = np.unique(lab, return_inverse=True)
+    counts = np.bincount(ri * lu.size + li, minlength=ru.size * lu.size).reshape(ru.size, lu.size)
+    if not count_missing:
+        counts[:, lu == 0] = 0
+    best = np.where(counts.max(axis=1) > 0, lu[np.argmax(counts, axis=1)], 0)
+    return {int(rid): int(b) for rid, b in zip(ru, best) if rid != 0}
 
 
 # ---------------------------------------------------------------- support accuracy (Silberman et al.)
@@ -104,8 +113,8 @@ def ground_truth_on_regions(gt_regions: np.ndarray | list, seg_regions: np.ndarr
     Every segmented region overlapping the supported ground-truth region by IoU > ``threshold``
     inherits the relation, paired with every segmented region overlapping the supporter
     (floor 0 and hidden -1 supporters are kept as they are). When any relation survives,
-    each segmented region whose majority ``pixel_labels`` value is in ``floor_labels`` gets a
-    ``[region, 0, 0]`` row. Rows are sorted by region id (stable, like MATLAB's sort).
+    each segmented region whose majority ``pixel_labels`` value (unlabelled pixels compete, as
+    in get_labels_from_regions.m) is in ``floor_labels`` gets a ``[region, 0, 0]`` row. Rows are sorted by region id (stable, like MATLAB's sort).
     """
     gt_support = as_triplets(gt_support)
     ov = region_overlap(gt_regions, seg_regions)

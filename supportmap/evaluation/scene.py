@@ -111,7 +111,7 @@ def evaluate_result(seq: Sequence, res, views: list[int] | None = None, truth: d
     pred_regions = [np.asarray(r) for r in res.regions]
     if len(pred_regions) != len(gt_labels):
         raise ValueError(f"result has {len(pred_regions)} region images for {len(gt_labels)} views")
-    owner = m.majority_labels(pred_regions, gt_labels)
+    owner = m.majority_labels(pred_regions, gt_labels, count_missing=False)  # region -> its object
     ov = m.region_overlap(pred_regions, gt_labels)
     areas = {int(r): int(a) for r, a in zip(ov.gt_ids, ov.gt_area)}
     classes = region_classes(res.support)
