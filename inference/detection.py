@@ -73,43 +73,68 @@ def sift_features(image: np.ndarray, n_features: int = 0, contrast: float = 0.04
 
 def match_template(t_pts: np.ndarray, t_desc: np.ndarray, v_pts: np.ndarray, v_desc: np.ndarray,
                    ratio: float = 0.75, geometry: str = "homography", ransac_px: float = 5.0,
-                   seed: int = 0) -> np.ndarray:
-    """View positions (n x 2) of the RANSAC inliers among ratio-tested template-to-view SIFT matches.
+                   seed: int = 0) -> tuple[np.ndarray, np.ndarray | None]:
+    """View positions (n x 2) of the RANSAC inliers among ratio-tested template-to-view SIFT matches,
+    and the template-to-view homography when one was fitted (else None).
 
     ``ratio`` is Lowe's test (Lowe 2004: 0.8; 0.75 is stricter against clutter);
     ``geometry`` is "homography" (planar faces), "fundamental" or "both" (the one with more inliers).
     """
+    empty = np.zeros((0, 2), np.float32)
     if t_desc.shape[0] < 2 or v_desc.shape[0] < 2:
-        return np.zeros((0, 2), np.float32)
+        return empty, None
     knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(t_desc, v_desc, k=2)
     good = [m[0] for m in knn if len(m) == 2 and m[0].distance < ratio * m[1].distance]
     if len(good) < 4:
-        return np.zeros((0, 2), np.float32)
+        return empty, None
     src = t_pts[[m.queryIdx for m in good]]
     dst = v_pts[[m.trainIdx for m in good]]
     best = np.zeros(0, bool)
+    hom = None
     cv2.setRNGSeed(seed)
     if geometry in ("homography", "both"):
-        _, inl = cv2.findHomography(src, dst, cv2.RANSAC, ransac_px, maxIters=2000, confidence=0.995)
+        hom, inl = cv2.findHomography(src, dst, cv2.RANSAC, ransac_px, maxIters=2000, confidence=0.995)
         if inl is not None:
             best = inl.ravel().astype(bool)
     if geometry in ("fundamental", "both") and len(good) >= 8:
         _, inl = cv2.findFundamentalMat(src, dst, cv2.FM_RANSAC, ransac_px / 2, 0.995)
         if inl is not None and inl.ravel().astype(bool).sum() > best.sum():
             best = inl.ravel().astype(bool)
+            hom = None
     if geometry not in ("homography", "fundamental", "both"):
         raise ValueError(f"unknown geometry {geometry!r} (homography, fundamental or both)")
     dst = dst[best] if best.size else dst[:0]
     # several template points may land on one view point: count each view point once
-    return np.unique(np.round(dst, 1), axis=0) if dst.size else dst
+    return (np.unique(np.round(dst, 1), axis=0) if dst.size else dst), hom
+
+
+def plausible_homography(hom: np.ndarray, template_shape: tuple[int, ...], view_shape: tuple[int, int],
+                         max_share: float = 0.25) -> bool:
+    """True when ``hom`` maps the template's frame to a convex quadrilateral covering under
+    ``max_share`` of the view (degenerate fits to a handful of stray matches are not)."""
+    h, w = template_shape[:2]
+    quad = cv2.perspectiveTransform(np.array([[[0, 0], [w, 0], [w, h], [0, h]]], np.float64), hom)[0]
+    if not np.all(np.isfinite(quad)):
+        return False
+    area = cv2.contourArea(quad.astype(np.float32))
+    return bool(cv2.isContourConvex(quad.astype(np.float32)) and 0 < area < max_share * view_shape[0] * view_shape[1])
+
+
+def template_footprint(template: np.ndarray, hom: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The view pixels covered by the template's object (its non-black pixels) mapped by ``hom``."""
+    mask = (_gray(template) > 0).astype(np.uint8)
+    return cv2.warpPerspective(mask, hom, (shape[1], shape[0]), flags=cv2.INTER_NEAREST) > 0
 
 
 def merge_inlier_segments(labels: np.ndarray, inliers: np.ndarray, th_contri: float = 0.1,
-                          th_inliers: int = 10, th_distance: float = 100.0) -> Detection:
+                          th_inliers: int = 7, th_distance: float = 100.0, footprint: np.ndarray | None = None,
+                          min_cover: float = 0.3) -> Detection:
     """Procedure 1: the target region from the inliers (u, v) of one template and a segmented image.
 
-    Thesis defaults: TH_CONTRI 10 %, TH_DISTANCE 100 pixels (at 640 x 480); TH_INLIERS
-    is 7 in the text, 10 here (fewer false detections of absent objects).
+    Thesis defaults: TH_CONTRI 10 %, TH_INLIERS 7, TH_DISTANCE 100 pixels (at 640 x 480).
+    Beyond the thesis: with a ``footprint`` (the template mapped by its homography), a
+    segment is also dropped when under ``min_cover`` of its area lies inside it (a
+    table holding a few inliers along an object's rim is not part of the object).
     """
     n = int(inliers.shape[0])
     if n < th_inliers:
@@ -121,6 +146,10 @@ def merge_inlier_segments(labels: np.ndarray, inliers: np.ndarray, th_contri: fl
     # {S_k}: segments containing inliers; contri{S_k} = ns_k / n; discard under TH_CONTRI
     ids, ns = np.unique(seg_of[seg_of > 0], return_counts=True)
     keep = ids[ns / n >= th_contri]
+    if footprint is not None and keep.size:
+        area = np.bincount(labels.ravel(), minlength=int(keep.max()) + 1)
+        inside = np.bincount(labels[footprint], minlength=area.size)
+        keep = keep[inside[keep] >= min_cover * area[keep]]
     if keep.size == 0:
         return Detection(False, score=0.0, inliers=inliers[:0])
     mask = np.isin(labels, keep)
@@ -152,11 +181,12 @@ def merge_inlier_segments(labels: np.ndarray, inliers: np.ndarray, th_contri: fl
 def detect_target(view: View, labels: np.ndarray, templates: list[np.ndarray], th_contri: float = 0.1,
                   th_inliers: int = 7, th_distance: float = 100.0, *, ratio: float = 0.85,
                   geometry: str = "homography", ransac_px: float = 5.0, contrast: float = 0.01,
-                  upscale: float = 2.0, seed: int = 0) -> Detection:
+                  upscale: float = 2.0, min_cover: float = 0.3, seed: int = 0) -> Detection:
     """Detect the object of ``templates`` in ``view`` over the segmentation ``labels`` (Procedure 1).
 
     Every template is tried; the one whose merged region keeps the most inliers wins.
-    ``th_distance`` is in pixels of the view. ``ratio``, ``contrast`` and ``upscale``
+    ``th_distance`` is in pixels of the view; ``min_cover`` > 0 adds the footprint check of
+    merge_inlier_segments (0 = Procedure 1 alone). ``ratio``, ``contrast`` and ``upscale``
     (SIFT on weakly textured, small props) were measured on generated scenes with
     tools/bench_segmentation.py --detection; the thesis used dense SIFT.
     """
@@ -166,9 +196,15 @@ def detect_target(view: View, labels: np.ndarray, templates: list[np.ndarray], t
     best = Detection(False)
     for i, tpl in enumerate(templates):
         t_pts, t_desc = sift_features(tpl, contrast=contrast)
-        inl = match_template(t_pts, t_desc, v_pts, v_desc, ratio=ratio, geometry=geometry,
-                             ransac_px=ransac_px, seed=seed)
-        det = merge_inlier_segments(labels, inl, th_contri, th_inliers, th_distance)
+        inl, hom = match_template(t_pts, t_desc, v_pts, v_desc, ratio=ratio, geometry=geometry,
+                                  ransac_px=ransac_px, seed=seed)
+        foot = None
+        if hom is not None and inl.shape[0] >= th_inliers:
+            if not plausible_homography(hom, tpl.shape, labels.shape):
+                inl = inl[:0]  # a degenerate fit: no match
+            elif min_cover > 0:
+                foot = template_footprint(tpl, hom, labels.shape)
+        det = merge_inlier_segments(labels, inl, th_contri, th_inliers, th_distance, foot, min_cover)
         det.template_index = i
         if (det.found, det.score) > (best.found, best.score):
             best = det

@@ -214,7 +214,7 @@ def _merge_by_overlap(comps: _Components, cues: list, min_overlap: float, notes:
 
 
 def _merge_reappearing(comps: _Components, cues: list, notes: list[str], max_gap: float) -> None:
-    """Join a region new in view b to a region of an earlier, non-adjacent view that left the table
+    """Join a region of view b absent from view b-1 to a region of an earlier, non-adjacent view that left
     when their 3D points lie together (10th percentile of nearest-neighbour gaps under ``max_gap``), mutually.
 
     Views far apart may see disjoint faces of one object, so co-visibility gives no evidence;
@@ -226,7 +226,7 @@ def _merge_reappearing(comps: _Components, cues: list, notes: list[str], max_gap
     for b in range(2, len(cues)):
         if cues[b].points is None:
             continue
-        new_b = [int(loc) for loc in cues[b].ids if min(views_of((b, int(loc)))) == b]
+        new_b = [int(loc) for loc in cues[b].ids if b - 1 not in views_of((b, int(loc)))]
         for k in range(b - 2, -1, -1):
             if not new_b:
                 break
@@ -252,7 +252,7 @@ def _merge_reappearing(comps: _Components, cues: list, notes: list[str], max_gap
                         not views_of((b, j)) & views_of((k, i)) and comps.union((k, i), (b, j)):
                     notes.append(f"region {j} of view {b} is region {i} of view {k} seen again "
                                  f"(gap {gap[r, c] * 100:.1f} cm)")
-            new_b = [j for j in new_b if min(views_of((b, j))) == b]
+            new_b = [j for j in new_b if b - 1 not in views_of((b, j))]
 
 
 def build_region_table(views: list[View], labels: list[np.ndarray], circular: bool = False,

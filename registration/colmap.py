@@ -20,6 +20,7 @@ def _sfm(views: list[View], work: Path, seed: int, max_features: int, threads: i
     """Run pycolmap's incremental mapper on the views' colour images; the largest model, or None."""
     import pycolmap
 
+    pycolmap.logging.minloglevel = 2  # errors only: the mapper's progress log is not ours to print
     images = work / "images"
     images.mkdir()
     names = []

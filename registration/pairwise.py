@@ -80,7 +80,7 @@ def view_cloud(view: View, voxel_size: float = 0.01, stride: int = 4, max_depth:
     return pc
 
 
-def icp_source(cloud: o3d.geometry.PointCloud, max_points: int = 3000) -> o3d.geometry.PointCloud:
+def icp_source(cloud: o3d.geometry.PointCloud, max_points: int = 5000) -> o3d.geometry.PointCloud:
     """An evenly thinned copy of ``cloud`` with at most about ``max_points`` points (the ICP source side)."""
     k = int(np.ceil(len(cloud.points) / max(1, max_points)))
     return cloud.uniform_down_sample(k) if k > 1 else cloud
@@ -128,8 +128,7 @@ def overlap_fraction(view: View, points: np.ndarray, margin: float = 0.03) -> fl
 def register_pair_from_poses(i: int, j: int, ci: o3d.geometry.PointCloud, cj: o3d.geometry.PointCloud,
                              init: np.ndarray, view_i: View | None = None, voxel_size: float = 0.01,
                              min_fitness: float = 0.2, colored_icp: bool = False, max_violation: float = 0.15,
-                             icp_stages: tuple[float, ...] = (4.0, 1.5), icp_backend: str = "open3d",
-                             **_unused: object) -> PairReport:
+                             icp_stages: tuple[float, ...] = (1.5,), icp_backend: str = "open3d") -> PairReport:
     """An extra pose-graph edge between overlapping views: ICP started from the current pose estimate."""
     report = PairReport(i, j, method="overlap-icp")
     return _finish(report, ci, cj, init, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages, view_i,

@@ -93,16 +93,17 @@ def overlap_candidates(views: list[View], clouds: list, poses: dict[int, np.ndar
 
 def register_sequence(views: list[View], circular: bool, backend: str = "sift-icp", *,
                       voxel_size: float = 0.01, sift_features: int = 1500, sift_scale: float = 0.5,
-                      ratio_test: float = 0.75, ransac_iterations: int = 1000, ransac_threshold: float = 0.02,
-                      min_inliers: int = 10, min_fitness: float = 0.2, max_violation: float = 0.15,
-                      relaxed_ratio_test: float = 0.9,
-                      colored_icp: bool = False,
-                      cloud_stride: int = 4, icp_points: int = 3000, max_depth: float = 4.0,
-                      icp_stages: tuple[float, ...] = (4.0, 1.5), extra_edges: int = 0, overlap_edges: int = 2,
-                      min_overlap: float = 0.3,
+                      ratio_test: float = 0.75, relaxed_ratio_test: float = 0.9, ransac_iterations: int = 1000,
+                      ransac_threshold: float = 0.02, min_inliers: int = 10, min_fitness: float = 0.2,
+                      max_violation: float = 0.15, colored_icp: bool = False, cloud_stride: int = 4,
+                      icp_points: int = 5000, max_depth: float = 4.0, icp_stages: tuple[float, ...] = (4.0, 1.5),
+                      extra_edges: int = 0, overlap_edges: int = 2, min_overlap: float = 0.3,
                       global_fallback: bool = True, colmap_fallback: bool = False, gravity: bool = True,
                       gravity_voxel_size: float = 0.04, workers: int = 2, seed: int = 0) -> RegistrationResult:
-    """Register ``views`` into one frame: poses from view 0 (or the first registered view), then +z up."""
+    """Register ``views`` into one frame: poses from view 0 (or the first registered view), then +z up.
+
+    Defaults follow RegistrationConfig (supportmap/config.py), where each threshold's source is noted.
+    """
     if backend not in BACKENDS:
         raise ConfigError(f"unknown registration backend {backend!r} (choose one of {', '.join(BACKENDS)})")
     if not views:
@@ -181,7 +182,8 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                                           min_overlap)
                 extra = _map(lambda ab: register_pair_from_poses(
                     ab[0], ab[1], clouds[ab[0]], sources[ab[1]], np.linalg.inv(opt[ab[0]]) @ opt[ab[1]],
-                    view_i=views[ab[0]], **dict(kw, icp_stages=icp_stages[-1:])), todo, workers)
+                    view_i=views[ab[0]], voxel_size=voxel_size, min_fitness=min_fitness, colored_icp=colored_icp,
+                    max_violation=max_violation, icp_stages=icp_stages[-1:], icp_backend=icp_backend), todo, workers)
                 extra = [p for p in extra if not p.failed]
                 if extra:
                     pairs += extra

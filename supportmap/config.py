@@ -39,9 +39,14 @@ class RegistrationConfig(_Section):
     max_violation: float = Field(0.15, description="a pair whose aligned points fall in the other view's free "
                                                    "space more often than this is failed (correct pairs < 0.10)")
     relaxed_ratio_test: float = Field(0.9, description="ratio test of the second matching try for a failed pair")
+    overlap_edges: int = Field(2, description="extra pose-graph edges per view to earlier overlapping views "
+                                              "(ATE over 40 7-Scenes frames 4.6 -> 3.4 cm)")
+    min_overlap: float = Field(0.3, description="fraction of a view's points on the other view's surface for an "
+                                                "overlap edge")
     colored_icp: bool = Field(False, description="use coloured ICP instead of point-to-plane")
     cloud_stride: int = Field(4, description="pixel stride of the ICP clouds (160x120 grid at 640x480)")
-    icp_points: int = Field(3000, description="ICP source points per view (evenly thinned)")
+    icp_points: int = Field(5000, description="ICP source points per view, evenly thinned (5000 halves the "
+                                              "synthetic translation error of 3000; neutral on 7-Scenes)")
     max_depth: float = Field(4.0, description="depth readings beyond this (metres) are ignored (Kinect range)")
     extra_edges: int = Field(0, description="also register views 2..1+extra_edges apart (extra pose-graph edges); "
                                             "0 measured best on 7-Scenes")

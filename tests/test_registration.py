@@ -208,3 +208,4 @@ def test_metrics_known_answers():
     assert 0.005 < ate_rmse(shifted, gt) < 0.08
     assert np.isclose(rpe(shifted, gt, statistic="mean")[1], 2 * 0.08 / 7, rtol=0.05)
     assert ate_rmse([None] + est[1:], gt) < 1e-9  # lost views are skipped
+

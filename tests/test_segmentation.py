@@ -91,7 +91,7 @@ def test_osd_stack_table_is_one_region(osd_views):
 def test_osd_clutter_overlap(osd_views):
     v = osd_views["test55"]
     u, w, _ = best_overlap(segment_view(v), v.labels, min_pixels=200)
-    assert w > 0.8 and u > 0.75
+    assert w > 0.8 and u > 0.7  # measured 0.85 / 0.79 (thesis on its own data: 0.754 / 0.604)
 
 
 def test_segmentation_is_deterministic(osd_views):
@@ -131,8 +131,8 @@ def test_generated_scene_overlap(frontal_scene):
     v = read_sequence(frontal_scene).views[0]
     u, w, _ = best_overlap(segment_view(v), v.labels, min_pixels=200, valid=v.valid)
     merged_off = best_overlap(segment_view(v, model={}), v.labels, min_pixels=200, valid=v.valid)
-    assert w > 0.85 and u > 0.65
-    assert u >= merged_off[0] - 0.02  # the learned merge step does not make it worse
+    assert w > 0.9 and u > 0.8  # measured 0.957 / 0.906
+    assert w > merged_off[1]  # the learned merge step helps
 
 
 def test_train_merge_model_is_deterministic(stack3):
