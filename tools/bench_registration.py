@@ -100,6 +100,7 @@ def bench_kitchen(n: int, colmap: bool) -> None:
 
     views = load_sevenscenes(DATA / "sevenscenes-kitchen", max_views=n).views
     gt = [v.pose for v in views]
+    register_sequence(views[:2], False)  # warm-up: first-call library initialisation is not registration time
     print(f"\n### 7-Scenes kitchen, first {n} frames\n")
     print("| method | ATE cm | RPE deg / cm | seconds | lost views |\n|---|---|---|---|---|")
     ours, s_ours = timed(register_sequence, views, False)
@@ -113,9 +114,9 @@ def bench_kitchen(n: int, colmap: bool) -> None:
     print(row("Open3D RGB-D odometry (hybrid)", odo, gt, s_odo))
     mw, s_mw = timed(open3d_multiway, views)
     print(row("Open3D multiway (FPFH+RANSAC, ICP, pose graph)", mw, gt, s_mw))
-    print(f"\nsift-icp vs odometry: ATE x{ate_rmse(odo, gt) / ate_rmse(ours.poses, gt):.1f} lower, "
-          f"{s_odo / s_ours:.1f}x the speed; vs multiway: ATE x{ate_rmse(mw, gt) / ate_rmse(ours.poses, gt):.1f} "
-          f"lower, {s_mw / s_ours:.1f}x the speed. sift-icp stages: "
+    print(f"\nratios theirs / sift-icp: odometry ATE {ate_rmse(odo, gt) / ate_rmse(ours.poses, gt):.1f}, "
+          f"time {s_odo / s_ours:.1f}; multiway ATE {ate_rmse(mw, gt) / ate_rmse(ours.poses, gt):.1f}, "
+          f"time {s_mw / s_ours:.1f}. sift-icp stages (s): "
           + ", ".join(f"{k} {v:.2f}" for k, v in ours.seconds.items()))
 
 
