@@ -321,9 +321,16 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
     circular = seq.circular and len(ids) == len(seq)
     cache = _Cache(cache_dir, read=resume)
 
+    # 0. screening: non-finite depth becomes "no reading"; a repeated frame is left out (it would vote twice)
+    requested = ids
+    ids, selected, warnings = screen_views([seq.views[i] for i in requested], requested)
+    for i in sorted(set(requested) - set(ids)):
+        tick(f"view {seq.views[i].name or i} left out")
+
     # 1. registration: camera-to-world poses, +z up; views that fail are reported and left out
     with timer("registration"):
-        ids, vws, pairs, warnings = _registered_views(seq, ids, circular, config, cache, tick)
+        ids, vws, pairs, reg_warnings = _registered_views(selected, ids, seq.root, circular, config, cache, tick)
+        warnings += reg_warnings
     tick("registration")
 
     # 2. per view: regions and support relations in local ids (cached for --resume)
@@ -407,14 +414,36 @@ def _select_views(seq: Sequence, views: list[int] | None, targets: list[Target] 
     return ids
 
 
-def _registered_views(seq: Sequence, ids: list[int], circular: bool, config: Config, cache: _Cache,
-                      tick: Progress) -> tuple[list[int], list[View], list[dict], list[str]]:
+def screen_views(selected: list[View], ids: list[int]) -> tuple[list[int], list[View], list[str]]:
+    """The views fit to process, their indices and warnings: NaN/inf depth set to 0, exact repeats left out."""
+    out_ids, out_views, warnings = [], [], []
+    seen: dict[str, str] = {}
+    for i, view in zip(ids, selected):
+        name = view.name or f"{i:06d}"
+        bad = ~np.isfinite(view.depth)
+        if bad.any():
+            warnings.append(f"view {name}: {bad.mean():.0%} of the depth values are NaN or infinite (non-finite); "
+                            "read as no reading")
+            view = dataclasses.replace(view, depth=np.where(bad, 0.0, view.depth).astype(np.float32))
+        key = content_hash(dataclasses.replace(view, labels=None, pose=None), 0, {})
+        if key in seen:
+            msg = f"view {name} is identical to view {seen[key]}; left out (a repeated frame would count twice)"
+            warnings.append(msg)
+            log.warning(msg)
+            continue
+        seen[key] = name
+        out_ids.append(i)
+        out_views.append(view)
+    return out_ids, out_views, warnings
+
+
+def _registered_views(selected: list[View], ids: list[int], root: Path | None, circular: bool, config: Config,
+                      cache: _Cache, tick: Progress) -> tuple[list[int], list[View], list[dict], list[str]]:
     """The registered views (pose set) and their indices; pair reports; registration warnings."""
-    selected = [seq.views[i] for i in ids]
     poses, pairs, warnings = _register(selected, circular, config, cache)
     keep = [k for k, p in enumerate(poses) if p is not None]
     if not keep:
-        raise RegistrationError(f"{seq.root or 'sequence'}: no view could be registered")
+        raise RegistrationError(f"{root or 'sequence'}: no view could be registered")
     for k in range(len(ids)):
         if poses[k] is None:     # registration's warnings already name it
             log.info("view %s left out: it could not be registered", selected[k].name or ids[k])

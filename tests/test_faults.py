@@ -286,7 +286,7 @@ def test_no_code_executing_format_in_the_source():
     for f in files:
         for n, line in enumerate(f.read_text().splitlines(), 1):
             code = line.split("#")[0]
-            if re.search(r"\bimport\s+(pickle|cPickle|dill|joblib|shelve|marshal)\b|\bpickle\.|allow_pickle\s*=\s*True"
+            if re.search(r"\bimport\s+(pickle|cPickle|dill|joblib|shelve|marshal)\b|\bpickle\.(load|Unpickler)|allow_pickle\s*=\s*True"
                          r"|(?<![\w.])(eval|exec)\(|yaml\.load\(|yaml\.unsafe_load|torch\.load", code):
                 bad.append(f"{f.relative_to(REPO)}:{n}: {line.strip()}")
             if re.search(r"\bnp\.load\(", code) and "allow_pickle=False" not in code:

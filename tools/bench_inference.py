@@ -1,10 +1,15 @@
-"""Single-view support inference on generated scenes with ground-truth regions: accuracy and time per method.
+"""Single-view support inference on generated scenes: the thesis' Table 3.4 (ground-truth and segmented regions).
 
-    .venv/bin/python tools/bench_inference.py --data DIR [--models inference/models] [--methods rules,hierarchical,map]
+    .venv/bin/python tools/bench_inference.py --data DIR [--models inference/models]
+        [--methods rules,hierarchical,map] [--limit N] [--out FILE.json] [--seg-cache DIR]
 
-Type-agnostic / type-aware accuracy in the Silberman sense: a supported region is right when
-its predicted (first, most likely) supporter is one of its true supporters (with the right
-type). The baseline puts every prop on the table and everything else on the floor.
+Accuracy in the Silberman sense on both region sets (supportmap.evaluation.metrics): ground-truth
+triplets are mapped to the regions (identity on ground-truth regions, IoU > 0.25 on segmented
+ones), floor regions become supporter 0 with a ``[floor, 0, 0]`` row, and each region's first
+(most likely) predicted relation is scored: right (type-agnostic) when its supporter is one of
+the region's true supporters, right (type-aware) when the type matches too. The trivial
+baseline puts every prop on the largest predicted furniture region and the rest on the floor.
+Per-view time is CPU time of segmentation + region features + structure classes + inference.
 """
 
 from __future__ import annotations
@@ -19,54 +24,45 @@ import numpy as np
 
 from supportmap.commands.train import find_scenes
 from supportmap.datasets.native import read_sequence
-from supportmap.datasets.types import StructureClass, SupportRelation, SupportType
-from supportmap.inference.features import FLOOR
-from supportmap.inference.hierarchical import hierarchical_support, union_support
+from supportmap.datasets.types import StructureClass, SupportRelation
+from supportmap.evaluation import metrics as M
 from supportmap.inference.regions import compute_regions
+from supportmap.inference.segmentation import segment_view
 from supportmap.inference.structure import classify_structure, load_model
 from supportmap.inference.support import infer_support_calls
 
 
-def truth_for_view(ann, regions) -> dict[int, set[tuple[int, int]]]:
-    """True (supporter, type) sets of every visible supported region; an unseen floor becomes FLOOR (0)."""
-    floors = {o.id for o in ann.objects if o.cls == StructureClass.FLOOR}
-    floor_seen = any(f in regions for f in floors)
-    out: dict[int, set[tuple[int, int]]] = {}
-    for r in ann.support:
-        if r.supported not in regions:
-            continue
-        s = FLOOR if (r.supporter in floors and not floor_seen) else r.supporter
-        out.setdefault(r.supported, set()).add((s, int(r.type)))
-    return out
-
-
-def score(relations: list[SupportRelation], truth: dict[int, set[tuple[int, int]]]) -> tuple[int, int, int]:
-    """(regions scored, type-agnostic right, type-aware right) using each region's first relation."""
+def first_relations(relations: list[SupportRelation]) -> list[SupportRelation]:
+    """Each region's first (most likely) relation: one prediction per region, as Silberman et al."""
     first: dict[int, SupportRelation] = {}
     for r in relations:
         first.setdefault(r.supported, r)
-    agn = awr = 0
-    for i, true in truth.items():
-        p = first.get(i)
-        if p is None:
-            continue
-        agn += any(p.supporter == s for s, _ in true)
-        awr += (p.supporter, int(p.type)) in true
-    return len(truth), agn, awr
+    return list(first.values())
 
 
-def baseline(regions, classes, ann) -> list[SupportRelation]:
-    """Every prop on the table, everything else on the floor."""
-    tables = [o.id for o in ann.objects if o.name == "table" and o.id in regions]
+def table_region(regions, classes) -> int | None:
+    """The baseline's table: the predicted furniture region with most pixels."""
+    furn = [i for i, c in classes.items() if c == StructureClass.FURNITURE]
+    return max(furn, key=lambda i: regions[i].n_pixels) if furn else None
+
+
+def segmented_truth(gt_labels: np.ndarray, seg: np.ndarray, truth_support: np.ndarray,
+                    floor_ids: list[int]) -> np.ndarray:
+    """Ground-truth triplets on the regions of ``seg`` (IoU > 0.25, floor = supporter 0)."""
+    return M.ground_truth_on_regions(gt_labels, seg, truth_support, gt_labels, floor_ids)
+
+
+def true_classes(gt_labels: np.ndarray, seg: np.ndarray, cls: dict[int, StructureClass]) -> dict[int, str]:
+    """Structure class of each segmented region: the class of its majority ground-truth object."""
+    maj = M.majority_labels(seg, gt_labels, count_missing=False)
+    return {r: cls[o].value for r, o in maj.items() if o in cls}
+
+
+def view_scores(regions, classes, relations, gt: np.ndarray) -> M.SupportCounts:
+    """Silberman counts of one view's predictions against mapped ground truth ``gt``."""
     floors = [i for i, c in classes.items() if c == StructureClass.FLOOR]
-    floor = floors[0] if floors else FLOOR
-    out = []
-    for i, c in classes.items():
-        if c == StructureClass.PROP and tables:
-            out.append(SupportRelation(i, tables[0], SupportType.BELOW))
-        elif c != StructureClass.FLOOR:
-            out.append(SupportRelation(i, floor, SupportType.BELOW))
-    return out
+    pred = M.floor_to_zero([r.as_triplet() for r in first_relations(relations)], floors)
+    return M.evaluate_support_predictions(gt, pred)
 
 
 def main() -> None:
@@ -75,80 +71,96 @@ def main() -> None:
     ap.add_argument("--models", type=Path, default=None, help="folder with structure.npz and support_mlp.npz")
     ap.add_argument("--methods", default="rules,hierarchical,map")
     ap.add_argument("--limit", type=int, default=None)
-    ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    ap.add_argument("--out", "--json", dest="out", type=Path, default=None, help="also write the figures here")
+    ap.add_argument("--seg-cache", type=Path, default=None, help="reuse / store segmentations here (.npz)")
     args = ap.parse_args()
     smodel = load_model("structure", args.models / "structure.npz" if args.models else None)
     mmodel = load_model("support_mlp", args.models / "support_mlp.npz" if args.models else None)
     methods = args.methods.split(",")
-    tally = {m: [0, 0, 0] for m in methods + ["baseline", "rules+gt-classes"]}
-    props_tally = {m: [0, 0, 0] for m in tally}
-    cls_right = cls_total = 0
+    rows = methods + ["baseline"]
+    counts = {(m, s): M.SupportCounts(0, 0, 0) for m in rows for s in ("gt", "seg")}
+    cls_acc = {"gt": [0, 0], "seg": [0, 0]}
     times: dict[str, list[float]] = {m: [] for m in methods}
-    calls = {"pairs": [], "union": [], "target": [], "n_props": []}
-    n_regions = []
+    seg_score = {"weighted": [], "unweighted": []}
+    n_regions = {"gt": [], "seg": []}
     scenes = find_scenes(args.data)[: args.limit]
     for scene in scenes:
         seq = read_sequence(scene)
         ann = seq.annotations
         view = seq.views[0]
+        gt_labels = np.asarray(view.labels)
+        cls = {o.id: o.cls for o in ann.objects}
+        floor_ids = sorted(i for i, c in cls.items() if c == StructureClass.FLOOR)
+        support = M.as_triplets(ann.support)
+        support[np.isin(support[:, 1], floor_ids), 1] = 0
+        support = support[~np.isin(support[:, 0], floor_ids)]
+        cache = args.seg_cache / f"{scene.name}.npz" if args.seg_cache else None
         t0 = time.process_time()
-        regions = compute_regions(view, view.labels)
-        classes = classify_structure(regions, smodel)
-        t_regions = time.process_time() - t0
-        n_regions.append(len(regions))
-        gt_cls = {o.id: o.cls for o in ann.objects}
-        cls_total += sum(1 for i in regions if i in gt_cls)
-        cls_right += sum(1 for i in regions if i in gt_cls and classes[i] == gt_cls[i])
-        truth = truth_for_view(ann, regions)
-        prop_truth = {i: t for i, t in truth.items() if gt_cls.get(i) == StructureClass.PROP}
-        for m in methods:
-            for r in regions.values():
-                r.extra.clear()  # time every method from the same cold feature cache
+        if cache is not None and cache.is_file():
+            with np.load(cache) as z:
+                seg, t_seg = z["seg"], float(z["seconds"])
+        else:
+            seg = segment_view(view)
+            t_seg = time.process_time() - t0
+            if cache is not None:
+                cache.parent.mkdir(parents=True, exist_ok=True)
+                np.savez_compressed(cache, seg=seg, seconds=t_seg)
+        s = M.segmentation_overlap(gt_labels, seg)
+        seg_score["weighted"].append(s["weighted"])
+        seg_score["unweighted"].append(s["unweighted"])
+        for kind, labels in (("gt", gt_labels), ("seg", seg)):
             t1 = time.process_time()
-            rels, n = infer_support_calls(regions, classes, m, None, mmodel, smodel)
-            times[m].append(t_regions + time.process_time() - t1)
-            s = score(rels, truth)
-            tally[m] = [a + b for a, b in zip(tally[m], s)]
-            props_tally[m] = [a + b for a, b in zip(props_tally[m], score(rels, prop_truth))]
-            if m == "hierarchical":
-                calls["pairs"].append(n)
-                props = [i for i, c in classes.items() if c == StructureClass.PROP]
-                calls["n_props"].append(len(props))
-                calls["union"].append(union_support(regions, classes, mmodel)[1])
-                calls["target"].extend(hierarchical_support(regions, classes, t, mmodel)[1] for t in props)
-        extra = {"baseline": baseline(regions, classes, ann),
-                 "rules+gt-classes": infer_support_calls(regions, {i: gt_cls.get(i, classes[i]) for i in regions},
-                                                         "rules")[0]}
-        for m, rels in extra.items():
-            tally[m] = [a + b for a, b in zip(tally[m], score(rels, truth))]
-            props_tally[m] = [a + b for a, b in zip(props_tally[m], score(rels, prop_truth))]
-    res = {"scenes": len(scenes), "mean_regions": statistics.mean(n_regions) if n_regions else 0,
-           "structure_accuracy": cls_right / max(cls_total, 1), "support": {}, "ms_per_view": {}}
-    print(f"{len(scenes)} scenes, {res['mean_regions']:.1f} regions per view (ground-truth labels)")
-    print(f"structure classes: {100 * res['structure_accuracy']:.1f}% of {cls_total} regions")
-    print(f"{'method':<20}{'agnostic %':>12}{'aware %':>10}{'regions':>9}   props: {'agnostic %':>10}"
-          f"{'aware %':>9}{'props':>7}")
-    for m, (n, agn, awr) in tally.items():
-        pn, pagn, pawr = props_tally[m]
-        res["support"][m] = {"n": n, "type_agnostic": agn / max(n, 1), "type_aware": awr / max(n, 1),
-                             "props": {"n": pn, "type_agnostic": pagn / max(pn, 1), "type_aware": pawr / max(pn, 1)}}
-        print(f"{m:<20}{100 * agn / max(n, 1):>12.1f}{100 * awr / max(n, 1):>10.1f}{n:>9}   props: "
-              f"{100 * pagn / max(pn, 1):>10.1f}{100 * pawr / max(pn, 1):>9.1f}{pn:>7}")
-    for m, ts in times.items():
-        res["ms_per_view"][m] = {"median": 1e3 * statistics.median(ts), "max": 1e3 * max(ts)}
-        print(f"time {m}: median {1e3 * statistics.median(ts):.0f} ms, max {1e3 * max(ts):.0f} ms per view "
-              "(CPU time: regions + classes + inference)")
-    if calls["pairs"]:
-        res["classifier_calls"] = {k: float(np.mean(v)) for k, v in calls.items() if v}
-        print("hierarchical classifier calls per view: all pairs {pairs:.1f}, union over props {union:.1f}, "
-              "one target {target:.1f} (props {n_props:.1f})".format(**res["classifier_calls"]))
-    big = [k for k, n in enumerate(n_regions) if n >= 15]
-    if big:
-        res["ms_per_view_15_regions"] = {m: 1e3 * statistics.median([ts[k] for k in big]) for m, ts in times.items()}
-        print(f"views with >= 15 regions ({len(big)}): median ms " +
-              ", ".join(f"{m} {v:.0f}" for m, v in res["ms_per_view_15_regions"].items()))
-    if args.json:
-        args.json.write_text(json.dumps(res, indent=1) + "\n")
+            regions = compute_regions(view, labels)
+            classes = classify_structure(regions, smodel)
+            t_feat = time.process_time() - t1
+            n_regions[kind].append(len(regions))
+            if kind == "gt":
+                gt = M.ground_truth_on_regions(gt_labels, gt_labels, support, gt_labels, floor_ids)
+                tcls = {i: cls[i].value for i in regions if i in cls}
+            else:
+                gt = segmented_truth(gt_labels, seg, support, floor_ids)
+                tcls = true_classes(gt_labels, seg, cls)
+            a = M.structure_class_accuracy({i: classes[i] for i in regions}, tcls)
+            cls_acc[kind][0] += a["correct"]
+            cls_acc[kind][1] += a["n"]
+            for m in methods:
+                for r in regions.values():
+                    r.extra.clear()  # every method from the same cold feature cache
+                t2 = time.process_time()
+                rels, _ = infer_support_calls(regions, classes, m, None, mmodel, smodel)
+                if kind == "seg":
+                    times[m].append(t_seg + t_feat + time.process_time() - t2)
+                counts[m, kind] = counts[m, kind] + view_scores(regions, classes, rels, gt)
+            seen = {i: c.value for i, c in classes.items()}
+            counts["baseline", kind] = counts["baseline", kind] + M.evaluate_support_predictions(
+                gt, M.baseline_support(seen, table_region(regions, classes)))
+    res = {"scenes": len(scenes), "data": str(args.data),
+           "mean_regions": {k: statistics.mean(v) if v else 0 for k, v in n_regions.items()},
+           "segmentation": {k: float(np.mean(v)) for k, v in seg_score.items()},
+           "structure_accuracy": {k: c / max(n, 1) for k, (c, n) in cls_acc.items()},
+           "structure_regions": {k: n for k, (_, n) in cls_acc.items()},
+           "support": {m: {s: {**vars(counts[m, s]), "agnostic": counts[m, s].agnostic,
+                               "aware": counts[m, s].aware} for s in ("gt", "seg")} for m in rows},
+           "ms_per_view": {m: {"median": 1e3 * statistics.median(ts), "max": 1e3 * max(ts)}
+                           for m, ts in times.items() if ts}}
+    print(f"{len(scenes)} scenes ({args.data}); regions per view: ground truth "
+          f"{res['mean_regions']['gt']:.1f}, segmented {res['mean_regions']['seg']:.1f}; segmentation overlap "
+          f"weighted {res['segmentation']['weighted']:.3f}, unweighted {res['segmentation']['unweighted']:.3f}\n")
+    print("| method | GT regions agnostic % | GT regions aware % | segmented agnostic % | segmented aware % |")
+    print("|---|---|---|---|---|")
+    for m in rows:
+        g, s = counts[m, "gt"], counts[m, "seg"]
+        name = "trivial baseline" if m == "baseline" else m
+        print(f"| {name} | {100 * g.agnostic:.1f} | {100 * g.aware:.1f} | {100 * s.agnostic:.1f} | {100 * s.aware:.1f} |")
+    print(f"\nscored regions: ground truth {counts[rows[0], 'gt'].num_match}, segmented "
+          f"{counts[rows[0], 'seg'].num_match}")
+    print(f"structure classes: ground-truth regions {100 * res['structure_accuracy']['gt']:.1f}% of "
+          f"{cls_acc['gt'][1]}, segmented regions {100 * res['structure_accuracy']['seg']:.1f}% of {cls_acc['seg'][1]}")
+    for m, t in res["ms_per_view"].items():
+        print(f"time {m}: median {t['median']:.0f} ms, max {t['max']:.0f} ms per view "
+              "(CPU: segmentation + features + inference)")
+    if args.out:
+        args.out.write_text(json.dumps(res, indent=1) + "\n")
 
 
 if __name__ == "__main__":
