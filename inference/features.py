@@ -205,7 +205,7 @@ def vertical_gap(a: Region, b: Region, *, reach: float = 0.03, max_points: int =
         pts = b.points[:: max(1, len(b.points) // max_points)]
         dist, _ = tree.query(pts[:, :2], k=1, distance_upper_bound=reach)
         near = pts[np.isfinite(dist), 2]
-        top = np.percentile(near, 95) if len(near) >= 3 else b.z_max
+        top = min(np.percentile(near, 95), b.body_top) if len(near) >= 3 else b.z_max
     a.extra[key] = gap = float(a.z_min - top)
     return gap
 

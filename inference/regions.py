@@ -19,6 +19,10 @@ from scipy.spatial import ConvexHull, QhullError
 from supportmap.datasets.errors import DataFormatError
 from supportmap.datasets.types import View
 
+# points more than 2 cm above a region's 95th height percentile are the segmentation fringe of
+# objects resting on it (a couple of boundary pixels), not part of its body
+FRINGE_TOP = 0.02
+
 log = logging.getLogger(__name__)
 
 
@@ -52,10 +56,20 @@ class Region:
 
     @property
     def hull(self) -> ConvexHull | None:
-        """3D convex hull of the points (of at most 500 of them), None when degenerate; computed once."""
+        """3D convex hull of the body points (of at most 500 of them), None when degenerate; computed once."""
         if "hull" not in self.extra:
-            self.extra["hull"] = _hull(self.points[:: max(1, len(self.points) // 500)])
+            pts = self.points[self.points[:, 2] <= self.body_top] if len(self.points) else self.points
+            self.extra["hull"] = _hull(pts[:: max(1, len(pts) // 500)])
         return self.extra["hull"]
+
+    @property
+    def body_top(self) -> float:
+        """Top of the region's body: its 95th height percentile plus 2 cm (FRINGE_TOP); higher points
+        are a fringe of the objects resting on it that segmentation left in the region."""
+        if "body_top" not in self.extra:
+            self.extra["body_top"] = float(np.percentile(self.points[:, 2], 95)) + FRINGE_TOP \
+                if len(self.points) else np.inf
+        return self.extra["body_top"]
 
     @property
     def height(self) -> float:

@@ -1,7 +1,11 @@
 """Global support matrix (thesis 4.4.2): per-view relations merged with frequency f_o, conflicts resolved.
 
 Input relations are already in global region ids. Each view counts a relation
-once; f_o is the number of views that infer it. Conflicts, in the thesis' order:
+once; f_o is the number of views that infer it. With registered views the number
+of views that show both regions is known too (co-visibility): a pair inferred in
+fewer than ``min_share`` of the views that show both is dropped first (a relation
+one view in ten hallucinates is noise; the thesis keeps every f_o >= 1, i.e. 0).
+Conflicts, in the thesis' order:
 
 1. one pair with different types -> the type of highest f_o; ties side > below > containment;
 2. one region with rival supporters of one type -> highest f_o, except that supporters
@@ -140,12 +144,50 @@ def _resolve_rivals(chosen: dict[tuple[int, int], SupportRelation], freq: Counte
     return kept, entries
 
 
+def covisibility(visible: Iterable[Iterable[int]]) -> Counter:
+    """Number of views showing both regions of each unordered pair (``frozenset``) of global ids."""
+    cov: Counter = Counter()
+    for ids in visible:
+        ids = sorted(set(int(i) for i in ids))
+        cov.update(frozenset((a, b)) for k, a in enumerate(ids) for b in ids[k + 1:])
+    return cov
+
+
+def _drop_rare(freq: Counter, visible: list[set[int]], min_share: float) -> list[dict]:
+    """Remove pairs inferred (any type) in fewer than ``min_share`` of the views showing both regions."""
+    cov = covisibility(visible)
+    pair_f: Counter = Counter()
+    for rel, f in freq.items():
+        pair_f[(rel.supported, rel.supporter)] += f
+    entries = []
+    for (a, b), f in sorted(pair_f.items()):
+        n = max(cov[frozenset((a, b))], f)  # a view that infers the pair shows both
+        if f < min_share * n:
+            rels = [r for r in freq if (r.supported, r.supporter) == (a, b)]
+            for r in rels:
+                del freq[r]
+            entries.append(_entry("rare", [], rels, f"region {a} on {b} inferred in {f} of the {n} views "
+                                  f"showing both (< {min_share:.0%})"))
+    return entries
+
+
 def fuse_support(per_view: list[list[SupportRelation]], margin: float = 0.2,
-                 known_ids: set[int] | None = None) -> FusedSupport:
-    """Merge per-view relations (global ids) into one acyclic global support graph (thesis 4.4.2)."""
+                 known_ids: set[int] | None = None, visible: list[set[int]] | None = None,
+                 min_share: float = 0.0) -> FusedSupport:
+    """Merge per-view relations (global ids) into one acyclic global support graph (thesis 4.4.2).
+
+    ``visible``: per view, the global ids it shows (same order as ``per_view``); with it,
+    pairs inferred in fewer than ``min_share`` of the views showing both are dropped.
+    """
     if not 0.0 <= margin < 1.0:
         raise ConfigError(f"partial-support margin must be in [0, 1), got {margin}")
+    if not 0.0 <= min_share <= 1.0:
+        raise ConfigError(f"co-visibility share must be in [0, 1], got {min_share}")
+    if visible is not None and len(visible) != len(per_view):
+        raise ConfigError(f"{len(per_view)} views of relations but {len(visible)} visibility sets")
     freq, entries = count_frequencies(per_view, known_ids)
+    if visible is not None and min_share > 0:
+        entries += _drop_rare(freq, [set(v) for v in visible], min_share)
     chosen, more = _resolve_types(freq)
     entries += more
     partial, more = _resolve_rivals(chosen, freq, margin)

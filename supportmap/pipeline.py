@@ -218,8 +218,11 @@ def _view_stage(view: View, index: int, config: Config, cache: _Cache) -> tuple[
         labels = local_labels(view.labels, config.seed, index, seg.min_region_pixels)
     else:
         segment_view = _stage("supportmap.inference.segmentation", "segment_view")
-        labels = np.asarray(segment_view(dataclasses.replace(view, labels=None), up=up, **_kwargs_for(
-            segment_view, {"min_pixels": seg.min_region_pixels, "seed": config.seed})), dtype=np.int32)
+        model = None if seg.merge else {}  # {} = no merging
+        if seg.merge and seg.merge_model:
+            model = _stage("supportmap.inference.merge", "load_merge_model")(seg.merge_model)
+        labels = np.asarray(segment_view(dataclasses.replace(view, labels=None), up=up, model=model, **_kwargs_for(
+            segment_view, {**seg.segment_kwargs(), "seed": config.seed})), dtype=np.int32)
     infer_view_support = _stage("supportmap.inference.support", "infer_view_support")
     vs = infer_view_support(dataclasses.replace(view, labels=None), labels, method=config.inference.method, up=up)
     classes = {int(k): StructureClass(c).value for k, c in vs.classes.items()}
@@ -247,7 +250,8 @@ def _to_global(rels: list[SupportRelation], lut: np.ndarray) -> list[SupportRela
 
 
 def _resolve_targets(specs: list[Target], regions: list[np.ndarray], view_ids: list[int],
-                     views: list[View], labels: list[np.ndarray], known: set[int]) -> list[int]:
+                     views: list[View], labels: list[np.ndarray], known: set[int],
+                     detection: dict | None = None) -> list[int]:
     """Global region ids for the requested targets (id, pixel or templates)."""
     out = []
     for spec in specs:
@@ -260,7 +264,7 @@ def _resolve_targets(specs: list[Target], regions: list[np.ndarray], view_ids: l
                 raise ConfigError(f"--target-pixel: no region under pixel ({spec.x}, {spec.y}) of view {spec.view}")
             out.append(gid)
         elif isinstance(spec, TemplateTarget):
-            out.append(_detect(spec.folder, views, labels, regions))
+            out.append(_detect(spec.folder, views, labels, regions, detection))
         else:
             if int(spec) not in known:
                 raise ConfigError(f"--target: {spec} is not a global region id (known: {sorted(known)})")
@@ -283,7 +287,8 @@ def _check_target(spec: Target, ids: list[int], seq: Sequence) -> None:
         raise ConfigError(f"--target-pixel: ({spec.x}, {spec.y}) is outside the {w}x{h} image of view {spec.view}")
 
 
-def _detect(folder: Path, views: list[View], labels: list[np.ndarray], regions: list[np.ndarray]) -> int:
+def _detect(folder: Path, views: list[View], labels: list[np.ndarray], regions: list[np.ndarray],
+            detection: dict | None = None) -> int:
     """Template detection in every view; the global region under the most confident detection."""
     from supportmap.datasets.native import read_color
 
@@ -295,7 +300,7 @@ def _detect(folder: Path, views: list[View], labels: list[np.ndarray], regions: 
     detect_target = _stage("supportmap.inference.detection", "detect_target")
     best: tuple[float, int] | None = None
     for view, lab, reg in zip(views, labels, regions):
-        det = detect_target(view, lab, templates)
+        det = detect_target(view, lab, templates, **_kwargs_for(detect_target, detection or {}))
         if not det.found or det.mask is None:
             continue
         ids, counts = np.unique(reg[det.mask & (reg > 0)], return_counts=True)
@@ -348,7 +353,7 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
     with timer("mapping"):
         build_region_table = _stage("supportmap.multiview.region_table", "build_region_table")
         rt = build_region_table(stage_views, labels, **_kwargs_for(build_region_table, {
-            "poses": [v.pose for v in vws], "circular": circular, "evidence": config.mapping.evidence,
+            **config.mapping.model_dump(), "poses": [v.pose for v in vws], "circular": circular,
             "seed": config.seed}))
         table, region_ids = _table_arrays(rt)
         # global-id images (split regions included); 16 bits as in regions/*.png, half the memory of int32
@@ -359,7 +364,9 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
     with timer("fusion"):
         per_view = [_to_global(rels, rt.lookup(v)) for v, rels in enumerate(local_rels)]
         fuse_support = _stage("supportmap.multiview.fusion", "fuse_support")
-        fused = fuse_support(per_view, margin=config.fusion.partial_support_margin, known_ids=set(region_ids))
+        shown = [{g for c, g in enumerate(region_ids) if table[v, c] > 0} for v in range(len(vws))]
+        fused = fuse_support(per_view, margin=config.fusion.partial_support_margin, known_ids=set(region_ids),
+                             visible=shown, min_share=config.fusion.min_covisible_share)
         gclass = _global_classes(table, region_ids, classes)
     tick("fusion")
 
@@ -367,7 +374,7 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
     with timer("order"):
         props = {g for g in region_ids if gclass[g] == StructureClass.PROP.value}
         wanted = sorted(props) if not targets else _resolve_targets(targets, regions, ids, stage_views, labels,
-                                                                   set(region_ids))
+                                                                   set(region_ids), config.detection.model_dump())
         orders = _orders(fused, rt, wanted, props, ids)
     tick("order")
 

@@ -135,18 +135,18 @@ def _write_into(root: Path, res: Results) -> None:
     ids = [int(i) for i in res.view_ids]
     write_poses(root / "poses.txt", dict(zip(ids, res.poses)))
     write_ply(root / "map.ply", res.map_points, res.map_colors)
-    images: list[tuple[Path, np.ndarray]] = []
+    images: list[tuple[Path, np.ndarray, bool]] = []  # (file, image, is RGB); converted while writing
     (root / "regions").mkdir()
     for i, reg in enumerate(res.regions):
         if reg.max(initial=0) > 65535 or reg.min(initial=0) < 0:
             raise DataFormatError(root / "regions", f"view {i}: global ids must fit in 16 bits")
-        images.append((root / "regions" / f"{ids[i]:06d}.png", reg.astype(np.uint16)))
+        images.append((root / "regions" / f"{ids[i]:06d}.png", reg.astype(np.uint16, copy=False), False))
     if res.overlays is not None:
         (root / "overlays").mkdir()
-        images += [(root / "overlays" / f"{ids[i]:06d}.png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-                   for i, img in enumerate(res.overlays)]
+        images += [(root / "overlays" / f"{ids[i]:06d}.png", img, True) for i, img in enumerate(res.overlays)]
     with ThreadPoolExecutor(WRITE_THREADS) as pool:   # cv2 releases the GIL while encoding
-        list(pool.map(lambda item: _imwrite(*item), images))
+        list(pool.map(lambda item: _imwrite(item[0], cv2.cvtColor(item[1], cv2.COLOR_RGB2BGR) if item[2]
+                                            else item[1]), images))
     (root / "region_table.csv").write_text(format_region_table(res.region_ids, res.table, ids))
     (root / "support.json").write_text(json.dumps(res.support, indent=1) + "\n")
     (root / "order.json").write_text(json.dumps({"orders": res.orders}, indent=1) + "\n")

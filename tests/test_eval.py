@@ -244,3 +244,27 @@ def test_real_pipeline_on_local_cluster(eval_data):
     sup = s["multi"]["support"]
     assert sup["num_match"] > 0 and sup["agnostic"] > sup["baseline_agnostic"]
     assert s["multi"]["ate"] < 0.1  # two views of a generated scene register to centimetres
+
+
+def test_memo_replay_runs_each_order_once_and_counts_nonempty_targets():
+    from types import SimpleNamespace
+
+    from supportmap.evaluation.order_metrics import physics_score
+
+    calls = []
+
+    def fake(scene_dir, target, order):
+        calls.append((target, tuple(order)))
+        # lifting 3 with 4 still on it disturbs 4
+        return SimpleNamespace(damaged=[4] if target == 3 and 4 not in order else [], displacement=0.0)
+
+    replay = batch.memo_replay(fake)
+    multi = physics_score("s", {3: [4], 4: [], 5: []}, replay=replay)
+    single = physics_score("s", {3: [], 4: [], 5: []}, replay=replay)
+    assert sorted(calls) == [(3, ()), (3, (4,)), (4, ()), (5, ())]  # (4, ()) and (5, ()) replayed once
+    batch.nonempty_counts(multi, MUST)
+    batch.nonempty_counts(single, MUST)
+    assert (multi["n_nonempty"], multi["success_nonempty"]) == (1, 1)
+    assert (single["n_nonempty"], single["success_nonempty"], single["success"]) == (1, 0, 2)
+    tot = batch._physics_totals([multi, single])
+    assert tot["success_rate_nonempty"] == pytest.approx(0.5) and tot["success_rate"] == pytest.approx(5 / 6)

@@ -36,7 +36,7 @@ def scenes(tmp_path_factory) -> dict[str, Path]:
 
     root = tmp_path_factory.mktemp("fault-scenes")
     return {"arc": generate_sequence(root / "arc", seed=7, n_views=5, frontal=True, templates=0),
-            "elsewhere": generate_sequence(root / "elsewhere", seed=11, n_views=1, frontal=True, templates=0),
+            "elsewhere": generate_sequence(root / "elsewhere", seed=11, n_views=2, templates=0),
             "ring": generate_sequence(root / "ring", seed=1, n_views=10, templates=0)}
 
 

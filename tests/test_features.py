@@ -177,3 +177,25 @@ def test_region_geometry_in_gravity_frame():
     no_pose = compute_regions(View(view.color, view.depth, view.intrinsics, None, view.labels), view.labels)
     assert no_pose[3].z_max - no_pose[3].ground_z == pytest.approx(0.2, abs=0.01)
     assert gravity_rotation(up) @ up == pytest.approx([0, 0, 1])
+
+
+def test_segmentation_fringe_does_not_make_a_table_a_container():
+    # a table top whose region kept a fringe of the box resting on it (pixels of the box's sides)
+    top = box_points((0, 0, 0.7), (0.5, 0.5, 0.0), n=30)
+    fringe = np.concatenate([box_points((x, 0, 0.76), (0.0, 0.04, 0.03), n=3) for x in (-0.041, 0.041)] +
+                            [box_points((0, y, 0.76), (0.04, 0.0, 0.03), n=3) for y in (-0.041, 0.041)])
+    assert len(fringe) < 0.05 * len(top)  # a fringe of a few boundary pixels
+    table = region_from_points(1, np.concatenate([top, fringe]))
+    box = region_from_points(2, box_points((0.0, 0.0, 0.75), (0.04, 0.04, 0.05)))
+    assert table.body_top == pytest.approx(0.72)
+    assert F.containment(box, table) < 0.1  # without the fringe trim the hull swallows the box
+    assert F.vertical_gap(box, table) >= -0.021  # the fringe is cut at body_top (2 cm above the top)
+    # a real container keeps its rim: a bottle standing in an open basket stays contained
+    walls = np.concatenate([box_points((0, 0, 0.005), (0.1, 0.1, 0.005), n=10),
+                            box_points((0, 0.1, 0.08), (0.1, 0.0, 0.08), n=10),
+                            box_points((0, -0.1, 0.08), (0.1, 0.0, 0.08), n=10),
+                            box_points((0.1, 0, 0.08), (0.0, 0.1, 0.08), n=10),
+                            box_points((-0.1, 0, 0.08), (0.0, 0.1, 0.08), n=10)])
+    basket = region_from_points(3, np.random.default_rng(0).permutation(walls))  # no aliasing in subsampling
+    bottle = region_from_points(4, box_points((0, 0, 0.1), (0.03, 0.03, 0.09)))
+    assert F.containment(bottle, basket) > 0.6

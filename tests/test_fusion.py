@@ -87,3 +87,24 @@ def test_view_order_does_not_matter():
 def test_bad_margin_rejected():
     with pytest.raises(ConfigError):
         fuse_support([], margin=1.5)
+
+
+def test_rare_pair_dropped_relative_to_covisibility():
+    # 10 views show regions 1, 2, 3; 3 on 1 in all ten; 3 on 2 (side) in one view only; 2 on 1 in three
+    views = [[R(3, 1, B)] + ([R(3, 2, S)] if v == 0 else []) + ([R(2, 1, B)] if v < 3 else []) for v in range(10)]
+    shown = [{1, 2, 3}] * 10
+    fused = fuse_support(views, visible=shown, min_share=0.2)
+    assert fused.support == [R(2, 1, B), R(3, 1, B)]
+    (e,) = rules(fused, "rare")
+    assert e["dropped"] == [[3, 2, 2]] and "1 of the 10 views" in e["reason"]
+    # the thesis' rule (no share) keeps it
+    assert R(3, 2, S) in fuse_support(views).support
+
+
+def test_rare_counts_views_showing_both_not_all_views():
+    # region 4 is shown by two of ten views; both infer 4 on 1: kept at any share
+    views = [[R(4, 1, B)] if v < 2 else [] for v in range(10)]
+    shown = [{1, 4} if v < 2 else {1} for v in range(10)]
+    assert fuse_support(views, visible=shown, min_share=0.5).support == [R(4, 1, B)]
+    with pytest.raises(ConfigError):
+        fuse_support(views, visible=shown[:3], min_share=0.5)

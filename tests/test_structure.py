@@ -86,3 +86,26 @@ def test_region_features_columns(frontal_scene):
     ids, x = region_features(regions)
     assert ids == sorted(regions) and x.shape == (len(ids), len(STRUCTURE_FEATURES))
     assert np.all(np.isfinite(x))
+
+
+def test_segmented_samples_label_segmenter_regions(frontal_scene):
+    from supportmap.commands.train import segmented_samples
+    from supportmap.evaluation import metrics as M
+    from supportmap.inference.segmentation import segment_view
+
+    seq = read_sequence(frontal_scene)
+    view = seq.views[0]
+    cls = {o.id: o.cls for o in seq.annotations.objects}
+    out = segmented_samples(view, cls, seq.annotations.support)
+    assert len(out["sx"]) == len(out["sy"]) >= 5 and len(out["px"]) == len(out["py"]) == len(out["pd"])
+    assert {"floor", "furniture", "prop"} <= set(out["sy"])
+    y = np.asarray(out["py"])
+    assert (y == 1).sum() >= 3 and (y == 0).sum() > (y > 0).sum()  # supported props found, most pairs unrelated
+    # the shipped classifier (trained on segmented regions too) names the segmenter's regions
+    seg = segment_view(view)
+    regions = compute_regions(view, seg)
+    got = classify_structure(regions)
+    owner = M.majority_labels(seg, view.labels, count_missing=False)
+    truth = {r: cls[o].value for r, o in owner.items() if o in cls and r in regions}
+    acc = M.structure_class_accuracy(got, truth)
+    assert acc["n"] >= 5 and acc["accuracy"] >= 0.8

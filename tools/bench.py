@@ -26,8 +26,9 @@ from pathlib import Path
 import numpy as np
 
 MiB = 1024.0 * 1024.0
-FULL = {"views": [4, 8, 12, 18], "objects": [5, 10, 20, 40], "reg_views": [4, 8, 12], "memory_views": [12, 50, 200]}
-QUICK = {"views": [4, 8], "objects": [5, 10], "reg_views": [4], "memory_views": [12]}
+FULL = {"views": [4, 8, 12, 18], "objects": [5, 10, 20, 40], "reg_views": [8, 12], "memory_views": [12, 50, 200],
+        "memory_registered_views": [12]}
+QUICK = {"views": [4, 8], "objects": [5, 10], "reg_views": [8], "memory_views": [12], "memory_registered_views": [12]}
 OBJECT_VIEWS = 4  # views per scene in the objects sweep
 VIEW_PROPS = 8  # props per scene in the views sweep
 
@@ -35,6 +36,13 @@ VIEW_PROPS = 8  # props per scene in the views sweep
 def maxrss_mib() -> float:
     """Peak resident memory of this process (Linux reports KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def cpu_seconds() -> float:
+    """User + system CPU seconds of this process and its finished children (all threads)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def scene(root: Path, n_views: int, n_props: int, seed: int) -> Path:
@@ -49,8 +57,8 @@ def scene(root: Path, n_views: int, n_props: int, seed: int) -> Path:
 
 # ---------------------------------------------------------------- one measured configuration (in a subprocess)
 
-def measure_pipeline(path: Path, regions: str, stage_memory: bool = True) -> dict:
-    """Load, run and write one scene; seconds and peak traced memory per stage, maxrss overall."""
+def measure_pipeline(path: Path, regions: str, stage_memory: bool = True, given_poses: bool = False) -> dict:
+    """Load, run and write one scene; wall and CPU seconds and peak traced memory per stage, maxrss overall."""
     import tempfile
 
     from supportmap.config import load_config
@@ -61,17 +69,25 @@ def measure_pipeline(path: Path, regions: str, stage_memory: bool = True) -> dic
     if stage_memory:
         tracemalloc.start()
     peaks: dict[str, float] = {}
+    cpu: dict[str, float] = {}
+    last = [cpu_seconds()]
 
     def mark(stage: str) -> None:
+        # CPU between consecutive progress calls; "outputs" covers map + overlays + report
+        now = cpu_seconds()
+        cpu[stage] = cpu.get(stage, 0.0) + now - last[0]
+        last[0] = now
         if stage_memory:
             peaks[stage] = max(peaks.get(stage, 0.0), tracemalloc.get_traced_memory()[1] / MiB)
             tracemalloc.reset_peak()
 
+    c0 = cpu_seconds()
     t0 = time.perf_counter()
     seq = read_sequence(path)
     t_load = time.perf_counter() - t0
     mark("load")
-    config = load_config(segmentation={"regions": regions}, output={"overlays": True, "report": True, "map": True})
+    config = load_config(segmentation={"regions": regions}, pipeline={"use_given_poses": given_poses},
+                         output={"overlays": True, "report": True, "map": True})
     res = run_pipeline(seq, config, progress=lambda label: mark("per_view" if label.startswith("view") else label))
     t = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -80,8 +96,11 @@ def measure_pipeline(path: Path, regions: str, stage_memory: bool = True) -> dic
     mark("writing")
     seconds = {"load": t_load, **{k: float(v) for k, v in res.timings.items() if k != "total"}, "writing": t_write}
     seconds["end_to_end"] = time.perf_counter() - t0
+    cpu["end_to_end"] = cpu_seconds() - c0
     return {"scene": path.name, "n_views": len(seq), "n_objects": len(seq.annotations.objects),
-            "regions": regions, "seconds": seconds, "traced_peak_mib": peaks, "maxrss_mib": maxrss_mib()}
+            "n_processed": len(res.view_ids), "regions": regions, "given_poses": given_poses,
+            "seconds": seconds, "cpu_seconds": cpu, "traced_peak_mib": peaks, "maxrss_mib": maxrss_mib(),
+            "load_average_end": os.getloadavg()[0]}
 
 
 def measure_classifier_calls(path: Path) -> dict:
@@ -210,24 +229,26 @@ def measure_registration(path: Path) -> dict:
     for name, fn in (("supportmap sift-icp", lambda: register_sequence(stripped, seq.circular).poses),
                      ("open3d multiway", lambda: open3d_multiway(stripped)),
                      ("pycolmap sfm", lambda: pycolmap_sfm(stripped))):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), cpu_seconds()
         try:
             poses = list(fn())
             dt = time.perf_counter() - t
             n_reg = sum(p is not None for p in poses)
             ate = ate_rmse(poses, gt) if name != "pycolmap sfm" else sim3_ate(poses, gt)
-            out[name] = {"seconds": dt, "ate": ate if n_reg >= 2 else float("nan"), "registered": n_reg}
+            out[name] = {"seconds": dt, "cpu_seconds": cpu_seconds() - c,
+                         "ate": ate if n_reg >= 2 else float("nan"), "registered": n_reg}
         except Exception as exc:  # noqa: BLE001 - a reference that fails is reported, not fatal
             out[name] = {"error": f"{type(exc).__name__}: {exc}", "seconds": time.perf_counter() - t}
     out["maxrss_mib"] = maxrss_mib()
+    out["load_average_end"] = os.getloadavg()[0]
     return out
 
 
-def _one(kind: str, path: str, regions: str) -> dict:
+def _one(kind: str, path: str, regions: str, given_poses: bool = False) -> dict:
     if kind == "pipeline":
-        return measure_pipeline(Path(path), regions)
+        return measure_pipeline(Path(path), regions, given_poses=given_poses)
     if kind == "memory":
-        return measure_pipeline(Path(path), regions, stage_memory=False)
+        return measure_pipeline(Path(path), regions, stage_memory=False, given_poses=given_poses)
     if kind == "calls":
         return measure_classifier_calls(Path(path))
     if kind == "registration":
@@ -235,9 +256,10 @@ def _one(kind: str, path: str, regions: str) -> dict:
     raise ValueError(kind)
 
 
-def run_sub(kind: str, path: Path, regions: str = "segment", timeout: float = 3600) -> dict:
+def run_sub(kind: str, path: Path, regions: str = "segment", timeout: float = 3600, given_poses: bool = False) -> dict:
     """Measure one configuration in a fresh interpreter; the error is recorded when it fails."""
-    cmd = [sys.executable, __file__, "--one", kind, str(path), "--regions", regions]
+    cmd = [sys.executable, __file__, "--one", kind, str(path), "--regions", regions] + \
+        (["--given-poses"] if given_poses else [])
     t = time.perf_counter()
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
@@ -266,17 +288,20 @@ def markdown(data: dict) -> str:
              f"{m['platform']}, Python {m['python']}, load average {m.get('load_average_at_start', 0):.1f} at start "
              f"(other work shares the machine: times are upper bounds). Command: `{data['command']}`", ""]
     for key, title in (("views", "Views sweep (seconds per stage)"), ("objects", "Objects sweep (seconds per stage)")):
-        lines += [f"## {title}", "", "| scene | views | objects | " + " | ".join(STAGES) +
-                  " | traced peak MiB | maxrss MiB |", "|" + "---|" * (len(STAGES) + 5)]
+        lines += [f"## {title}", "", "| scene | views (processed) | objects | " + " | ".join(STAGES) +
+                  " | CPU s end to end | CPU s per stage | traced peak MiB | maxrss MiB | load avg |",
+                  "|" + "---|" * (len(STAGES) + 8)]
         for r in data.get(key, []):
             if "error" in r:
                 lines.append(f"| {r['scene']} | error: {r['error']} |")
                 continue
-            s = r["seconds"]
-            lines.append(f"| {r['scene']} | {r['n_views']} | {r['n_objects']} | " +
+            s, c = r["seconds"], r.get("cpu_seconds", {})
+            per = ", ".join(f"{k} {v:.1f}" for k, v in c.items() if k != "end_to_end")
+            lines.append(f"| {r['scene']} | {r['n_views']} ({r.get('n_processed', '?')}) | {r['n_objects']} | " +
                          " | ".join(_f(s.get(k)) for k in STAGES) +
-                         f" | {_f(max(r['traced_peak_mib'].values(), default=None), '{:.0f}')} | "
-                         f"{_f(r['maxrss_mib'], '{:.0f}')} |")
+                         f" | {_f(c.get('end_to_end'))} | {per} "
+                         f"| {_f(max(r['traced_peak_mib'].values(), default=None), '{:.0f}')} | "
+                         f"{_f(r['maxrss_mib'], '{:.0f}')} | {_f(r.get('load_average_end'), '{:.1f}')} |")
         lines.append("")
     lines += ["## Support-classifier calls (view 0, ground-truth regions)", "",
               "| scene | regions | props | hierarchical (mean per target) | hierarchical (max) | all pairs |",
@@ -285,8 +310,9 @@ def markdown(data: dict) -> str:
         lines.append(f"| {r['scene']} | error: {r['error']} |" if "error" in r else
                      f"| {r['scene']} | {r['n_regions']} | {r['n_props']} | {r['hierarchical_mean']:.1f} | "
                      f"{r['hierarchical_max']} | {r['all_pairs']} |")
-    lines += ["", "## Registration: ours vs Open3D multiway recipe vs pycolmap SfM (seconds / ATE m)", "",
-              "| scene | views | supportmap sift-icp | open3d multiway | pycolmap sfm (sim3 ATE) |", "|---|---|---|---|---|"]
+    lines += ["", "## Registration: ours vs Open3D multiway recipe vs pycolmap SfM (wall s / CPU s / ATE m)", "",
+              "| scene | views | supportmap sift-icp | open3d multiway | pycolmap sfm (sim3 ATE) | load avg |",
+              "|---|---|---|---|---|---|"]
     for r in data.get("registration", []):
         if "error" in r:
             lines.append(f"| {r['scene']} | error: {r['error']} |")
@@ -295,13 +321,19 @@ def markdown(data: dict) -> str:
         for k in ("supportmap sift-icp", "open3d multiway", "pycolmap sfm"):
             v = r.get(k, {})
             cells.append(f"error: {v['error'][:60]}" if "error" in v else
-                         f"{_f(v.get('seconds'))} s / {_f(v.get('ate'), '{:.3f}')} m ({v.get('registered')} reg.)")
-        lines.append(f"| {r['scene']} | {r['n_views']} | " + " | ".join(cells) + " |")
+                         f"{_f(v.get('seconds'))} s / {_f(v.get('cpu_seconds'))} s / {_f(v.get('ate'), '{:.3f}')} m "
+                         f"({v.get('registered')} reg.)")
+        lines.append(f"| {r['scene']} | {r['n_views']} | " + " | ".join(cells) +
+                     f" | {_f(r.get('load_average_end'), '{:.1f}')} |")
     lines += ["", "## Peak memory against the number of views (target < 2 GiB at 200 views)", "",
-              "| views | end to end s | maxrss MiB |", "|---|---|---|"]
+              "| scene | views (processed) | poses | end to end wall s | CPU s | maxrss MiB | load avg |",
+              "|---|---|---|---|---|---|---|"]
     for r in data.get("memory", []):
-        lines.append(f"| {r.get('n_views', r['scene'])} | error: {r['error']} |" if "error" in r else
-                     f"| {r['n_views']} | {_f(r['seconds']['end_to_end'])} | {_f(r['maxrss_mib'], '{:.0f}')} |")
+        lines.append(f"| {r['scene']} | error: {r['error']} |" if "error" in r else
+                     f"| {r['scene']} | {r['n_views']} ({r.get('n_processed', '?')}) | "
+                     f"{'given' if r.get('given_poses') else 'registered'} | {_f(r['seconds']['end_to_end'])} | "
+                     f"{_f(r.get('cpu_seconds', {}).get('end_to_end'))} | {_f(r['maxrss_mib'], '{:.0f}')} | "
+                     f"{_f(r.get('load_average_end'), '{:.1f}')} |")
     return "\n".join(lines) + "\n"
 
 
@@ -329,6 +361,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", nargs="*", default=None, help="sections: views objects calls registration memory")
     ap.add_argument("--models", type=Path, default=None, help="folder of trained .npz models to use instead of "
                     "the shipped inference/models")
+    ap.add_argument("--given-poses", action="store_true", help="views and objects sweeps take poses.txt instead "
+                    "of registering (the memory sweep always runs given poses, plus registered runs)")
     ap.add_argument("--one", nargs=2, metavar=("KIND", "SCENE"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.models is not None:
@@ -340,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
         structure.MODELS = Path(os.environ["SUPPORTMAP_BENCH_MODELS"])
         merge.MODEL_PATH = structure.MODELS / "segmentation_merge.npz"
     if args.one:
-        print(json.dumps(_one(args.one[0], args.one[1], args.regions)))
+        print(json.dumps(_one(args.one[0], args.one[1], args.regions, args.given_poses)))
         return 0
     plan = QUICK if args.quick else FULL
     only = set(args.only or ("views", "objects", "calls", "registration", "memory"))
@@ -360,13 +394,15 @@ def main(argv: list[str] | None = None) -> int:
         data["views"] = []
         for n in plan["views"]:
             log(f"views sweep: {n} views")
-            data["views"].append(run_sub("pipeline", scene(scenes_dir, n, VIEW_PROPS, args.seed), args.regions))
+            data["views"].append(run_sub("pipeline", scene(scenes_dir, n, VIEW_PROPS, args.seed), args.regions,
+                                         given_poses=args.given_poses))
             save()
     if "objects" in only:
         data["objects"] = []
         for k in plan["objects"]:
             log(f"objects sweep: {k} props")
-            data["objects"].append(run_sub("pipeline", scene(scenes_dir, OBJECT_VIEWS, k, args.seed), args.regions))
+            data["objects"].append(run_sub("pipeline", scene(scenes_dir, OBJECT_VIEWS, k, args.seed), args.regions,
+                                           given_poses=args.given_poses))
             save()
     if "calls" in only:
         data["calls"] = [run_sub("calls", scene(scenes_dir, OBJECT_VIEWS, k, args.seed)) for k in plan["objects"]]
@@ -379,9 +415,11 @@ def main(argv: list[str] | None = None) -> int:
             save()
     if "memory" in only:
         data["memory"] = []
-        for n in plan["memory_views"]:
-            log(f"memory: {n} views")
-            data["memory"].append(run_sub("memory", scene(scenes_dir, n, VIEW_PROPS, args.seed), args.regions))
+        runs = [(n, True) for n in plan["memory_views"]] + [(n, False) for n in plan["memory_registered_views"]]
+        for n, given in runs:
+            log(f"memory: {n} views, {'given' if given else 'registered'} poses")
+            data["memory"].append(run_sub("memory", scene(scenes_dir, n, VIEW_PROPS, args.seed), args.regions,
+                                          given_poses=given))
             save()
     save()
     print(markdown(data))

@@ -32,6 +32,8 @@ def add_commands(app: typer.Typer) -> None:
         given_poses: bool = typer.Option(False, "--given-poses", help="Take poses.txt instead of registering "
                                          "(support and order only; no ATE)."),
         config: Optional[Path] = typer.Option(None, "--config", help="YAML config for the pipeline."),
+        cache: Optional[Path] = typer.Option(None, "--cache", help="Keep registration and per-view stage outputs "
+                                             "here (one folder per scene) and reuse them on the next run."),
         max_images: Optional[int] = typer.Option(None, "--max-images", help="With --nyu: only the first N images."),
     ) -> None:
         """Evaluate the pipeline over annotated sequences: support accuracy, support order, multi vs single view."""
@@ -46,7 +48,8 @@ def add_commands(app: typer.Typer) -> None:
         if scheduler and workers != 2:
             raise ConfigError("give either --workers or --scheduler, not both")
         options = {"regions": regions, "method": method, "single_view": single_view, "physics": physics,
-                   "given_poses": given_poses, "config": str(config) if config else None}
+                   "given_poses": given_poses, "config": str(config) if config else None,
+                   "cache": str(cache) if cache else None}
         runs = []
         if data is not None:
             from supportmap.evaluation.batch import find_sequences, run_batch

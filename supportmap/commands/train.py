@@ -28,8 +28,12 @@ def find_scenes(data: Path) -> list[Path]:
     return scenes
 
 
-def training_samples(seq: Sequence, max_views: int | None = None) -> dict[str, list]:
-    """Structure rows, support pair rows and boundary distances of every labelled view of ``seq``."""
+def training_samples(seq: Sequence, max_views: int | None = None, segmented: bool = False) -> dict[str, list]:
+    """Structure rows, support pair rows and boundary distances of every labelled view of ``seq``.
+
+    segmented: also rows from the regions ``segment_view`` finds (``segmented_samples``), so the
+    classifiers learn the segmenter's errors (split tables, merged neighbours).
+    """
     from supportmap.inference.features import FLOOR, boundary_distance, pair_features
     from supportmap.inference.regions import compute_regions
     from supportmap.inference.structure import region_features
@@ -64,6 +68,61 @@ def training_samples(seq: Sequence, max_views: int | None = None) -> dict[str, l
                 if d is not None and cls.get(a) == StructureClass.PROP:  # contact model of eq. 2.2 (props)
                     out["dd"].append(d)
                     out["dy"].append(int(t > 0 or truth.get((b, a), 0) > 0))
+        if segmented:
+            for k, v in segmented_samples(view, cls, ann.support).items():
+                out[k].extend(v)
+    return out
+
+
+def segmented_samples(view, cls: dict[int, StructureClass], support, *,
+                      min_share: float = 0.5) -> dict[str, list]:
+    """Structure rows and support pair rows on the regions ``segment_view`` finds in ``view``.
+
+    A segmented region takes the class of its majority ground-truth object when that object
+    covers at least ``min_share`` of it (half: the region mostly is that object). Pair labels
+    are the ground-truth triplets mapped onto the segmented regions as Silberman et al. score
+    them (IoU > 0.25, ``metrics.ground_truth_on_regions``); a supporter region whose majority
+    object is the floor stands for the floor (0).
+    """
+    from supportmap.evaluation import metrics as M
+    from supportmap.inference.features import FLOOR, boundary_distance, pair_features
+    from supportmap.inference.regions import compute_regions
+    from supportmap.inference.segmentation import segment_view
+    from supportmap.inference.structure import region_features
+
+    gt_labels = np.asarray(view.labels)
+    seg = segment_view(view)
+    floors = sorted(i for i, c in cls.items() if c == StructureClass.FLOOR)
+    trip = M.as_triplets(support)
+    trip[np.isin(trip[:, 1], floors), 1] = FLOOR
+    trip = trip[~np.isin(trip[:, 0], floors)]
+    gt = M.ground_truth_on_regions(gt_labels, seg, trip)
+    regions = compute_regions(view, seg)
+    ids, x = region_features(regions)
+    ov = M.region_overlap(seg, gt_labels)  # rows: segmented regions, columns: objects
+    owner: dict[int, int] = {}
+    for k, r in enumerate(ov.gt_ids):
+        j = int(np.argmax(ov.intersection[k]))
+        if ov.intersection[k, j] >= min_share * ov.gt_area[k] and int(ov.pred_ids[j]) in cls:
+            owner[int(r)] = int(ov.pred_ids[j])
+    out: dict[str, list] = {"sx": [], "sy": [], "px": [], "py": [], "pd": []}
+    for k, i in enumerate(ids):
+        if i in owner:
+            out["sx"].append(x[k])
+            out["sy"].append(cls[owner[i]].value)
+    floor_regs = {i for i in ids if i in owner and cls[owner[i]] == StructureClass.FLOOR}
+    truth: dict[tuple[int, int], int] = {(int(a), int(b)): int(t) for a, b, t in gt if t > 0}
+    labelled = {int(a) for a, _, t in gt if t > 0}
+    for a in ids:
+        if a not in labelled or a in floor_regs:
+            continue
+        cands = [b for b in ids if b != a] + ([] if floor_regs else [FLOOR])
+        for b in cands:
+            t = truth.get((a, FLOOR if b in floor_regs else b), 0)
+            d = boundary_distance(regions[a], regions[b]) if b != FLOOR else None
+            out["px"].append(pair_features(regions, a, b))
+            out["py"].append(t)
+            out["pd"].append(np.nan if d is None else d)
     return out
 
 
@@ -78,10 +137,11 @@ def fit_depth_logistic(d: np.ndarray, y: np.ndarray, *, seed: int = 0) -> tuple[
 
 
 def train_models(data: Path, out: Path, seed: int = 0, max_views: int | None = None,
-                 segmentation: bool = True) -> dict[str, Path]:
+                 segmentation: bool = True, segmented: bool = True) -> dict[str, Path]:
     """Train every model from the scenes under ``data`` and write them into ``out``; returns the files.
 
-    segmentation: also train the segmentation merge model when inference.segmentation offers one.
+    segmentation: also train the segmentation merge model when inference.segmentation offers one;
+    segmented: also train the classifiers on segmented regions (``segmented_samples``).
     """
     from supportmap.datasets.native import read_sequence
     from supportmap.inference.features import PAIR_FEATURES
@@ -92,7 +152,7 @@ def train_models(data: Path, out: Path, seed: int = 0, max_views: int | None = N
     seqs = [read_sequence(p) for p in scenes]
     acc: dict[str, list] = {}
     for seq in seqs:
-        for k, v in training_samples(seq, max_views).items():
+        for k, v in training_samples(seq, max_views, segmented).items():
             acc.setdefault(k, []).extend(v)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -118,7 +178,7 @@ def train_models(data: Path, out: Path, seed: int = 0, max_views: int | None = N
         np.savez(out / "segmentation_merge.npz", **train_merge_model(seqs, seed))
         written["segmentation_merge"] = out / "segmentation_merge.npz"
     meta = {"data": Path(data).name, "scenes": [p.name for p in scenes], "seed": seed,
-            "structure_samples": len(acc["sy"]),
+            "segmented_regions": segmented, "structure_samples": len(acc["sy"]),
             "support_pairs": len(acc["py"]), "beta1": beta1, "beta2": beta2,
             "support_labels": {str(t): int(np.sum(np.asarray(acc["py"]) == t)) for t in range(4)}}
     (out / "training.json").write_text(json.dumps(meta, indent=1) + "\n")
@@ -132,7 +192,10 @@ def add_commands(app: typer.Typer) -> None:
         data: Path = typer.Option(..., "--data", help="Folder of generated scenes (native folders with labels/)."),
         out: Path = typer.Option(Path("inference/models"), "--out", help="Where the .npz models are written."),
         seed: int = typer.Option(0, "--seed", help="Seed of every random choice in training."),
+        segmented: bool = typer.Option(True, "--segmented/--ground-truth-only",
+                                       help="Also train on the regions segment_view finds."),
+        merge: bool = typer.Option(True, "--merge/--no-merge", help="Also train the segmentation merge model."),
     ) -> None:
         """Train the structure-class and support classifiers on generated scenes."""
-        for name, path in train_models(data, out, seed).items():
+        for name, path in train_models(data, out, seed, segmentation=merge, segmented=segmented).items():
             typer.echo(f"{name}: {path}")

@@ -70,7 +70,9 @@ def _evaluate_scene(scene: Path, options: dict, t0: float) -> dict:
         raise DataFormatError(scene, "no labels/ folder: ground-truth regions are needed to score support")
     truth = scene_truth(seq)
     config = make_config(options)
-    res = run_pipeline(seq, config)
+    # with a cache folder, registration and per-view stages of an earlier run are reused (same input, same config)
+    cache = Path(options["cache"]) / scene.name if options.get("cache") else None
+    res = run_pipeline(seq, config, cache_dir=cache)
     multi = evaluate_result(seq, res, truth=truth)
     if options.get("given_poses"):  # poses were not estimated: no registration error to report
         for key in ("ate", "rpe_deg", "rpe_m"):
@@ -82,20 +84,48 @@ def _evaluate_scene(scene: Path, options: dict, t0: float) -> dict:
         singles = {}
         for v in range(len(seq)):
             try:
-                singles[v] = evaluate_result(seq, run_pipeline(seq, config, views=[v]), views=[v], truth=truth)
+                singles[v] = evaluate_result(seq, run_pipeline(seq, config, views=[v], cache_dir=cache), views=[v],
+                                             truth=truth)
             except Exception as exc:  # noqa: BLE001 - a view that fails alone is reported, the rest go on
                 singles[v] = {"error": f"{type(exc).__name__}: {exc}"}
         out["single"] = {str(v): s for v, s in singles.items()}
         good = {v: s for v, s in singles.items() if "error" not in s}
         out["fusion_gain"] = fusion_gain(seq, truth, multi, good)
     if options.get("physics"):
+        replay = memo_replay()
         try:
-            out["physics"] = physics_score(scene, multi["orders"])
-            out["physics_baseline"] = physics_score(scene, {t: [] for t in multi["orders"]})
+            out["physics"] = physics_score(scene, multi["orders"], replay=replay)
+            out["physics_baseline"] = physics_score(scene, {t: [] for t in multi["orders"]}, replay=replay)
+            for v, s in out.get("single", {}).items():  # each view's own orders, replayed the same way
+                if "error" not in s:
+                    s["physics"] = physics_score(scene, s["orders"], replay=replay)
+            for p in [out["physics"], out["physics_baseline"]] + [s["physics"] for s in out.get("single", {}).values()
+                                                                 if "physics" in s]:
+                nonempty_counts(p, truth["must_remove"])
         except Exception as exc:  # noqa: BLE001 - a scene without a simulator model still has its other scores
             out["physics"] = {"error": f"{type(exc).__name__}: {exc}"}
     out["seconds"] = time.perf_counter() - t0
     return out
+
+
+def memo_replay(replay: Callable | None = None) -> Callable:
+    """``replay(scene_dir, target, order)`` computed once per distinct (scene, target, order); deterministic."""
+    if replay is None:
+        from supportmap.datasets.synthetic import replay_order as replay
+    seen: dict = {}
+
+    def run(scene_dir, target, order):
+        key = (str(scene_dir), int(target), tuple(int(x) for x in order))
+        if key not in seen:
+            try:
+                seen[key] = replay(scene_dir, target, order)
+            except Exception as exc:  # noqa: BLE001 - re-raised on every call with this key
+                seen[key] = exc
+        if isinstance(seen[key], Exception):
+            raise seen[key]
+        return seen[key]
+
+    return run
 
 
 def run_batch(data: str | Path, options: dict | None = None, workers: int = DEFAULT_WORKERS,
@@ -170,6 +200,26 @@ def _mean(values: Iterable[float]) -> float:
     return float(np.mean(vals)) if vals else float("nan")
 
 
+def nonempty_counts(phys: dict, must_remove: dict) -> dict:
+    """Add to a physics score the targets with something to remove and their successes (in place)."""
+    per = phys.get("per_target", {})
+    keys = [t for t in per if must_remove.get(int(t))]
+    phys["n_nonempty"] = len(keys)
+    phys["success_nonempty"] = sum(bool(per[t]["success"]) for t in keys)
+    return phys
+
+
+def _physics_totals(phys: list[dict]) -> dict:
+    """Replay successes over all targets, overall and on targets with something to remove."""
+    n = sum(p["n"] for p in phys)
+    succ = sum(p["success"] for p in phys)
+    ne = sum(p.get("n_nonempty", 0) for p in phys)
+    sne = sum(p.get("success_nonempty", 0) for p in phys)
+    return {"n": n, "success": succ, "success_rate": _ratio(succ, n), "n_nonempty": ne, "success_nonempty": sne,
+            "success_rate_nonempty": _ratio(sne, ne),
+            "mean_displacement": _ratio(sum(p["displacement"] for p in phys), n)}
+
+
 def summarise(results: list[dict]) -> dict:
     """Totals over the scenes that ran: support, orders (and their baselines), segmentation, mapping, poses."""
     good = [r for r in results if r.get("ok")]
@@ -200,10 +250,12 @@ def summarise(results: list[dict]) -> dict:
                               "relations_recovered_per_view": _mean(g["relations_recovered_per_view"] for g in gains),
                               "relations_corrected_per_view": _mean(g["relations_corrected_per_view"] for g in gains)}
     phys = [r["physics"] for r in good if "physics" in r and "error" not in r["physics"]]
+    sphys = [s["physics"] for r in good for s in r.get("single", {}).values() if "physics" in s]
+    if sphys:
+        out["single_physics"] = _physics_totals(sphys)
     if phys:
         base = [r["physics_baseline"] for r in good if "physics_baseline" in r]
-        out["physics"] = {"n": sum(p["n"] for p in phys), "success": sum(p["success"] for p in phys),
-                          "success_rate": _ratio(sum(p["success"] for p in phys), sum(p["n"] for p in phys)),
-                          "mean_displacement": _ratio(sum(p["displacement"] for p in phys), sum(p["n"] for p in phys)),
-                          "baseline_success_rate": _ratio(sum(p["success"] for p in base), sum(p["n"] for p in base))}
+        bt = _physics_totals(base)
+        out["physics"] = {**_physics_totals(phys), "baseline_success_rate": bt["success_rate"],
+                          "baseline_success_rate_nonempty": bt["success_rate_nonempty"]}
     return out

@@ -126,9 +126,19 @@ def other_table(run: dict) -> str:
                  ("wrong relations corrected by fusion, per view", num(g["relations_corrected_per_view"], "{:.2f}"))]
     p = s.get("physics")
     if p:
-        rows += [("physics replay: target picked, nothing else disturbed", f"{pct(p['success_rate'])} "
+        rows += [("physics replay, multi-view: target picked, nothing else disturbed", f"{pct(p['success_rate'])} "
                   f"({p['success']}/{p['n']}; empty-order baseline {pct(p['baseline_success_rate'])})"),
-                 ("physics replay: mean displacement of the others (m)", num(p["mean_displacement"]))]
+                 ("physics replay, multi-view, targets with something to remove",
+                  f"{pct(p.get('success_rate_nonempty'))} ({p.get('success_nonempty', '—')}/{p.get('n_nonempty', '—')}; "
+                  f"empty-order baseline {pct(p.get('baseline_success_rate_nonempty'))})"),
+                 ("physics replay, multi-view: mean displacement of the others (m)", num(p["mean_displacement"]))]
+    sp = s.get("single_physics")
+    if sp:
+        rows += [("physics replay, single view (each view alone)", f"{pct(sp['success_rate'])} "
+                  f"({sp['success']}/{sp['n']})"),
+                 ("physics replay, single view, targets with something to remove",
+                  f"{pct(sp['success_rate_nonempty'])} ({sp['success_nonempty']}/{sp['n_nonempty']})"),
+                 ("physics replay, single view: mean displacement of the others (m)", num(sp["mean_displacement"]))]
     lines = ["| Measure | Value |", "|---|---|"] + [f"| {a} | {b} |" for a, b in rows]
     if s.get("failed"):
         lines += ["", "Failed scenes:", ""] + [f"- {f['scene']}: {f['error']}" for f in s["failed"]]
