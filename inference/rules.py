@@ -5,12 +5,13 @@ from __future__ import annotations
 from supportmap.datasets.types import StructureClass, SupportRelation, SupportType
 from supportmap.inference import features as F
 from supportmap.inference.hierarchical import floor_region
-from supportmap.inference.regions import Region
+from supportmap.inference.regions import FRINGE_TOP, Region
 
 
 def rules_support(regions: dict[int, Region], classes: dict[int, StructureClass], *,
                   overlap_min: float = 0.1, gap_tol: float = 0.03, prox_max: float = 1.5,
                   br_keep: float = 0.35, cnt_min: float = 0.25, depth_min: float = 0.5,
+                  sink_min: float = 0.01, sink_overlap: float = 0.8,
                   beta1: float = -150.0, beta2: float = 4.5) -> list[SupportRelation]:
     """Support relations of every region by Procedure 2 (local ids; supporter 0 = the unseen floor).
 
@@ -21,7 +22,9 @@ def rules_support(regions: dict[int, Region], classes: dict[int, StructureClass]
     (several supporters are allowed: support by multiple objects);
     cnt_min: f_cnt above which support is containment (a quarter: one view sees mostly the part
     of a contained object that sticks out of its container); depth_min: f_depth above which two
-    regions are in contact.
+    regions are in contact; sink_min, sink_overlap: a region whose footprint lies within a prop's
+    (sink_overlap) and whose visible bottom is 1 cm (sink_min, about the rim noise) below that prop's
+    rim comes out of it, so it is contained even when only its top shows above the rim (f_cnt small).
     """
     floor = floor_region(classes, regions)  # CanSeeFloor / findFloorRegion
     rels: list[SupportRelation] = []
@@ -37,8 +40,9 @@ def rules_support(regions: dict[int, Region], classes: dict[int, StructureClass]
                                           br_keep, cnt_min)
     for i, below in below_of.items():
         for j in below:
-            t = SupportType.CONTAINMENT if j != F.FLOOR and F.containment(regions[i], regions[j]) >= cnt_min \
-                else SupportType.BELOW  # findContainment
+            contained = j != F.FLOOR and (F.containment(regions[i], regions[j]) >= cnt_min or (
+                classes.get(j) == StructureClass.PROP and _sunk(regions[i], regions[j], sink_min, sink_overlap)))
+            t = SupportType.CONTAINMENT if contained else SupportType.BELOW  # findContainment
             rels.append(SupportRelation(i, j, t))
         for j in _support_from_side(regions, classes, i, below, below_of, depth_min, beta1, beta2):
             rels.append(SupportRelation(i, j, SupportType.SIDE))
@@ -76,6 +80,12 @@ def _support_from_below(regions: dict[int, Region], classes: dict[int, Structure
     if best <= 0:
         return [min(close, key=lambda j: F.proximity(a, regions[j]))]
     return sorted((j for j in close if br[j] >= br_keep * best), key=lambda j: -br[j])
+
+
+def _sunk(a: Region, b: Region, sink_min: float, sink_overlap: float) -> bool:
+    """a stands within b's footprint with its visible bottom below b's rim (b's body top, fringe cut)."""
+    rim = b.body_top - FRINGE_TOP
+    return a.z_min < rim - sink_min and F.horizontal_overlap(a, b) >= sink_overlap
 
 
 def _support_from_side(regions: dict[int, Region], classes: dict[int, StructureClass], i: int, below: list[int],

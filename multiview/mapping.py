@@ -97,7 +97,7 @@ def region_cues(view: View, labels: np.ndarray, evidence: str = DEFAULT_EVIDENCE
                 stride: int = 3, n_features: int = 1500, features: ViewFeatures | None = None) -> RegionCues:
     """Per-view cache: SIFT keypoints with their region, world voxels with their region, neighbours."""
     _check_evidence(evidence)
-    labels = np.asarray(labels).astype(np.int32)
+    labels = np.asarray(labels).astype(np.int32, copy=False)  # read only: no copy of an int32 image
     if labels.shape != view.depth.shape:
         raise ConfigError(f"view {view.name!r}: label image {labels.shape} does not match depth {view.depth.shape}")
     ids = np.nonzero(np.bincount(labels.ravel()))[0] if labels.size else np.zeros(0, int)

@@ -64,7 +64,7 @@ def test_markdown_reports_errors_and_memory_rows(bench):
             "views": [row, {"scene": "v018", "error": "MemoryError"}], "memory": [row]}
     md = bench.markdown(data)
     assert "| v018 | error: MemoryError |" in md
-    assert "| v012 | 12 (11) | given | 9.50 | 4.25 | 321 | 3.0 |" in md
+    assert "| v012 | 12 (11) | given | 9.50 | 4.25 | 321 | — / — / — / — / — | 3.0 |" in md
     assert "cpu X, 2 cores" in md
 
 
@@ -99,3 +99,18 @@ def test_fuse_map_equals_the_concatenated_cloud():
     assert len(got.points) == len(want.points) > 10
     np.testing.assert_array_equal(np.asarray(got.points), np.asarray(want.points))
     np.testing.assert_array_equal(np.asarray(got.colors), np.asarray(want.colors))
+
+
+def test_fuse_map_streamed_equals_open3d_voxel_average():
+    rng = np.random.default_rng(1)
+    k = CameraIntrinsics(32, 24, 30.0, 30.0, 15.5, 11.5)
+    views = [View(rng.integers(0, 256, (24, 32, 3), dtype=np.uint8),
+                  rng.uniform(0.5, 1.5, (24, 32)).astype(np.float32), k) for _ in range(4)]
+    poses = _poses(4)
+    got = fuse_map(views, poses, voxel_size=0.05, stride=1, max_points=500)   # 4 x 768 points: streamed
+    want = _naive_fuse(views, poses, 0.05, 1)
+    assert len(got.points) == len(want.points) > 100
+    a = np.hstack([np.asarray(got.points), np.asarray(got.colors)])
+    b = np.hstack([np.asarray(want.points), np.asarray(want.colors)])
+    a, b = a[np.lexsort(a[:, :3].T)], b[np.lexsort(b[:, :3].T)]
+    np.testing.assert_allclose(a, b, atol=1e-9)

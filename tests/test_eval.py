@@ -69,7 +69,8 @@ def test_evaluate_result_hand_computed():
     assert (o["correct"], o["n"], o["correct_nonempty"], o["n_nonempty"]) == (2, 3, 1, 1)
     assert (b["correct"], b["correct_nonempty"]) == (2, 0)
     assert ev["structure"]["accuracy"] == pytest.approx(4 / 5)
-    assert ev["segmentation"]["weighted"] == 1.0 and ev["mapping"]["single"] == 1.0
+    assert ev["segmentation"]["weighted"] == 1.0
+    assert np.isnan(ev["mapping"]["single"]) and ev["mapping"]["n_objects"] == 0  # one view: nothing to map
     assert ev["ate"] == pytest.approx(0.0)
 
 
@@ -83,7 +84,7 @@ def test_orders_fall_back_to_support_order_and_segmented_regions():
     # the merged region 103 (IoU .6 with the box, .4 with the cup) carries both truths
     assert ev["support"]["counts"] == {"num_match": 4, "correct_agnostic": 4, "correct_aware": 4}
     assert ev["orders"][3] == [] and ev["orders"][4] == []  # the cup has no region of its own
-    assert ev["mapping"]["single"] == pytest.approx(4 / 5)
+    assert ev["mapping"]["n_objects"] == 0
 
 
 def test_fusion_gain_hidden_object_and_recovered_relation():
@@ -96,6 +97,8 @@ def test_fusion_gain_hidden_object_and_recovered_relation():
     single0 = scene.evaluate_result(seq, fake_results([regs[0]], {100 + k: c for k, c in CLASSES.items() if k != 4},
                                                       [r for r in rel if 104 not in r] + [(105, 103, "side")],
                                                       {103: [], 105: []}), views=[0], truth=truth)
+    assert scene.multi_view_objects([v.labels for v in seq.views], min_pixels=1) == [1, 2, 3, 5]  # cup: view 1 only
+    assert scene.multi_view_objects([v.labels for v in seq.views], min_pixels=3) == [1, 2, 5]  # the box has 3 px
     g = scene.fusion_gain(seq, truth, multi, {0: single0}, min_pixels=1)
     assert g["hidden"] == 1 and g["hidden_recovered"] == 1  # the cup must go before the box
     assert g["relations_recovered_per_view"] == 1.0  # cup on box

@@ -133,7 +133,8 @@ def test_view_from_elsewhere_is_reported_and_left_out(scenes, clean):
     seq = dataclasses.replace(seq0, views=views)
     res = run_pipeline(seq, _config(given=False))
     assert res.view_ids == [0, 1, 3, 4, 5]
-    assert any("elsewhere" in w and "left out" in w for w in res.warnings)
+    # its floor and wall align by FPFH, but the colours of what it shows then disagree
+    assert any("elsewhere" in w and "does not match" in w and "left out" in w for w in res.warnings)
     gt = [v.pose for v in seq0.views]
     assert ate_rmse(res.poses, gt) < 0.02
     assert _kept(_object_relations(res, views), reference) >= 0.8

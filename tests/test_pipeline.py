@@ -324,3 +324,32 @@ def test_segmented_regions_single_view(circular_scene):
     big = np.bincount(gt[gt > 0]).argmax()
     share = np.bincount(res.regions[0][gt == big]).max() / (gt == big).sum()
     assert share > 0.6
+
+
+def test_fusion_and_mapping_config_reach_their_stages(labelled_run):
+    from supportmap.pipeline import run_pipeline
+
+    seq, cfg, cache, res, _, _ = labelled_run
+    off = {"map": False, "overlays": False, "report": False}
+
+    def covis(r, a, b):
+        ca, cb = r.region_ids.index(a), r.region_ids.index(b)
+        return int(np.sum((r.table[:, ca] > 0) & (r.table[:, cb] > 0)))
+
+    # the thesis' fusion keeps relations a minority of the co-visible views infer ...
+    assert any(g["frequency"] < covis(res, g["supported"], g["supporter"]) for g in res.support["global"])
+    strict = run_pipeline(seq, load_config(segmentation={"regions": "labels"}, pipeline={"use_given_poses": True},
+                                           fusion={"min_covisible_share": 1.0}, output=off), cache_dir=cache)
+    # ... with a share of 1 only pairs every co-visible view infers are left, and the drops are logged
+    def inferred(r, a, b):  # views inferring the pair, any type
+        return sum(any((x["supported"], x["supporter"]) == (a, b) for x in v["relations"]) for v in r.support["views"])
+
+    assert strict.support["global"] and all(inferred(strict, g["supported"], g["supporter"]) == covis(
+        strict, g["supported"], g["supporter"]) for g in strict.support["global"])
+    assert any(e["rule"] == "rare" for e in strict.support["resolution"])
+    # mapping thresholds come from the config: no region has enough evidence, so nothing is linked
+    unlinked = run_pipeline(seq, load_config(segmentation={"regions": "labels"}, pipeline={"use_given_poses": True},
+                                             mapping={"min_points": 10 ** 9, "nonadjacent": False}, output=off),
+                            views=[0, 1], cache_dir=cache)
+    assert len(unlinked.region_ids) == sum(len(np.unique(r[r > 0])) for r in unlinked.regions)
+    assert (unlinked.table > 0).sum(axis=0).max() == 1

@@ -115,3 +115,36 @@ def test_real_osd_stack_box_on_box_on_table(shared_data, method):
     assert props == {2, 3}
     got = {tuple(r.as_triplet()) for r in vs.relations if r.supported in props}
     assert got == {(2, 1, 1), (3, 2, 1)}  # the table (1) holds box 2, box 2 holds box 3
+
+
+def test_rules_bottle_showing_above_basket_rim_is_contained():
+    from supportmap.inference import features as F
+    from supportmap.inference.regions import Region, _extent, _planarity
+    from supportmap.inference.rules import rules_support
+
+    def region(rid, pts):
+        c = pts.mean(axis=0)
+        return Region(rid, len(pts), (0, 0, 1, 1), np.arange(len(pts)), pts, c,
+                      float(np.linalg.norm(pts - c, axis=1).max()), 0, {}, {}, {},
+                      pts[pts[:, 2] <= pts[:, 2].min() + 0.01], float(pts[:, 2].min()), float(pts[:, 2].max()),
+                      0.0, np.array([0.0, 0.0, 1.0]), _planarity(pts), _extent(pts), np.zeros(2), False)
+
+    def box(centre, half, n=8):
+        axes = [np.linspace(c - h, c + h, n) for c, h in zip(centre, half)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+    rng = np.random.default_rng(1)
+    walls = np.concatenate([box((0, 0, 0.005), (0.1, 0.1, 0.005))] +
+                           [box((x, 0, 0.08), (0.0, 0.1, 0.08)) for x in (-0.1, 0.1)] +
+                           [box((0, y, 0.08), (0.1, 0.0, 0.08)) for y in (-0.1, 0.1)])
+    basket = region(1, rng.permutation(walls))  # rim at 0.16 m
+    bottle = region(2, box((0, 0, 0.2), (0.03, 0.03, 0.055)))  # visible from 0.145 m: mostly above the rim
+    regions = {1: basket, 2: bottle}
+    assert F.containment(bottle, basket) < 0.25  # f_cnt alone would call it "below"
+    rels = rules_support(regions, {1: StructureClass.PROP, 2: StructureClass.PROP})
+    assert SupportRelation(2, 1, SupportType.CONTAINMENT) in rels
+    # the same bottle standing on a closed box of the basket's size rests on it from below
+    lid = region(3, rng.permutation(np.concatenate([walls, box((0, 0, 0.16), (0.1, 0.1, 0.0))])))
+    on_lid = region(2, box((0, 0, 0.215), (0.03, 0.03, 0.055)))
+    rels = rules_support({3: lid, 2: on_lid}, {3: StructureClass.PROP, 2: StructureClass.PROP})
+    assert SupportRelation(2, 3, SupportType.BELOW) in rels

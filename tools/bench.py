@@ -38,6 +38,17 @@ def maxrss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def hwm_mib() -> float:
+    """Peak resident memory so far (VmHWM), to see which stage set the peak."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return maxrss_mib()
+
+
 def cpu_seconds() -> float:
     """User + system CPU seconds of this process and its finished children (all threads)."""
     own = resource.getrusage(resource.RUSAGE_SELF)
@@ -70,6 +81,7 @@ def measure_pipeline(path: Path, regions: str, stage_memory: bool = True, given_
         tracemalloc.start()
     peaks: dict[str, float] = {}
     cpu: dict[str, float] = {}
+    hwm: dict[str, float] = {}
     last = [cpu_seconds()]
 
     def mark(stage: str) -> None:
@@ -77,6 +89,7 @@ def measure_pipeline(path: Path, regions: str, stage_memory: bool = True, given_
         now = cpu_seconds()
         cpu[stage] = cpu.get(stage, 0.0) + now - last[0]
         last[0] = now
+        hwm[stage] = hwm_mib()
         if stage_memory:
             peaks[stage] = max(peaks.get(stage, 0.0), tracemalloc.get_traced_memory()[1] / MiB)
             tracemalloc.reset_peak()
@@ -88,7 +101,7 @@ def measure_pipeline(path: Path, regions: str, stage_memory: bool = True, given_
     mark("load")
     config = load_config(segmentation={"regions": regions}, pipeline={"use_given_poses": given_poses},
                          output={"overlays": True, "report": True, "map": True})
-    res = run_pipeline(seq, config, progress=lambda label: mark("per_view" if label.startswith("view") else label))
+    res = run_pipeline(seq, config, progress=lambda label: mark(_stage_of(label)))
     t = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         write_results(Path(tmp) / "out", res)
@@ -100,7 +113,15 @@ def measure_pipeline(path: Path, regions: str, stage_memory: bool = True, given_
     return {"scene": path.name, "n_views": len(seq), "n_objects": len(seq.annotations.objects),
             "n_processed": len(res.view_ids), "regions": regions, "given_poses": given_poses,
             "seconds": seconds, "cpu_seconds": cpu, "traced_peak_mib": peaks, "maxrss_mib": maxrss_mib(),
+            "peak_rss_after_stage_mib": hwm,
             "load_average_end": os.getloadavg()[0]}
+
+
+def _stage_of(label: str) -> str:
+    """The stage a pipeline progress label closes ("view X left out" comes from screening/registration)."""
+    if label.endswith("left out"):
+        return "registration"
+    return "per_view" if label.startswith("view") else label
 
 
 def measure_classifier_calls(path: Path) -> dict:
@@ -143,36 +164,12 @@ def sim3_ate(est: list, gt: list) -> float:
     return float(np.sqrt((err ** 2).sum(1).mean()))
 
 
-def open3d_multiway(views: list, voxel: float = 0.02) -> list:
-    """Open3D's multiway-registration tutorial recipe: all-pairs point-to-plane ICP + global pose-graph optimisation."""
-    import open3d as o3d
+def open3d_multiway(views: list, voxel: float = 0.05, seed: int = 0) -> list:
+    """Open3D's multiway-registration recipe with FPFH + RANSAC initialisation (tools/bench_registration.py)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_registration import open3d_multiway as recipe
 
-    reg = o3d.pipelines.registration
-    pcds = []
-    for v in views:
-        p = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(v.points()))
-        p = p.voxel_down_sample(voxel)
-        p.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=voxel * 2, max_nn=30))
-        pcds.append(p)
-    coarse, fine = voxel * 15, voxel * 1.5
-    graph = reg.PoseGraph()
-    odometry = np.eye(4)
-    graph.nodes.append(reg.PoseGraphNode(odometry))
-    for s in range(len(pcds)):
-        for t in range(s + 1, len(pcds)):
-            c = reg.registration_icp(pcds[s], pcds[t], coarse, np.eye(4), reg.TransformationEstimationPointToPlane())
-            f = reg.registration_icp(pcds[s], pcds[t], fine, c.transformation, reg.TransformationEstimationPointToPlane())
-            info = reg.get_information_matrix_from_point_clouds(pcds[s], pcds[t], fine, f.transformation)
-            if t == s + 1:
-                odometry = f.transformation @ odometry
-                graph.nodes.append(reg.PoseGraphNode(np.linalg.inv(odometry)))
-                graph.edges.append(reg.PoseGraphEdge(s, t, f.transformation, info, uncertain=False))
-            else:
-                graph.edges.append(reg.PoseGraphEdge(s, t, f.transformation, info, uncertain=True))
-    option = reg.GlobalOptimizationOption(max_correspondence_distance=fine, edge_prune_threshold=0.25, reference_node=0)
-    reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
-                            reg.GlobalOptimizationConvergenceCriteria(), option)
-    return [np.asarray(n.pose) for n in graph.nodes]
+    return recipe(views, voxel=voxel, seed=seed)
 
 
 def pycolmap_sfm(views: list, seed: int = 0) -> list:
@@ -286,7 +283,9 @@ def markdown(data: dict) -> str:
     m = data["machine"]
     lines = [f"# supportmap benchmark", "", f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']:.1f} GiB, "
              f"{m['platform']}, Python {m['python']}, load average {m.get('load_average_at_start', 0):.1f} at start "
-             f"(other work shares the machine: times are upper bounds). Command: `{data['command']}`", ""]
+             f"(other work shares the machine: wall seconds are upper bounds; CPU seconds, user + system of the "
+             f"measuring process and its children, are the load-independent figure; 'load avg' columns are the "
+             f"1-minute load average when each run ended). Command: `{data['command']}`", ""]
     for key, title in (("views", "Views sweep (seconds per stage)"), ("objects", "Objects sweep (seconds per stage)")):
         lines += [f"## {title}", "", "| scene | views (processed) | objects | " + " | ".join(STAGES) +
                   " | CPU s end to end | CPU s per stage | traced peak MiB | maxrss MiB | load avg |",
@@ -326,15 +325,29 @@ def markdown(data: dict) -> str:
         lines.append(f"| {r['scene']} | {r['n_views']} | " + " | ".join(cells) +
                      f" | {_f(r.get('load_average_end'), '{:.1f}')} |")
     lines += ["", "## Peak memory against the number of views (target < 2 GiB at 200 views)", "",
-              "| scene | views (processed) | poses | end to end wall s | CPU s | maxrss MiB | load avg |",
-              "|---|---|---|---|---|---|---|"]
+              "| scene | views (processed) | poses | end to end wall s | CPU s | maxrss MiB | "
+              "peak RSS MiB after load / per view / mapping / outputs / writing | load avg |",
+              "|---|---|---|---|---|---|---|---|"]
     for r in data.get("memory", []):
         lines.append(f"| {r['scene']} | error: {r['error']} |" if "error" in r else
                      f"| {r['scene']} | {r['n_views']} ({r.get('n_processed', '?')}) | "
                      f"{'given' if r.get('given_poses') else 'registered'} | {_f(r['seconds']['end_to_end'])} | "
                      f"{_f(r.get('cpu_seconds', {}).get('end_to_end'))} | {_f(r['maxrss_mib'], '{:.0f}')} | "
-                     f"{_f(r.get('load_average_end'), '{:.1f}')} |")
+                     + " / ".join(_f(r.get("peak_rss_after_stage_mib", {}).get(k), "{:.0f}")
+                                  for k in ("load", "per_view", "mapping", "outputs", "writing")) +
+                     f" | {_f(r.get('load_average_end'), '{:.1f}')} |")
     return "\n".join(lines) + "\n"
+
+
+def merge_runs(parts: list[dict]) -> dict:
+    """One result from several runs: their sections side by side, their commands joined."""
+    out = {"machine": dict(parts[0]["machine"]), "command": "`; `".join(p["command"] for p in parts)}
+    out["machine"]["load_average_at_start"] = max(p["machine"].get("load_average_at_start", 0.0) for p in parts)
+    for part in parts:
+        for key in ("views", "objects", "calls", "registration", "memory"):
+            if key in part:
+                out[key] = part[key]
+    return out
 
 
 def machine() -> dict:
@@ -363,8 +376,19 @@ def main(argv: list[str] | None = None) -> int:
                     "the shipped inference/models")
     ap.add_argument("--given-poses", action="store_true", help="views and objects sweeps take poses.txt instead "
                     "of registering (the memory sweep always runs given poses, plus registered runs)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=N,N",
+                    help="override a sweep of the plan, e.g. views=4,8 memory_views=200")
+    ap.add_argument("--merge", nargs="+", type=Path, default=None, metavar="DIR",
+                    help="combine the bench.json of earlier (e.g. parallel --only) runs into --out")
     ap.add_argument("--one", nargs=2, metavar=("KIND", "SCENE"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.merge:
+        merged = merge_runs([json.loads((d / "bench.json").read_text()) for d in args.merge])
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "bench.json").write_text(json.dumps(merged, indent=1, default=str) + "\n")
+        (args.out / "bench.md").write_text(markdown(merged))
+        print(markdown(merged))
+        return 0
     if args.models is not None:
         os.environ["SUPPORTMAP_BENCH_MODELS"] = str(args.models.resolve())
     if os.environ.get("SUPPORTMAP_BENCH_MODELS"):
@@ -376,7 +400,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.one:
         print(json.dumps(_one(args.one[0], args.one[1], args.regions, args.given_poses)))
         return 0
-    plan = QUICK if args.quick else FULL
+    plan = dict(QUICK if args.quick else FULL)
+    for item in args.set:
+        key, _, values = item.partition("=")
+        if key not in plan:
+            ap.error(f"--set: unknown sweep {key!r} (one of {', '.join(plan)})")
+        plan[key] = [int(x) for x in values.split(",") if x]
     only = set(args.only or ("views", "objects", "calls", "registration", "memory"))
     scenes_dir = args.out / "scenes"
     data = {"machine": machine(), "command": "python tools/bench.py " + " ".join(argv or sys.argv[1:]),

@@ -1,7 +1,7 @@
 """Single-view support inference on generated scenes: the thesis' Table 3.4 (ground-truth and segmented regions).
 
     .venv/bin/python tools/bench_inference.py --data DIR [--models inference/models]
-        [--methods rules,hierarchical,map] [--limit N] [--out FILE.json] [--seg-cache DIR]
+        [--methods rules,hierarchical,map] [--limit N] [--out FILE.json] [--seg-cache DIR] [--calls]
 
 Accuracy in the Silberman sense on both region sets (supportmap.evaluation.metrics): ground-truth
 triplets are mapped to the regions (identity on ground-truth regions, IoU > 0.25 on segmented
@@ -26,6 +26,7 @@ from supportmap.commands.train import find_scenes
 from supportmap.datasets.native import read_sequence
 from supportmap.datasets.types import StructureClass, SupportRelation
 from supportmap.evaluation import metrics as M
+from supportmap.inference.hierarchical import hierarchical_support
 from supportmap.inference.regions import compute_regions
 from supportmap.inference.segmentation import segment_view
 from supportmap.inference.structure import classify_structure, load_model
@@ -73,6 +74,8 @@ def main() -> None:
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--out", "--json", dest="out", type=Path, default=None, help="also write the figures here")
     ap.add_argument("--seg-cache", type=Path, default=None, help="reuse / store segmentations here (.npz)")
+    ap.add_argument("--calls", action="store_true",
+                    help="also count hierarchical classifier calls from every prop as target (GT regions)")
     args = ap.parse_args()
     smodel = load_model("structure", args.models / "structure.npz" if args.models else None)
     mmodel = load_model("support_mlp", args.models / "support_mlp.npz" if args.models else None)
@@ -83,6 +86,8 @@ def main() -> None:
     times: dict[str, list[float]] = {m: [] for m in methods}
     seg_score = {"weighted": [], "unweighted": []}
     n_regions = {"gt": [], "seg": []}
+    calls = {"all_pairs": [], "one_target": [], "n_props": []}
+    stage = {"segmentation": [], "features_and_classes": []}
     scenes = find_scenes(args.data)[: args.limit]
     for scene in scenes:
         seq = read_sequence(scene)
@@ -114,6 +119,9 @@ def main() -> None:
             classes = classify_structure(regions, smodel)
             t_feat = time.process_time() - t1
             n_regions[kind].append(len(regions))
+            if kind == "seg":
+                stage["segmentation"].append(t_seg)
+                stage["features_and_classes"].append(t_feat)
             if kind == "gt":
                 gt = M.ground_truth_on_regions(gt_labels, gt_labels, support, gt_labels, floor_ids)
                 tcls = {i: cls[i].value for i in regions if i in cls}
@@ -131,6 +139,11 @@ def main() -> None:
                 if kind == "seg":
                     times[m].append(t_seg + t_feat + time.process_time() - t2)
                 counts[m, kind] = counts[m, kind] + view_scores(regions, classes, rels, gt)
+                if m == "hierarchical" and kind == "gt" and args.calls:
+                    props = [i for i, c in classes.items() if c == StructureClass.PROP]
+                    calls["all_pairs"].append(_)
+                    calls["n_props"].append(len(props))
+                    calls["one_target"].extend(hierarchical_support(regions, classes, t, mmodel)[1] for t in props)
             seen = {i: c.value for i, c in classes.items()}
             counts["baseline", kind] = counts["baseline", kind] + M.evaluate_support_predictions(
                 gt, M.baseline_support(seen, table_region(regions, classes)))
@@ -142,7 +155,8 @@ def main() -> None:
            "support": {m: {s: {**vars(counts[m, s]), "agnostic": counts[m, s].agnostic,
                                "aware": counts[m, s].aware} for s in ("gt", "seg")} for m in rows},
            "ms_per_view": {m: {"median": 1e3 * statistics.median(ts), "max": 1e3 * max(ts)}
-                           for m, ts in times.items() if ts}}
+                           for m, ts in times.items() if ts},
+           "ms_stage_median": {k: 1e3 * statistics.median(v) for k, v in stage.items() if v}}
     print(f"{len(scenes)} scenes ({args.data}); regions per view: ground truth "
           f"{res['mean_regions']['gt']:.1f}, segmented {res['mean_regions']['seg']:.1f}; segmentation overlap "
           f"weighted {res['segmentation']['weighted']:.3f}, unweighted {res['segmentation']['unweighted']:.3f}\n")
@@ -159,6 +173,12 @@ def main() -> None:
     for m, t in res["ms_per_view"].items():
         print(f"time {m}: median {t['median']:.0f} ms, max {t['max']:.0f} ms per view "
               "(CPU: segmentation + features + inference)")
+    if res["ms_stage_median"]:
+        print("stage medians (segmented view): " + ", ".join(f"{k} {v:.0f} ms" for k, v in res["ms_stage_median"].items()))
+    if calls["all_pairs"]:
+        res["classifier_calls"] = {k: float(np.mean(v)) for k, v in calls.items() if v}
+        print("hierarchical classifier calls per view (GT regions): all pairs {all_pairs:.1f}, breadth-first "
+              "from one target {one_target:.1f} (props {n_props:.1f})".format(**res["classifier_calls"]))
     if args.out:
         args.out.write_text(json.dumps(res, indent=1) + "\n")
 

@@ -118,7 +118,8 @@ def evaluate_result(seq: Sequence, res, views: list[int] | None = None, truth: d
     relations = pred_relations(res.support.get("global", []))
     out = {"views": views, "support": support_scores(gt_labels, pred_regions, truth, relations, classes)}
     out["segmentation"] = m.segmentation_overlap(gt_labels, pred_regions)
-    out["mapping"] = m.region_mapping_scores(pred_regions, gt_labels)
+    # the issue's measure: objects seen in two or more views (one seen once cannot be split across views)
+    out["mapping"] = m.region_mapping_scores(pred_regions, gt_labels, objects=multi_view_objects(gt_labels))
     true_cls = {r: truth["classes"].get(o) for r, o in owner.items() if o in truth["classes"]}
     out["structure"] = m.structure_class_accuracy(classes, true_cls)
     out["structure_baseline"] = m.structure_class_accuracy({r: "prop" for r in classes}, true_cls)  # all props
@@ -135,6 +136,13 @@ def evaluate_result(seq: Sequence, res, views: list[int] | None = None, truth: d
         out["ate"] = ate_rmse(list(res.poses), gt_poses)
         out["rpe_deg"], out["rpe_m"] = rpe(list(res.poses), gt_poses) if len(views) > 1 else (float("nan"),) * 2
     return out
+
+
+def multi_view_objects(gt_labels: list[np.ndarray], min_pixels: int = MIN_VISIBLE_PIXELS) -> list[int]:
+    """Objects with at least ``min_pixels`` labelled pixels in two or more of the views."""
+    size = max(int(g.max(initial=0)) for g in gt_labels) + 1 if gt_labels else 1
+    seen = sum((np.bincount(g.ravel().astype(np.int64), minlength=size) >= min_pixels).astype(int) for g in gt_labels)
+    return [int(i) for i in np.nonzero(np.asarray(seen) >= 2)[0] if i] if gt_labels else []
 
 
 def object_relations(relations: Iterable[SupportRelation], owner: Mapping[int, int]) -> list[tuple[int, int]]:
