@@ -38,7 +38,7 @@ def fuse_map(views: list[View], poses: list[np.ndarray | None], voxel_size: floa
         return cloud
     n = sum(sizes)
     if n > max_points:
-        return _stream_voxels(used, sels, stride, voxel_size, max_points)
+        return _stream_voxels(used, sels, stride, voxel_size, max(1, max_points // 4))
     starts = np.concatenate([[0], np.cumsum(sizes)])
     pts = np.empty((n, 3), np.float64)
     for (view, pose), sel, a, b in zip(used, sels, starts[:-1], starts[1:]):

@@ -135,8 +135,9 @@ class FusionConfig(_Section):
 
     partial_support_margin: float = Field(0.2, description="rival supporters within this fraction of the "
                                           "top frequency are kept as partial support (thesis 4.4.2)")
-    min_covisible_share: float = Field(0.0, ge=0.0, le=1.0, description="a pair inferred in fewer than this "
-                                       "share of the views showing both regions is dropped (0 = thesis: any f_o)")
+    min_covisible_share: float = Field(0.2, ge=0.0, le=1.0, description="a pair inferred in fewer than this "
+                                       "share of the views showing both regions is dropped (0 = thesis: any f_o; "
+                                       "0.2 measured on 20 generated 10-view circular scenes, results/eval)")
 
 
 class PipelineConfig(_Section):

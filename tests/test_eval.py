@@ -98,7 +98,7 @@ def test_fusion_gain_hidden_object_and_recovered_relation():
                                                       [r for r in rel if 104 not in r] + [(105, 103, "side")],
                                                       {103: [], 105: []}), views=[0], truth=truth)
     assert scene.multi_view_objects([v.labels for v in seq.views], min_pixels=1) == [1, 2, 3, 5]  # cup: view 1 only
-    assert scene.multi_view_objects([v.labels for v in seq.views], min_pixels=3) == [1, 2, 5]  # the box has 3 px
+    assert scene.multi_view_objects([v.labels for v in seq.views], min_pixels=3) == [1, 2, 3]  # the book has 2 px
     g = scene.fusion_gain(seq, truth, multi, {0: single0}, min_pixels=1)
     assert g["hidden"] == 1 and g["hidden_recovered"] == 1  # the cup must go before the box
     assert g["relations_recovered_per_view"] == 1.0  # cup on box

@@ -29,7 +29,7 @@ MiB = 1024.0 * 1024.0
 FULL = {"views": [4, 8, 12, 18], "objects": [5, 10, 20, 40], "reg_views": [8, 12], "memory_views": [12, 50, 200],
         "memory_registered_views": [12]}
 QUICK = {"views": [4, 8], "objects": [5, 10], "reg_views": [8], "memory_views": [12], "memory_registered_views": [12]}
-OBJECT_VIEWS = 4  # views per scene in the objects sweep
+OBJECT_VIEWS = 8  # views per scene in the objects sweep (4 views, 90 degrees apart, mostly fail to register)
 VIEW_PROPS = 8  # props per scene in the views sweep
 
 
