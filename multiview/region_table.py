@@ -183,7 +183,8 @@ def _merge_by_overlap(comps: _Components, cues: list, min_overlap: float, notes:
         if c.voxels is None:
             continue
         vox = c.voxels[c.voxels[:, 1] > 0]
-        lut = np.zeros(int(vox[:, 1].max(initial=0)) + 1, dtype=np.int64)
+        # a region without depth has no voxels but still an id: size the table by both
+        lut = np.zeros(max(int(vox[:, 1].max(initial=0)), int(np.max(c.ids, initial=0))) + 1, dtype=np.int64)
         for loc in c.ids:
             lut[loc] = rid[comps.find((v, int(loc)))]
         keys.append(vox[:, 0])
@@ -255,12 +256,44 @@ def _merge_reappearing(comps: _Components, cues: list, notes: list[str], max_gap
             new_b = [j for j in new_b if b - 1 not in views_of((b, j))]
 
 
+def _merge_orphans(comps: _Components, cues: list, notes: list[str], orphan_gap: float) -> None:
+    """Join a region seen by one view only to the one component whose 3D points it lies on.
+
+    A sliver of an object (mostly hidden in its view) often has too little co-visible evidence
+    for pairwise mapping; registered, its points still lie on that object's surface as other
+    views saw it. Joined when the median nearest-neighbour gap to the best component is under
+    ``orphan_gap`` and under half the gap to the second best, and the two never share a view.
+    """
+    def pts(node: tuple[int, int]) -> np.ndarray:
+        c = cues[node[0]]
+        return np.zeros((0, 3)) if c.points is None else c.points[c.point_labels == node[1]]
+
+    roots = sorted({comps.find(n) for n in comps.parent})
+    orphans = [r for r in roots if len(comps.members[r]) == 1 and len(pts(comps.members[r][0]))]
+    others = [r for r in roots if len(comps.members[r]) > 1]
+    if not orphans or not others:
+        return
+    clouds = {r: np.concatenate([pts(n) for n in comps.members[r]]) for r in others}
+    trees = {r: cKDTree(c) for r, c in clouds.items() if len(c)}
+    for o in orphans:
+        (v, loc), = comps.members[o]
+        p = pts((v, loc))
+        gaps = sorted((float(np.median(t.query(p, k=1)[0])), r) for r, t in trees.items()
+                      if v not in {w for w, _ in comps.members[comps.find(r)]})
+        if not gaps or gaps[0][0] >= orphan_gap or (len(gaps) > 1 and gaps[0][0] >= 0.5 * gaps[1][0]):
+            continue
+        if comps.union(gaps[0][1], o):
+            notes.append(f"region {loc} of view {v}, seen there only, lies on region {gaps[0][1]} "
+                         f"(median gap {gaps[0][0] * 100:.1f} cm): joined")
+
+
 def build_region_table(views: list[View], labels: list[np.ndarray], circular: bool = False,
                        evidence: str = DEFAULT_EVIDENCE, poses: list[np.ndarray | None] | None = None,
                        nonadjacent: bool = True, min_overlap: float = 0.5, max_gap: float = 0.08,
                        voxel_size: float = 0.02, min_matches: int = 4, min_points: int = 10,
                        min_share: float = 0.5, depth_tolerance: float = 0.02, split_share: float = 0.8,
-                       search: int = 8, seed: int = 0, features: list | None = None, **params) -> RegionTable:
+                       search: int = 8, seed: int = 0, features: list | None = None, orphan_gap: float = 0.02,
+                       **params) -> RegionTable:
     """Build T_R over N views (thesis 4.3.2) from each view's local label image.
 
     ``poses`` (camera-to-world) override the views' own. Pairs of views are matched by
@@ -269,7 +302,9 @@ def build_region_table(views: list[View], labels: list[np.ndarray], circular: bo
     from views that are not neighbours: ``min_overlap`` is the shared-voxel fraction of the
     smaller region (a majority: 0.5); ``max_gap`` the 3D gap (10th percentile of
     nearest-neighbour distances) under which a region that reappears joins one that left
-    (8 cm: opposite faces of a small prop). ``features``: per-view SIFT features to reuse.
+    (8 cm: opposite faces of a small prop); ``orphan_gap`` the median 3D gap under which a region
+    seen by one view only joins the component it lies on (1 cm ~ Kinect noise; 0 = off).
+    ``features``: per-view SIFT features to reuse.
     """
     params = dict(params, min_matches=min_matches, min_points=min_points, min_share=min_share,
                   depth_tolerance=depth_tolerance, split_share=split_share, search=search, seed=seed)
@@ -295,6 +330,8 @@ def build_region_table(views: list[View], labels: list[np.ndarray], circular: bo
     if nonadjacent and evidence != "sift" and n > 2:
         _merge_by_overlap(comps, cues, min_overlap, notes)
         _merge_reappearing(comps, cues, notes, max_gap)
+        if orphan_gap > 0:
+            _merge_orphans(comps, cues, notes, orphan_gap)
     return _table_from(comps, nodes, n, notes)
 
 

@@ -20,11 +20,15 @@ class ViewFeatures:
     descriptors: np.ndarray  # Nx128 float32
 
 
-def lift_pixels(view: View, uv: np.ndarray, max_depth_step: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+def lift_pixels(view: View, uv: np.ndarray, max_depth_step: float = 0.05,
+                min_neighbours: int = 5) -> tuple[np.ndarray, np.ndarray]:
     """3D camera-frame points of pixels ``uv`` (Nx2) and a mask of those with a reliable depth.
 
     A pixel is unreliable when it has no reading or its 3x3 neighbourhood spans more
-    than ``max_depth_step`` (relative), i.e. it sits on a depth edge.
+    than ``max_depth_step`` (relative), i.e. it sits on a depth edge. A missing reading in
+    the neighbourhood also rejects a pixel (holes gather at depth edges), unless that would
+    reject most pixels: on a holey depth map (30 % missing leaves only 4 % of pixels with all
+    9 readings) ``min_neighbours`` readings around the pixel are enough.
     """
     h, w = view.depth.shape
     u = np.clip(np.rint(uv[:, 0]).astype(int), 1, w - 2)
@@ -33,8 +37,12 @@ def lift_pixels(view: View, uv: np.ndarray, max_depth_step: float = 0.05) -> tup
     patch = view.depth[(v[:, None, None] + off[None, :, None]), (u[:, None, None] + off[None, None, :])]
     patch = patch.reshape(len(u), 9)
     z = patch[:, 4].astype(np.float64)
-    ok = (patch > 0).all(axis=1)
-    ok &= (patch.max(axis=1) - patch.min(axis=1)) <= max_depth_step * np.maximum(z, 1e-6)
+    seen = patch > 0
+    spread = np.where(seen, patch, -np.inf).max(axis=1) - np.where(seen, patch, np.inf).min(axis=1)
+    flat = spread <= max_depth_step * np.maximum(z, 1e-6)
+    ok = seen.all(axis=1) & flat
+    if ok.sum() < 0.5 * seen[:, 4].sum():
+        ok = seen[:, 4] & (seen.sum(axis=1) >= min_neighbours) & flat
     k = view.intrinsics
     pts = np.stack([(uv[:, 0] - k.cx) * z / k.fx, (uv[:, 1] - k.cy) * z / k.fy, z], axis=1)
     return pts, ok

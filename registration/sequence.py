@@ -11,7 +11,8 @@ import numpy as np
 
 from supportmap.datasets.errors import ConfigError, RegistrationError
 from supportmap.datasets.types import View
-from supportmap.registration.features import extract_all
+from supportmap.registration.consistency import colour_outliers, focal_scale_fit, pair_colour_agreement
+from supportmap.registration.features import ViewFeatures, extract_all, match_features
 from supportmap.registration.fusion import fuse_map
 from supportmap.registration.gravity import estimate_gravity
 from supportmap.registration.pairwise import (PairReport, icp_source, overlap_fraction, register_pair,
@@ -91,6 +92,98 @@ def overlap_candidates(views: list[View], clouds: list, poses: dict[int, np.ndar
     return chosen
 
 
+def bridge_candidates(feats: list[ViewFeatures], comps: list[set[int]], ratio_test: float = 0.75, per_view: int = 2,
+                      min_matches: int = 12, max_matchings: int = 4000) -> list[tuple[int, int]]:
+    """Pairs across connected components, chosen by overlap (SIFT match count), best first.
+
+    When adjacent pairs fail (views not in capture order, a gap in the capture), views are
+    linked to the views they overlap most, whatever their file order. Each view outside the
+    largest component is matched against every view in other components, within
+    ``max_matchings`` matchings; each keeps its ``per_view`` best partners.
+    """
+    comp_of = {v: c for c, comp in enumerate(comps) for v in comp}
+    scored: dict[tuple[int, int], int] = {}
+    budget = max_matchings
+    for c, comp in enumerate(comps[1:], start=1):
+        for b in sorted(comp):
+            cands = []
+            for a in sorted(comp_of):
+                if comp_of[a] == c or budget <= 0:
+                    continue
+                budget -= 1
+                cands.append((len(match_features(feats[b], feats[a], ratio_test)), a))
+            for count, a in sorted(cands, reverse=True)[:per_view]:
+                if count >= min_matches:
+                    key = (min(a, b), max(a, b))
+                    scored[key] = max(scored.get(key, 0), count)
+    return sorted(scored, key=lambda ij: -scored[ij])
+
+
+def _pose_graph(views: list[View], pairs: list[PairReport], clouds: list, sources: list, *, voxel_size: float,
+                min_fitness: float, colored_icp: bool, max_violation: float, icp_stages: tuple[float, ...],
+                icp_backend: str, overlap_edges: int, min_overlap: float, workers: int) -> list[np.ndarray | None]:
+    """Raw poses of the largest connected set of views (others None), with extra overlap edges added to ``pairs``."""
+    n = len(views)
+    main = connected_views(n, pairs)[0]
+    raw: list[np.ndarray | None] = [None] * n
+    if len(main) == 1 and n > 1:
+        raw[min(main)] = np.eye(4)
+        return raw
+    ref = min(main)
+    opt = optimise_pose_graph(main, pairs, ref, voxel_size)
+    if overlap_edges > 0 and len(main) > 2:
+        # extra edges between other overlapping views, started from the optimised poses
+        todo = overlap_candidates(views, sources, opt, {(p.i, p.j) for p in pairs}, overlap_edges, min_overlap)
+        extra = _map(lambda ab: register_pair_from_poses(
+            ab[0], ab[1], clouds[ab[0]], sources[ab[1]], np.linalg.inv(opt[ab[0]]) @ opt[ab[1]],
+            view_i=views[ab[0]], voxel_size=voxel_size, min_fitness=min_fitness, colored_icp=colored_icp,
+            max_violation=max_violation, icp_stages=icp_stages[-1:], icp_backend=icp_backend), todo, workers)
+        extra = [p for p in extra if not p.failed]
+        if extra:
+            pairs += extra
+            opt = optimise_pose_graph(main, pairs, ref, voxel_size)
+    for v, pose in opt.items():
+        raw[v] = pose
+    return raw
+
+
+def _colour_check(views: list[View], pairs: list[PairReport], factor: float,
+                  known: dict | None = None) -> dict[tuple[int, int], float | None]:
+    """Colour agreement of the successful ``pairs``; outliers against the median (with ``known``) fail in place."""
+    if factor <= 0:
+        return {}
+    scores = {(p.i, p.j): pair_colour_agreement(views[p.i], views[p.j], p.transform) for p in pairs if not p.failed}
+    pool = [v for v in {**(known or {}), **scores}.values() if v is not None]
+    if len(pool) < 3:
+        return scores
+    median = float(np.median(pool))
+    bad = colour_outliers(scores, median, factor)
+    for p in pairs:
+        if (p.i, p.j) in bad:
+            p.failed = True
+            p.reason = f"colours disagree after alignment ({bad[p.i, p.j]:.2f} of the shared points, median {median:.2f})"
+    return {k: v for k, v in scores.items() if k not in bad}
+
+
+def _apart(n: int, pairs: list[PairReport], i: int, j: int) -> bool:
+    """True when views i and j are not connected by successful pairs."""
+    return not any(i in c and j in c for c in connected_views(n, pairs))
+
+
+def _intrinsics_warnings(feats: list, pairs: list[PairReport], ratio_test: float, ransac_threshold: float,
+                         seed: int, min_gain: float = 1.25, min_inliers: int = 30) -> list[str]:
+    """A warning when the SIFT matches fit a rigid motion clearly better with another fx or fy than camera.json's."""
+    out = []
+    for name, (scale, best, at_one) in focal_scale_fit(feats, pairs, ratio_test, ransac_threshold=ransac_threshold,
+                                                       seed=seed).items():
+        # measured: fx off by 1.3 gives 1.5-2x the inliers at the right scale; correct intrinsics (synthetic,
+        # 7-Scenes) peak at 1.0 or within 1 % of its count
+        if scale != 1.0 and best >= min_inliers and best >= min_gain * max(at_one, 1):
+            out.append(f"camera intrinsics look wrong: registration residuals are lowest with {name} x {scale:.2f} "
+                       f"({best} RANSAC inliers against {at_one} with the given {name}); check camera.json")
+    return out
+
+
 def register_sequence(views: list[View], circular: bool, backend: str = "sift-icp", *,
                       voxel_size: float = 0.01, sift_features: int = 1500, sift_scale: float = 0.5,
                       ratio_test: float = 0.75, relaxed_ratio_test: float = 0.9, ransac_iterations: int = 1000,
@@ -99,10 +192,15 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                       icp_points: int = 5000, max_depth: float = 4.0, icp_stages: tuple[float, ...] = (4.0, 1.5),
                       extra_edges: int = 0, overlap_edges: int = 2, min_overlap: float = 0.3,
                       global_fallback: bool = True, colmap_fallback: bool = False, gravity: bool = True,
-                      gravity_voxel_size: float = 0.04, workers: int = 2, seed: int = 0) -> RegistrationResult:
+                      gravity_voxel_size: float = 0.04, overlap_bridges: bool = True,
+                      colour_factor: float = 4.0, check_intrinsics: bool = True, workers: int = 2,
+                      seed: int = 0) -> RegistrationResult:
     """Register ``views`` into one frame: poses from view 0 (or the first registered view), then +z up.
 
     Defaults follow RegistrationConfig (supportmap/config.py), where each threshold's source is noted.
+    Checks against faulty input: ``overlap_bridges`` links views apart by SIFT overlap whatever their
+    file order; ``colour_factor`` fails pairs whose aligned colours disagree (a wrong alignment or a
+    view of another scene; 0 = off); ``check_intrinsics`` warns when another fx or fy fits better.
     """
     if backend not in BACKENDS:
         raise ConfigError(f"unknown registration backend {backend!r} (choose one of {', '.join(BACKENDS)})")
@@ -158,41 +256,50 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                 pairs.append(register_pair(p.i, k, feats[p.i], feats[k], clouds[p.i], sources[k], view_i=views[p.i],
                                            **kw))
                 done.add((p.i, k))
+        # a pair whose aligned colours disagree (a wrong alignment, or a view of another scene) is failed
+        scores = _colour_check(views, pairs, colour_factor)
+        # views still apart (not in capture order, a gap): pairs chosen by overlap instead of file order
+        for _ in range(3 if overlap_bridges else 0):
+            comps = connected_views(n, pairs)
+            if len(comps) == 1:
+                break
+            done = {(p.i, p.j) for p in pairs} | {(p.j, p.i) for p in pairs}
+            todo = [ij for ij in bridge_candidates(feats, comps, ratio_test) if ij not in done]
+            found = [q for q in _map(lambda ij: register_pair(ij[0], ij[1], feats[ij[0]], feats[ij[1]], clouds[ij[0]],
+                                                               sources[ij[1]], view_i=views[ij[0]], **kw), todo, workers)
+                     if not q.failed]
+            for q in found:
+                q.method += "-overlap"
+            pairs += found
+            scores.update(_colour_check(views, found, colour_factor, scores))
+            if not any(not q.failed for q in found):
+                break
         if global_fallback:
             for idx, p in enumerate(list(pairs)):
-                if p.failed and abs(p.j - p.i) == 1:
+                if p.failed and abs(p.j - p.i) == 1 and _apart(n, pairs, p.i, p.j):
                     g = register_pair_global(p.i, p.j, clouds[p.i], clouds[p.j], voxel_size, min_fitness, seed,
                                              colored_icp=colored_icp, view_i=views[p.i],
                                              max_violation=max_violation)
-                    if not g.failed:
+                    scores.update(_colour_check(views, [g], colour_factor, scores))
+                    if not g.failed or g.reason.startswith("colours disagree"):   # keep the reason reported
                         pairs[idx] = g
         seconds["fallbacks"] = time.perf_counter() - t
 
         # 4. pose graph on the largest connected set of views
         t = time.perf_counter()
-        comps = connected_views(n, pairs)
-        main = comps[0]
-        raw = [None] * n
-        if len(main) > 1 or n == 1:
-            ref = min(main)
-            opt = optimise_pose_graph(main, pairs, ref, voxel_size)
-            if overlap_edges > 0 and len(main) > 2:
-                # extra edges between other overlapping views, started from the optimised poses
-                todo = overlap_candidates(views, sources, opt, {(p.i, p.j) for p in pairs}, overlap_edges,
-                                          min_overlap)
-                extra = _map(lambda ab: register_pair_from_poses(
-                    ab[0], ab[1], clouds[ab[0]], sources[ab[1]], np.linalg.inv(opt[ab[0]]) @ opt[ab[1]],
-                    view_i=views[ab[0]], voxel_size=voxel_size, min_fitness=min_fitness, colored_icp=colored_icp,
-                    max_violation=max_violation, icp_stages=icp_stages[-1:], icp_backend=icp_backend), todo, workers)
-                extra = [p for p in extra if not p.failed]
-                if extra:
-                    pairs += extra
-                    opt = optimise_pose_graph(main, pairs, ref, voxel_size)
-            for v, pose in opt.items():
-                raw[v] = pose
-        else:
-            raw = [np.eye(4)] + [None] * (n - 1)
+        raw = _pose_graph(views, pairs, clouds, sources, voxel_size=voxel_size, min_fitness=min_fitness,
+                          colored_icp=colored_icp, max_violation=max_violation, icp_stages=icp_stages,
+                          icp_backend=icp_backend, overlap_edges=overlap_edges, min_overlap=min_overlap,
+                          workers=workers)
+        for k in range(n):
+            if raw[k] is None and any(p.reason.startswith("colours disagree") for p in pairs if k in (p.i, p.j)):
+                warnings.append(f"view {views[k].name or k} does not match the views it aligns to (their colours "
+                                "disagree): a view of another scene? It is left out")
         seconds["pose_graph"] = time.perf_counter() - t
+        if check_intrinsics:
+            t = time.perf_counter()
+            warnings += _intrinsics_warnings(feats, pairs, ratio_test, ransac_threshold, seed)
+            seconds["intrinsics"] = time.perf_counter() - t
         if colmap_fallback and any(p is None for p in raw):
             from supportmap.registration.colmap import colmap_fill
 

@@ -170,7 +170,9 @@ def test_wrong_intrinsics_are_reported(scenes, tmp_path):
     cam["fx"] *= 1.3
     (root / "camera.json").write_text(json.dumps(cam))
     res = run_pipeline(read_sequence(root), _config(given=False))
-    assert any(re.search(r"intrinsics.*fx", w) for w in res.warnings), res.warnings
+    # the residuals point at the right correction: fx x 1/1.3 = 0.77
+    assert any(re.search(r"intrinsics.*fx x 0\.77", w) for w in res.warnings), res.warnings
+    assert not any(re.search(r"intrinsics.*fy", w) for w in res.warnings)
 
 
 # ---------------------------------------------------------------- unusual content

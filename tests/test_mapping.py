@@ -131,3 +131,19 @@ def test_bad_arguments_raise(seq):
         region_cues(v, v.labels[:10], "geometric")
     with pytest.raises(ConfigError):
         build_region_table(seq.views, [v.labels], circular=True)
+
+
+def test_region_without_depth_with_the_highest_id(seq):
+    import dataclasses
+
+    views, labels = list(seq.views[:3]), [permute_labels(v.labels, seed=40 + i)[0] for i, v in enumerate(seq.views[:3])]
+    # view 1 gets an extra region (the highest local id) where the depth camera read nothing
+    depth = views[1].depth.copy()
+    depth[:4, :4] = 0.0
+    top = int(labels[1].max()) + 1
+    labels[1] = labels[1].copy()
+    labels[1][:4, :4] = top
+    views[1] = dataclasses.replace(views[1], depth=depth)
+    table = build_region_table(views, labels, evidence="geometric")
+    g = table.global_of(1, top)
+    assert g > 0 and table.views_of(g) == [1]  # kept as its own region, seen by view 1 only

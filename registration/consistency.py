@@ -1,0 +1,103 @@
+"""Checks on a registered sequence: views that disagree with their neighbours, intrinsics that do not fit."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from supportmap.datasets.types import View
+from supportmap.registration.features import ViewFeatures, match_features
+from supportmap.registration.pairwise import PairReport
+from supportmap.registration.ransac import ransac_rigid
+
+
+def pair_agreement(view_a: View, view_b: View, pose_a: np.ndarray, pose_b: np.ndarray, stride: int = 4,
+                   margin: float = 0.03, colour_tolerance: int = 40) -> tuple[float, int]:
+    """Share of b's surface points landing on a's surface (within ``margin``) whose colours also agree.
+
+    Returns (colour agreement among the geometrically agreeing points, how many agree geometrically);
+    colours are compared after a per-channel gain (auto exposure), within ``colour_tolerance`` of 255.
+    A view of another scene can align its floor and walls with the sequence (FPFH finds that), but the
+    colours of what it shows then disagree.
+    """
+    k = view_b.intrinsics
+    z = view_b.depth[::stride, ::stride].astype(np.float64)
+    vv, uu = np.mgrid[0:z.shape[0], 0:z.shape[1]] * stride
+    ok = z > 0
+    pts = np.stack([(uu - k.cx) * z / k.fx, (vv - k.cy) * z / k.fy, z], axis=-1)[ok]
+    col = view_b.color[::stride, ::stride][ok].astype(np.int16)
+    rel = np.linalg.inv(pose_a) @ pose_b
+    p = pts @ rel[:3, :3].T + rel[:3, 3]
+    ka = view_a.intrinsics
+    front = p[:, 2] > 1e-6
+    zs = np.where(front, p[:, 2], 1.0)
+    u = np.rint(p[:, 0] * ka.fx / zs + ka.cx).astype(int)
+    v = np.rint(p[:, 1] * ka.fy / zs + ka.cy).astype(int)
+    h, w = view_a.depth.shape
+    inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    u, v, zz, col = u[inside], v[inside], p[inside, 2], col[inside]
+    d = view_a.depth[v, u]
+    geo = (d > 0) & (np.abs(zz - d) < margin)
+    n = int(geo.sum())
+    if n == 0:
+        return 0.0, 0
+    ca, cb = view_a.color[v[geo], u[geo]].astype(np.float64), col[geo].astype(np.float64)
+    gain = np.median(ca, axis=0) / np.maximum(np.median(cb, axis=0), 1.0)  # exposure differs between frames
+    diff = np.abs(ca - cb * gain).max(axis=1)
+    return float(np.mean(diff < colour_tolerance)), n
+
+
+def pair_colour_agreement(view_i: View, view_j: View, transform: np.ndarray, min_points: int = 200) -> float | None:
+    """Colour agreement of a registered pair (``transform`` = pose of j in i's frame), the lower of both ways.
+
+    None when the views share fewer than ``min_points`` surface points under the transform.
+    """
+    eye = np.eye(4)
+    a, na = pair_agreement(view_i, view_j, eye, transform)
+    b, nb = pair_agreement(view_j, view_i, transform, eye)
+    if min(na, nb) < min_points:
+        return None
+    return min(a, b)
+
+
+def colour_outliers(scores: dict, median: float, factor: float = 4.0, floor: float = 0.15) -> dict:
+    """The entries of ``scores`` (None = unknown) whose disagreement 1 - s exceeds ``factor`` times the median's.
+
+    The median disagreement is the sequence's own level of colour noise (sensor noise, blur, colour and
+    depth out of register: ~0.02 on generated views, ~0.15 on 7-Scenes); a wrong alignment or a view of
+    another scene disagrees several times more (measured 0.26 against 0.02). ``floor``: never flag less.
+    """
+    limit = max(factor * (1.0 - median), floor)
+    return {k: s for k, s in scores.items() if s is not None and 1.0 - s > limit}
+
+
+def focal_scale_fit(feats: list[ViewFeatures], pairs: list[PairReport], ratio_test: float = 0.75,
+                    ransac_iterations: int = 200, ransac_threshold: float = 0.02, max_pairs: int = 4,
+                    scales: tuple[float, ...] = (0.7, 0.77, 0.85, 0.92, 1.0, 1.08, 1.18, 1.3, 1.43),
+                    seed: int = 0) -> dict[str, tuple[float, int, int]]:
+    """Which scale of fx (and of fy) makes the SIFT matches of the best pairs most rigid.
+
+    The 3D points of matched keypoints are re-lifted with the focal length scaled by s (x or y
+    divided by s) and RANSAC's inlier count summed over up to ``max_pairs`` pairs with the most
+    matches. Wrong intrinsics bend the back-projected geometry, so the count peaks away from
+    s = 1. Returns {"fx": (best scale, inliers at best, inliers at 1), "fy": ...}.
+    """
+    chosen = sorted(((p.matches, p.i, p.j) for p in pairs if p.matches >= 20), reverse=True)[:max_pairs]
+    matched = []
+    for _, i, j in chosen:
+        m = match_features(feats[j], feats[i], ratio_test)
+        if len(m) >= 20:
+            matched.append((feats[j].points[m[:, 0]], feats[i].points[m[:, 1]]))
+    out = {}
+    for axis, name in ((0, "fx"), (1, "fy")):
+        counts = []
+        for s in scales:
+            total = 0
+            for k, (a, b) in enumerate(matched):
+                a2, b2 = a.copy(), b.copy()
+                a2[:, axis] /= s
+                b2[:, axis] /= s
+                total += int(ransac_rigid(a2, b2, ransac_iterations, ransac_threshold, seed + k)[1].sum())
+            counts.append(total)
+        best = int(np.argmax(counts))
+        out[name] = (float(scales[best]), counts[best], counts[scales.index(1.0)])
+    return out
