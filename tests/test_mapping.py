@@ -147,3 +147,26 @@ def test_region_without_depth_with_the_highest_id(seq):
     table = build_region_table(views, labels, evidence="geometric")
     g = table.global_of(1, top)
     assert g > 0 and table.views_of(g) == [1]  # kept as its own region, seen by view 1 only
+
+
+def test_sliver_seen_in_one_view_joins_its_object(seq):
+    truth = [v.labels for v in seq.views]
+    x = next(g for g in sorted(counts(truth[0]), key=lambda g: -counts(truth[0])[g])
+             if g >= 10 and all(counts(t).get(g, 0) >= MIN_PX for t in truth))
+    # in view 3 only a 9x9 patch of x is left (the rest hidden): too little evidence for pairwise mapping
+    rows, cols = np.nonzero(truth[3] == x)
+    r0, c0 = int(np.median(rows)), int(np.median(cols))
+    keep = (np.abs(rows - r0) <= 4) & (np.abs(cols - c0) <= 4)
+    sliver = truth[3].copy()
+    sliver[rows[~keep], cols[~keep]] = 0
+    local = [permute_labels(sliver if i == 3 else t, seed=50 + i)[0] for i, t in enumerate(truth)]
+    lid = int(np.bincount(local[3][sliver == x]).argmax())
+
+    def gid(table, v):
+        return table.global_of(v, lid if v == 3 else int(np.bincount(local[v][truth[v] == x]).argmax()))
+
+    # min_points above the patch evidence, voxel-overlap pass off: only the orphan pass can link it
+    off = build_region_table(seq.views, local, evidence="geometric", min_points=40, min_overlap=1.01, orphan_gap=0.0)
+    on = build_region_table(seq.views, local, evidence="geometric", min_points=40, min_overlap=1.01)
+    assert gid(off, 3) != gid(off, 2)
+    assert gid(on, 3) == gid(on, 2) == gid(on, 4)
