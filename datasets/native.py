@@ -5,15 +5,14 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Callable
 
 import cv2
 import numpy as np
 
+from supportmap.datasets.atomic import atomic_folder
 from supportmap.datasets.errors import DataFormatError
 from supportmap.datasets.types import (
     CameraIntrinsics,
@@ -414,20 +413,8 @@ def write_sequence(seq: Sequence, root: str | Path, overwrite: bool = False,
     if root.exists() and not overwrite:
         raise DataFormatError(root, "already exists (pass overwrite=True to replace it)")
     check_writable(seq, root)
-    root.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{root.name}.tmp-", dir=root.parent))
-    try:
+    with atomic_folder(root) as tmp:
         _write_into(seq, tmp, progress)
-        if root.exists():
-            old = root.with_name(f".{root.name}.old-{os.getpid()}")
-            root.rename(old)
-            tmp.rename(root)
-            shutil.rmtree(old)
-        else:
-            tmp.rename(root)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return root
 
 

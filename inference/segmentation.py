@@ -239,8 +239,6 @@ def over_segment(depth: np.ndarray, plane_grid: np.ndarray, edges: np.ndarray,
     Planes keep labels 1..k; segments follow. Edge pixels and tiny parts take the
     label of the nearest labelled pixel.
     """
-    from scipy import ndimage
-
     valid = depth > 0
     k = int(plane_grid.max())
     free = valid & (plane_grid == 0) & ~edges

@@ -15,21 +15,15 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
-import shutil
-import signal
-import tempfile
-import threading
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
 
 import cv2
 import numpy as np
 import yaml
 
+from supportmap.datasets.atomic import atomic_folder, interrupt_guard  # noqa: F401 (re-exported)
 from supportmap.datasets.errors import DataFormatError
 from supportmap.datasets.native import read_png, read_poses, write_poses
 
@@ -69,56 +63,6 @@ class Results:
     def n_views(self) -> int:
         """Number of views in the result."""
         return len(self.view_names)
-
-
-# ---------------------------------------------------------------- interruption
-
-@contextmanager
-def interrupt_guard() -> Iterator[None]:
-    """Within the block, SIGTERM raises KeyboardInterrupt (like SIGINT) so clean-up handlers run."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def _raise(signum, frame):  # noqa: ARG001 - signal handler signature
-        raise KeyboardInterrupt(f"signal {signum}")
-
-    old_term = signal.signal(signal.SIGTERM, _raise)
-    old_int = signal.getsignal(signal.SIGINT)
-    if old_int is not signal.default_int_handler:
-        signal.signal(signal.SIGINT, _raise)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old_term)
-        signal.signal(signal.SIGINT, old_int)
-
-
-@contextmanager
-def atomic_folder(out: str | Path) -> Iterator[Path]:
-    """Yield a temporary folder beside ``out``; on success it replaces ``out``, on any failure it is removed."""
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    if out.exists() and not out.is_dir():
-        raise DataFormatError(out, "exists and is not a folder")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    old = out.with_name(f".{out.name}.old-{os.getpid()}")
-    try:
-        with interrupt_guard():
-            yield tmp
-            if out.exists():
-                if old.exists():
-                    shutil.rmtree(old)
-                out.rename(old)
-                tmp.rename(out)
-            else:
-                tmp.rename(out)
-    except BaseException:
-        if old.exists() and not out.exists():   # stopped between the two renames: put the earlier OUT back
-            old.rename(out)
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
 
 
 # ---------------------------------------------------------------- writing
@@ -242,7 +186,6 @@ def read_results(out: str | Path) -> Results:
         if not (out / name).is_file():
             raise DataFormatError(out / name, "missing from the result folder")
     region_files = sorted((out / "regions").glob("*.png")) if (out / "regions").is_dir() else []
-    n = len(region_files)
     regions = [read_png(f).astype(np.int32) for f in region_files]
     view_ids = [int(f.stem) for f in region_files]
     pose_map = read_poses(out / "poses.txt")

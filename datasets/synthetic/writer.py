@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import shutil
-import tempfile
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -15,6 +12,7 @@ from typing import Callable
 
 import numpy as np
 
+from supportmap.datasets.atomic import atomic_folder
 from supportmap.datasets.errors import DataFormatError, SupportMapError
 from supportmap.datasets.native import metres_to_depth, scene_to_json, write_camera, write_png, write_poses
 from supportmap.datasets.synthetic.bodies import SceneLayout, layout_to_dict
@@ -139,9 +137,7 @@ def write_scene(scene: BuiltScene, out: Path, seed: int, n_views: int = 10, fron
     textures = {b.id: make_texture(b) for b in scene.layout.bodies}
     renderer = make_renderer(scene.layout.bodies, poses, textures)
     cams = capture_poses(scene, n_views, frontal, rng, radius, height, jitter)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
+    with atomic_folder(out) as tmp:
         for sub in ("color", "depth", "labels"):
             (tmp / sub).mkdir()
         for i, pose in enumerate(cams):
@@ -163,16 +159,6 @@ def write_scene(scene: BuiltScene, out: Path, seed: int, n_views: int = 10, fron
         (tmp / "simulation.json").write_text(json.dumps(sim_state, indent=1) + "\n")
         if templates:
             _templates(scene, poses, textures, intr, tmp, templates)
-        if out.exists():
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old)
-        else:
-            tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 
