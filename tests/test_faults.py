@@ -10,7 +10,6 @@ import dataclasses
 import json
 import re
 import shutil
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +19,7 @@ from supportmap.config import load_config
 from supportmap.datasets.errors import DataFormatError
 from supportmap.datasets.native import read_png, read_sequence, write_png
 from supportmap.datasets.types import View
+from supportmap.evaluation.metrics import majority_labels
 from supportmap.pipeline import run_pipeline
 from supportmap.registration.metrics import ate_rmse
 
@@ -47,17 +47,7 @@ def _config(given: bool, report: bool = False):
 
 def _truth_of(res, views: list[View]) -> dict[int, int]:
     """Global region -> the ground-truth object most of its pixels cover."""
-    votes: Counter = Counter()
-    for i, reg in zip(res.view_ids, res.regions):
-        m = reg > 0
-        keys, counts = np.unique(reg[m].astype(np.int64) * 65536 + views[i].labels[m], return_counts=True)
-        for k, c in zip(keys.tolist(), counts.tolist()):
-            votes[divmod(k, 65536)] += c
-    best: dict[int, tuple[int, int]] = {}
-    for (g, o), c in votes.items():
-        if c > best.get(g, (0, 0))[0]:
-            best[g] = (c, o)
-    return {g: o for g, (c, o) in best.items()}
+    return majority_labels(res.regions, [views[i].labels for i in res.view_ids])
 
 
 def _object_relations(res, views: list[View]) -> set[tuple[int, int, str]]:

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from collections import Counter
-
 import numpy as np
 import pytest
 
 from supportmap.config import OutputConfig, load_config
 from supportmap.datasets.errors import ConfigError
 from supportmap.datasets.types import SupportRelation, SupportType
+from supportmap.evaluation.metrics import majority_labels
 from supportmap.pipeline import _Cache, _to_global, local_labels
 from supportmap.results import read_results, write_results
 
@@ -68,18 +67,8 @@ def _global_of(res, seq, obj: int) -> int:
 
 
 def _truth_of(res, seq) -> dict[int, int]:
-    """Global region -> ground-truth object it mostly covers."""
-    votes: Counter = Counter()
-    for i, reg in zip(res.view_ids, res.regions):
-        m = reg > 0
-        keys, counts = np.unique(reg[m].astype(np.int64) * 65536 + seq.views[i].labels[m], return_counts=True)
-        for k, c in zip(keys.tolist(), counts.tolist()):
-            votes[divmod(k, 65536)] += c
-    best: dict[int, tuple[int, int]] = {}
-    for (g, o), c in votes.items():
-        if c > best.get(g, (0, 0))[0]:
-            best[g] = (c, o)
-    return {g: o for g, (c, o) in best.items()}
+    """Global region -> the ground-truth object most of its pixels cover."""
+    return majority_labels(res.regions, [seq.views[i].labels for i in res.view_ids])
 
 
 @pytest.fixture(scope="module")
