@@ -61,8 +61,8 @@ def test_evaluate_result_hand_computed():
     res = fake_results([reg], classes, rel, {103: [104], 104: [], 105: [104]})
     ev = scene.evaluate_result(seq, res)
     s = ev["support"]
-    assert s["counts"] == {"num_match": 5, "correct_agnostic": 4, "correct_aware": 3}
-    assert s["baseline_counts"] == {"num_match": 5, "correct_agnostic": 3, "correct_aware": 3}
+    assert s["counts"] == {"num_match": 5, "correct_agnostic": 4, "correct_aware": 3, "num_missing": 0}
+    assert s["baseline_counts"] == {"num_match": 5, "correct_agnostic": 3, "correct_aware": 3, "num_missing": 0}
     assert s["prf"]["f1"] == pytest.approx(0.75) and s["prf_aware"]["tp"] == 2
     assert ev["orders"] == {3: [4], 4: [], 5: [4]}
     o, b = ev["order_score"], ev["order_baseline"]
@@ -82,7 +82,7 @@ def test_orders_fall_back_to_support_order_and_segmented_regions():
     rel = [(102, 101, "below"), (103, 102, "below"), (105, 102, "side")]
     ev = scene.evaluate_result(seq, fake_results([seg], classes, rel, {}))
     # the merged region 103 (IoU .6 with the box, .4 with the cup) carries both truths
-    assert ev["support"]["counts"] == {"num_match": 4, "correct_agnostic": 4, "correct_aware": 4}
+    assert ev["support"]["counts"] == {"num_match": 4, "correct_agnostic": 4, "correct_aware": 4, "num_missing": 0}
     assert ev["orders"][3] == [] and ev["orders"][4] == []  # the cup has no region of its own
     assert ev["mapping"]["n_objects"] == 0
 

@@ -30,6 +30,15 @@ def test_support_counts_sum_over_images_like_eval_supports():
     assert tot.agnostic == pytest.approx(4 / 6)
 
 
+def test_abstention_counts_only_in_strict_accuracy():
+    # regions 2 and 3 are supported but get no prediction; the floor row (type 0) is bookkeeping
+    c = m.evaluate_support_predictions([[1, 0, 1], [2, 1, 1], [3, 1, 2], [5, 0, 0]], [[1, 0, 1], [5, 0, 0]])
+    assert (c.num_match, c.correct_aware, c.num_missing) == (2, 2, 2)
+    assert c.aware == pytest.approx(1.0)            # Silberman's evaluator does not see the abstentions
+    assert c.strict_aware == pytest.approx(0.5)     # 2 right of 4 rows: 1, floor, and the missing 2 and 3
+    assert (c + c).num_missing == 4
+
+
 def test_support_accuracy_accepts_support_relations():
     rel = [SupportRelation(2, 1, SupportType.BELOW)]
     c = m.evaluate_support_predictions(rel, [SupportRelation(2, 1, SupportType.SIDE)])

@@ -173,9 +173,10 @@ def _ratio(num: float, den: float) -> float:
 
 def _support_totals(evals: list[dict]) -> dict:
     """Silberman-style totals: correct rows summed over scenes divided by matched rows summed (eval_supports.m)."""
-    keys = ("num_match", "correct_agnostic", "correct_aware")
-    c = {k: sum(e["support"]["counts"][k] for e in evals) for k in keys}
-    b = {k: sum(e["support"]["baseline_counts"][k] for e in evals) for k in keys}
+    keys = ("num_match", "correct_agnostic", "correct_aware", "num_missing")
+    c = {k: sum(e["support"]["counts"].get(k, 0) for e in evals) for k in keys}
+    b = {k: sum(e["support"]["baseline_counts"].get(k, 0) for e in evals) for k in keys}
+    strict, base_strict = c["num_match"] + c["num_missing"], b["num_match"] + b["num_missing"]
     tp = sum(e["support"]["prf"]["tp"] for e in evals)
     nt = sum(e["support"]["prf"]["n_true"] for e in evals)
     npred = sum(e["support"]["prf"]["n_pred"] for e in evals)
@@ -183,6 +184,8 @@ def _support_totals(evals: list[dict]) -> dict:
             "agnostic": _ratio(c["correct_agnostic"], c["num_match"]), "aware": _ratio(c["correct_aware"], c["num_match"]),
             "baseline_agnostic": _ratio(b["correct_agnostic"], b["num_match"]),
             "baseline_aware": _ratio(b["correct_aware"], b["num_match"]),
+            "strict_agnostic": _ratio(c["correct_agnostic"], strict), "strict_aware": _ratio(c["correct_aware"], strict),
+            "baseline_strict_aware": _ratio(b["correct_aware"], base_strict),
             "precision": _ratio(tp, npred), "recall": _ratio(tp, nt), "f1": _ratio(2 * tp, nt + npred)}
 
 

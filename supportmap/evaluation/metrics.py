@@ -146,10 +146,23 @@ class SupportCounts:
     num_match: int
     correct_agnostic: int
     correct_aware: int
+    num_missing: int = 0  # truly supported regions without any predicted row (not in the MATLAB evaluator)
 
     def __add__(self, other: "SupportCounts") -> "SupportCounts":
         return SupportCounts(self.num_match + other.num_match, self.correct_agnostic + other.correct_agnostic,
-                             self.correct_aware + other.correct_aware)
+                             self.correct_aware + other.correct_aware, self.num_missing + other.num_missing)
+
+    @property
+    def strict_agnostic(self) -> float:
+        """Type-agnostic accuracy that also counts a supported region left without a prediction as wrong."""
+        n = self.num_match + self.num_missing
+        return self.correct_agnostic / n if n else float("nan")
+
+    @property
+    def strict_aware(self) -> float:
+        """Type-aware accuracy that also counts a supported region left without a prediction as wrong."""
+        n = self.num_match + self.num_missing
+        return self.correct_aware / n if n else float("nan")
 
     @property
     def agnostic(self) -> float:
@@ -169,17 +182,21 @@ def evaluate_support_predictions(true: np.ndarray, pred: np.ndarray) -> SupportC
     dropped; each remaining predicted row is right (agnostic) when ``[region, supporter]``
     is among the true rows, and right (aware) when the first such true row has its type.
     Accuracy over a dataset is the sum of correct rows over the sum of ``num_match``
-    (eval_supports.m).
+    (eval_supports.m). ``num_missing`` counts the truly supported regions (type > 0) with no
+    predicted row at all: the MATLAB code never sees them (its methods predict one supporter per
+    region), but a method that abstains would otherwise look more accurate; see ``strict_*``.
     """
     true, pred = as_triplets(true), as_triplets(pred)
     pred = pred[np.isin(pred[:, 0], true[:, 0])]
+    supported = np.unique(true[true[:, 2] > 0, 0])
+    missing = int(np.count_nonzero(~np.isin(supported, pred[:, 0])))
     agn = aware = 0
     for region, sup, typ in pred:
         hit = true[(true[:, 0] == region) & (true[:, 1] == sup)]
         if hit.shape[0]:
             agn += 1
             aware += int(hit[0, 2] == typ)
-    return SupportCounts(int(pred.shape[0]), agn, aware)
+    return SupportCounts(int(pred.shape[0]), agn, aware, missing)
 
 
 def relation_prf(true: np.ndarray, pred: np.ndarray, type_aware: bool = False) -> dict[str, float]:
