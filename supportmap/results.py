@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 import yaml
 
-from supportmap.datasets.atomic import atomic_folder, interrupt_guard  # noqa: F401 (re-exported)
+from supportmap.datasets.atomic import atomic_folder
 from supportmap.datasets.errors import DataFormatError
 from supportmap.datasets.native import read_png, read_poses, write_poses
 

@@ -9,7 +9,8 @@ import signal
 import numpy as np
 import pytest
 
-from supportmap.results import Results, atomic_folder, interrupt_guard, read_results, write_results
+from supportmap.datasets.atomic import atomic_folder, interrupt_guard
+from supportmap.results import Results, read_results, write_results
 
 
 def small_results() -> Results:

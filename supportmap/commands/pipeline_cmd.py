@@ -65,7 +65,8 @@ def run_and_write(seq_path: Path, out: Path, config: "Config", targets: list | N
 
     from supportmap.datasets.registry import load_sequence
     from supportmap.pipeline import n_steps, run_pipeline
-    from supportmap.results import interrupt_guard, write_results
+    from supportmap.datasets.atomic import interrupt_guard
+    from supportmap.results import write_results
 
     existed = Path(out).exists()
     try:
