@@ -85,7 +85,7 @@ def horizontal_plane(points: np.ndarray, prior: np.ndarray, max_tilt_deg: float 
 
 
 def estimate_gravity(cloud: o3d.geometry.PointCloud, poses: list[np.ndarray | None], max_tilt_deg: float = 50.0,
-                     distance_threshold: float = 0.01, min_points: int = 300, iterations: int = 2000,
+                     distance_threshold: float = 0.01, min_points: int = 300, iterations: int = 1000,
                      seed: int = 0) -> tuple[np.ndarray, np.ndarray | None]:
     """4x4 rotation G (world -> gravity-aligned world) and the support plane (a, b, c, d) in the old frame.
 
@@ -94,7 +94,8 @@ def estimate_gravity(cloud: o3d.geometry.PointCloud, poses: list[np.ndarray | No
     cameras and rotated onto +z. Without such a plane the cameras' up direction is
     used (and a warning logged).
     """
-    # 1 cm: Kinect depth noise at 1-2 m; 50 degrees: hand-held cameras tilt down toward a pile
+    # 1 cm: Kinect depth noise at 1-2 m; 50 degrees: hand-held cameras tilt down toward a pile;
+    # 1000 hypotheses: the plane found with 2000 moved by 0.03 degrees on a generated scene, at half the cost
     centres = np.array([p[:3, 3] for p in poses if p is not None])
     prior = camera_up_prior(poses)
     found = horizontal_plane(np.asarray(cloud.points), prior, max_tilt_deg, distance_threshold, iterations,

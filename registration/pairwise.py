@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import open3d as o3d
 
 from supportmap.datasets.types import View
 from supportmap.registration.features import ViewFeatures, match_features
-from supportmap.registration.ransac import ransac_rigid
+from supportmap.registration.ransac import ransac_rigid_models
 
 reg = o3d.pipelines.registration
 
@@ -141,7 +142,8 @@ def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
     """Coarse-to-fine point-to-plane (or coloured) ICP of source onto target from ``init``."""
     result = None
     t = init
-    # 4 voxels then 1.5 voxels: the SIFT start is within a few centimetres (Kinect noise ~1 cm)
+    # 4 voxels then 1.5 voxels: the SIFT start is within a few centimetres (Kinect noise ~1 cm);
+    # 30 iterations per stage: 15 raised the 40-frame 7-Scenes ATE from 3.5 to 4.1 cm
     for dist in np.asarray(stages) * voxel_size:
         crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations)
         if colored:
@@ -189,26 +191,44 @@ def _finish(report: PairReport, ci: o3d.geometry.PointCloud, cj: o3d.geometry.Po
     return report
 
 
+def geometric_score(view_i: View, cj: o3d.geometry.PointCloud, transform: np.ndarray, sample: int = 1500) -> float:
+    """How well view j's cloud under ``transform`` lands on view i's depth: overlap minus free-space violation."""
+    p = np.asarray(cj.points)
+    p = p[:: max(1, len(p) // sample)] @ transform[:3, :3].T + transform[:3, 3]
+    return overlap_fraction(view_i, p) - free_space_violation(view_i, p)[0]
+
+
 def register_pair(i: int, j: int, fi: ViewFeatures, fj: ViewFeatures, ci: o3d.geometry.PointCloud,
                   cj: o3d.geometry.PointCloud, voxel_size: float = 0.01, ratio_test: float = 0.75,
                   ransac_iterations: int = 1000, ransac_threshold: float = 0.02, min_inliers: int = 10,
                   min_fitness: float = 0.2, colored_icp: bool = False, seed: int = 0,
                   icp_backend: str = "open3d", icp_stages: tuple[float, ...] = (4.0, 1.5),
-                  view_i: View | None = None, max_violation: float = 0.15) -> PairReport:
-    """SIFT matches lifted to 3D, RANSAC over Kabsch fits, then ICP: view j registered into view i."""
+                  view_i: View | None = None, max_violation: float = 0.15, ransac_models: int = 3) -> PairReport:
+    """SIFT matches lifted to 3D, RANSAC over Kabsch fits, then ICP: view j registered into view i.
+
+    Up to ``ransac_models`` consensus sets are found by sequential RANSAC (a repeated texture
+    gives a strong wrong one); with ``view_i`` the one whose cloud lands best on view i's
+    depth (``geometric_score``) is refined, otherwise the largest.
+    """
     report = PairReport(i, j, method="sift-icp" if icp_backend == "open3d" else "sift-kiss-icp")
     m = match_features(fj, fi, ratio_test)
     report.matches = len(m)
     if len(m) < 3:
         report.reason = f"only {len(m)} SIFT matches"
         return report
-    t0, mask = ransac_rigid(fj.points[m[:, 0]], fi.points[m[:, 1]], ransac_iterations, ransac_threshold,
-                            seed + 7919 * i + j)
-    report.inliers = int(mask.sum())
+    models = ransac_rigid_models(fj.points[m[:, 0]], fi.points[m[:, 1]], ransac_iterations, ransac_threshold,
+                                 seed + 7919 * i + j, max_models=ransac_models if view_i is not None else 1,
+                                 min_inliers=min_inliers)
+    report.inliers = int(models[0][1].sum())
     if report.inliers < min_inliers:
-        report.transform = t0
+        report.transform = models[0][0]
         report.reason = f"{report.inliers} RANSAC inliers below {min_inliers}"
         return report
+    if len(models) > 1:
+        scores = [geometric_score(view_i, cj, t) for t, _ in models]
+        models = [models[int(np.argmax(scores))]]
+    t0, mask = models[0]
+    report.inliers = int(mask.sum())
     return _finish(report, ci, cj, t0, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages, view_i,
                    max_violation)
 
@@ -238,3 +258,42 @@ def register_pair_global(i: int, j: int, ci: o3d.geometry.PointCloud, cj: o3d.ge
     report.inliers = len(res.correspondence_set)
     return _finish(report, ci, cj, np.asarray(res.transformation), voxel_size, colored_icp, min_fitness, "open3d",
                    view_i=view_i, max_violation=max_violation)
+
+
+def _rgbd_image(view: View, max_depth: float, scale: float = 1.0) -> o3d.geometry.RGBDImage:
+    """Open3D RGB-D image (intensity + metric depth) of a view, resized by ``scale``."""
+    color, depth = view.color, view.depth.astype(np.float32)
+    if scale != 1.0:
+        size = (int(round(view.intrinsics.width * scale)), int(round(view.intrinsics.height * scale)))
+        color = cv2.resize(color, size, interpolation=cv2.INTER_AREA)
+        depth = cv2.resize(depth, size, interpolation=cv2.INTER_NEAREST)  # no mixing across depth edges
+    return o3d.geometry.RGBDImage.create_from_color_and_depth(
+        o3d.geometry.Image(np.ascontiguousarray(color)), o3d.geometry.Image(np.ascontiguousarray(depth)),
+        depth_scale=1.0, depth_trunc=max_depth, convert_rgb_to_intensity=True)
+
+
+def photometric_refine(view_i: View, view_j: View, init: np.ndarray, max_depth: float = 4.0, max_shift: float = 0.02,
+                       max_turn_deg: float = 2.0, scale: float = 0.5) -> tuple[np.ndarray, bool]:
+    """Dense photometric RGB-D odometry (Open3D, colour term) of j into i started from ``init``.
+
+    Kept only when it stays within ``max_shift`` metres and ``max_turn_deg`` of ``init`` (photometric
+    alignment converges only from close; a larger move is a divergence); ``scale``: images resized
+    (0.5 = a quarter of the pixels). Returns (transform, kept).
+    Helps where colour and depth are registered (TUM fr1 pair: rotation error 0.99 -> 0.26 degrees); no
+    gain where they are not (7-Scenes), hence off by default.
+    """
+    k = view_i.intrinsics
+    w, h = int(round(k.width * scale)), int(round(k.height * scale))
+    intr = o3d.camera.PinholeCameraIntrinsic(w, h, k.fx * scale, k.fy * scale, (k.cx + 0.5) * scale - 0.5,
+                                             (k.cy + 0.5) * scale - 0.5)
+    odo = o3d.pipelines.odometry
+    ok, t, _ = odo.compute_rgbd_odometry(_rgbd_image(view_j, max_depth, scale), _rgbd_image(view_i, max_depth, scale),
+                                         intr, np.asarray(init, dtype=np.float64),
+                                         odo.RGBDOdometryJacobianFromColorTerm(), odo.OdometryOption())
+    if not ok:
+        return init, False
+    d = np.linalg.inv(init) @ t
+    turn = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    if np.linalg.norm(d[:3, 3]) > max_shift or turn > max_turn_deg:
+        return init, False
+    return np.asarray(t), True

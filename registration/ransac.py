@@ -75,3 +75,30 @@ def ransac_rigid(src: np.ndarray, dst: np.ndarray, iterations: int = 1000, thres
         mask = new
         best_t = kabsch(src[mask], dst[mask])
     return best_t, mask
+
+
+def ransac_rigid_models(src: np.ndarray, dst: np.ndarray, iterations: int = 1000, threshold: float = 0.02,
+                        seed: int = 0, max_models: int = 3,
+                        min_inliers: int = 10) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Up to ``max_models`` rigid fits (src -> dst) by sequential RANSAC; all but the first need ``min_inliers``.
+
+    After each fit its inliers are removed and RANSAC runs again on the rest: a repeated
+    texture (tiled floor, a row of equal boxes) gives a consistent but wrong consensus that
+    can outnumber the true one, so the caller scores every model geometrically.
+    Returns [(4x4, inlier mask over all matches)], most inliers first; the first fit is always
+    returned (it may have fewer than ``min_inliers``, for the caller to report).
+    """
+    models = []
+    left = np.ones(len(src), dtype=bool)
+    for k in range(max_models):
+        idx = np.flatnonzero(left)
+        if k > 0 and len(idx) < max(3, min_inliers):
+            break
+        t, mask = ransac_rigid(src[idx], dst[idx], iterations, threshold, seed + 104729 * k)
+        if k > 0 and mask.sum() < min_inliers:
+            break
+        full = np.zeros(len(src), dtype=bool)
+        full[idx[mask]] = True
+        models.append((t, full))
+        left &= ~full
+    return models

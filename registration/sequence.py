@@ -16,7 +16,8 @@ from supportmap.registration.features import ViewFeatures, extract_all, match_fe
 from supportmap.registration.fusion import fuse_map
 from supportmap.registration.gravity import estimate_gravity
 from supportmap.registration.pairwise import (PairReport, icp_source, overlap_fraction, register_pair,
-                                              register_pair_from_poses, register_pair_global, view_cloud)
+                                              photometric_refine, register_pair_from_poses, register_pair_global,
+                                              view_cloud)
 from supportmap.registration.posegraph import connected_views, optimise_pose_graph
 
 log = logging.getLogger(__name__)
@@ -147,16 +148,20 @@ def _pose_graph(views: list[View], pairs: list[PairReport], clouds: list, source
     return raw
 
 
-def _colour_check(views: list[View], pairs: list[PairReport], factor: float,
-                  known: dict | None = None) -> dict[tuple[int, int], float | None]:
-    """Colour agreement of the successful ``pairs``; outliers against the median (with ``known``) fail in place."""
+def _colour_check(views: list[View], pairs: list[PairReport], factor: float, known: dict | None = None,
+                  prior_median: float | None = None) -> dict[tuple[int, int], float | None]:
+    """Colour agreement of the successful ``pairs``; outliers against the median (with ``known``) fail in place.
+
+    ``prior_median``, when given, is the level judged against instead of the median of the scores
+    (which needs at least 3 of them).
+    """
     if factor <= 0:
         return {}
     scores = {(p.i, p.j): pair_colour_agreement(views[p.i], views[p.j], p.transform) for p in pairs if not p.failed}
     pool = [v for v in {**(known or {}), **scores}.values() if v is not None]
-    if len(pool) < 3:
+    if len(pool) < 3 and prior_median is None:
         return scores
-    median = float(np.median(pool))
+    median = float(np.median(pool)) if prior_median is None else prior_median
     bad = colour_outliers(scores, median, factor)
     for p in pairs:
         if (p.i, p.j) in bad:
@@ -171,11 +176,12 @@ def _apart(n: int, pairs: list[PairReport], i: int, j: int) -> bool:
 
 
 def _intrinsics_warnings(feats: list, pairs: list[PairReport], ratio_test: float, ransac_threshold: float,
-                         seed: int, min_gain: float = 1.25, min_inliers: int = 30) -> list[str]:
+                         seed: int, min_gain: float = 1.25, min_inliers: int = 30, max_pairs: int = 2) -> list[str]:
     """A warning when the SIFT matches fit a rigid motion clearly better with another fx or fy than camera.json's."""
     out = []
+    # 2 pairs (the two with most matches): the same peak as 4 on 7-Scenes and generated scenes, half the cost
     for name, (scale, best, at_one) in focal_scale_fit(feats, pairs, ratio_test, ransac_threshold=ransac_threshold,
-                                                       seed=seed).items():
+                                                       max_pairs=max_pairs, seed=seed).items():
         # measured: fx off by 1.3 gives 1.5-2x the inliers at the right scale; correct intrinsics (synthetic,
         # 7-Scenes) peak at 1.0 or within 1 % of its count
         if scale != 1.0 and best >= min_inliers and best >= min_gain * max(at_one, 1):
@@ -189,11 +195,12 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                       ratio_test: float = 0.75, relaxed_ratio_test: float = 0.9, ransac_iterations: int = 1000,
                       ransac_threshold: float = 0.02, min_inliers: int = 10, min_fitness: float = 0.2,
                       max_violation: float = 0.15, colored_icp: bool = False, cloud_stride: int = 4,
-                      icp_points: int = 5000, max_depth: float = 4.0, icp_stages: tuple[float, ...] = (4.0, 1.5),
+                      icp_points: int = 5000, max_depth: float = 2.5, icp_stages: tuple[float, ...] = (4.0, 1.5),
                       extra_edges: int = 0, overlap_edges: int = 2, min_overlap: float = 0.3,
                       global_fallback: bool = True, colmap_fallback: bool = False, gravity: bool = True,
                       gravity_voxel_size: float = 0.04, overlap_bridges: bool = True,
                       colour_factor: float = 4.0, check_intrinsics: bool = True, workers: int = 2,
+                      ransac_models: int = 3, photometric: bool = False, wide_angle_deg: float = 60.0,
                       seed: int = 0) -> RegistrationResult:
     """Register ``views`` into one frame: poses from view 0 (or the first registered view), then +z up.
 
@@ -233,28 +240,28 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
         kw = dict(voxel_size=voxel_size, ratio_test=ratio_test, ransac_iterations=ransac_iterations,
                   ransac_threshold=ransac_threshold, min_inliers=min_inliers, min_fitness=min_fitness,
                   colored_icp=colored_icp, seed=seed, icp_backend=icp_backend, icp_stages=icp_stages,
-                  max_violation=max_violation)
+                  max_violation=max_violation, ransac_models=ransac_models)
+
+        def pair(i: int, j: int, **over) -> PairReport:
+            return register_pair(i, j, feats[i], feats[j], clouds[i], sources[j], view_i=views[i], **{**kw, **over})
+
         todo = candidate_pairs(n, circular, extra_edges)
-        pairs = _map(lambda ij: register_pair(ij[0], ij[1], feats[ij[0]], feats[ij[1]], clouds[ij[0]],
-                                              sources[ij[1]], view_i=views[ij[0]], **kw), todo, workers)
+        pairs = _map(lambda ij: pair(*ij), todo, workers)
         seconds["pairs"] = time.perf_counter() - t
 
         # 3. fallbacks for failed adjacent pairs: looser matching, next-but-one, then FPFH global registration
         t = time.perf_counter()
         done = {(p.i, p.j) for p in pairs}
         relaxed = dict(kw, ratio_test=relaxed_ratio_test, ransac_iterations=5 * ransac_iterations)
-        for idx, p in enumerate(pairs):
-            if p.failed and (abs(p.j - p.i) == 1 or (p.i, p.j) == (n - 1, 0)):
-                q = register_pair(p.i, p.j, feats[p.i], feats[p.j], clouds[p.i], sources[p.j], view_i=views[p.i],
-                                  **relaxed)
-                if not q.failed:
-                    q.method += "-relaxed"
-                    pairs[idx] = q
+        retry = [idx for idx, p in enumerate(pairs) if p.failed and (abs(p.j - p.i) == 1 or (p.i, p.j) == (n - 1, 0))]
+        for idx, q in zip(retry, _map(lambda idx: pair(pairs[idx].i, pairs[idx].j, **relaxed), retry, workers)):
+            if not q.failed:
+                q.method += "-relaxed"
+                pairs[idx] = q
         for p in [p for p in pairs if p.failed and p.j == p.i + 1]:
             k = p.i + 2
             if k < n and (p.i, k) not in done:
-                pairs.append(register_pair(p.i, k, feats[p.i], feats[k], clouds[p.i], sources[k], view_i=views[p.i],
-                                           **kw))
+                pairs.append(pair(p.i, k))
                 done.add((p.i, k))
         # a pair whose aligned colours disagree (a wrong alignment, or a view of another scene) is failed
         scores = _colour_check(views, pairs, colour_factor)
@@ -265,8 +272,7 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                 break
             done = {(p.i, p.j) for p in pairs} | {(p.j, p.i) for p in pairs}
             todo = [ij for ij in bridge_candidates(feats, comps, ratio_test) if ij not in done]
-            found = [q for q in _map(lambda ij: register_pair(ij[0], ij[1], feats[ij[0]], feats[ij[1]], clouds[ij[0]],
-                                                               sources[ij[1]], view_i=views[ij[0]], **kw), todo, workers)
+            found = [q for q in _map(lambda ij: pair(*ij), todo, workers)
                      if not q.failed]
             for q in found:
                 q.method += "-overlap"
@@ -280,10 +286,22 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                     g = register_pair_global(p.i, p.j, clouds[p.i], clouds[p.j], voxel_size, min_fitness, seed,
                                              colored_icp=colored_icp, view_i=views[p.i],
                                              max_violation=max_violation)
-                    scores.update(_colour_check(views, [g], colour_factor, scores))
+                    # geometry alone can align floors and walls of views far apart, and the other pairs of a
+                    # sparse capture are poor company: its colours must agree as on clean data (generated
+                    # views 0.94-0.98; wrong FPFH alignments of 90-108-degree views measured 0.63-0.78)
+                    scores.update(_colour_check(views, [g], colour_factor, scores, prior_median=0.95))
                     if not g.failed or g.reason.startswith("colours disagree"):   # keep the reason reported
                         pairs[idx] = g
         seconds["fallbacks"] = time.perf_counter() - t
+        if photometric:
+            t = time.perf_counter()
+            near = [p for p in pairs if not p.failed and (p.j == p.i + 1 or (p.i, p.j) == (n - 1, 0))]
+            # all readings up to the sensor's 4 m: the colour term is not hurt by depth noise as ICP is
+            for p, (tr, kept) in zip(near, _map(lambda p: photometric_refine(views[p.i], views[p.j], p.transform),
+                                                near, workers)):
+                if kept:
+                    p.transform, p.method = tr, p.method + "-photometric"
+            seconds["photometric"] = time.perf_counter() - t
 
         # 4. pose graph on the largest connected set of views
         t = time.perf_counter()
@@ -291,7 +309,25 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                           colored_icp=colored_icp, max_violation=max_violation, icp_stages=icp_stages,
                           icp_backend=icp_backend, overlap_edges=overlap_edges, min_overlap=min_overlap,
                           workers=workers)
+        adjacent = [p for p in pairs if p.j == p.i + 1 or (circular and (p.i, p.j) == (n - 1, 0))]
+        lost_adjacent = sum(p.failed for p in adjacent)
+        sparse = lost_adjacent * 2 >= len(adjacent) >= 3
+        if any(r is None for r in raw) and sparse:
+            # most neighbours fail: a capture too sparse, not a foreign view (measured: 4 views 90 degrees apart)
+            step = f"; {n} views around a pile are about {360 // n} degrees apart" if circular else ""
+            warnings.append(f"{lost_adjacent} of {len(adjacent)} neighbouring view pairs could not be registered: "
+                            "the views are probably too far apart (SIFT matching needs less than about 45 degrees "
+                            f"between neighbours{step}); capture more views")
+        turns = [(p, float(np.degrees(np.arccos(np.clip((np.trace(p.transform[:3, :3]) - 1) / 2, -1, 1)))))
+                 for p in adjacent if not p.failed]
+        for p, deg in turns:
+            if deg > wide_angle_deg:
+                warnings.append(f"views {views[p.i].name or p.i} and {views[p.j].name or p.j} are {deg:.0f} degrees "
+                                "apart: registration of views more than about 45 degrees apart is unreliable "
+                                "(measured: 1-5 cm errors at 70-115 degrees); capture more views")
         for k in range(n):
+            if sparse:
+                break
             if raw[k] is None and any(p.reason.startswith("colours disagree") for p in pairs if k in (p.i, p.j)):
                 warnings.append(f"view {views[k].name or k} does not match the views it aligns to (their colours "
                                 "disagree): a view of another scene? It is left out")

@@ -10,8 +10,8 @@ from supportmap.datasets.types import View
 from supportmap.registration import fuse_map, register_pair, register_sequence
 from supportmap.registration.features import extract_features
 from supportmap.registration.metrics import ate_rmse, pose_errors, rotation_angle_deg, rpe
-from supportmap.registration.pairwise import free_space_violation, view_cloud
-from supportmap.registration.ransac import kabsch, kabsch_batch, ransac_rigid
+from supportmap.registration.pairwise import free_space_violation, geometric_score, view_cloud
+from supportmap.registration.ransac import kabsch, kabsch_batch, ransac_rigid, ransac_rigid_models
 
 
 def rigid(rotvec, t) -> np.ndarray:
@@ -93,6 +93,32 @@ def test_ransac_rejects_outliers():
     assert mask[good].mean() > 0.95 and mask[bad].mean() < 0.05
 
 
+def test_sequential_ransac_finds_the_weaker_true_consensus_under_a_repeated_texture():
+    rng = np.random.default_rng(4)
+    true = rigid([0.0, 0.6, 0.0], [0.3, 0.0, 0.1])
+    # a tiled floor: 30 matches agree on a motion one tile (1.5 m) off, only 15 on the true one
+    tile = true @ rigid([0.0, 0.0, 0.0], [1.5, 0.0, 0.0])
+    a, b = rng.uniform(-1, 1, size=(15, 3)), rng.uniform(-1, 1, size=(30, 3))
+    src = np.concatenate([a, b, rng.uniform(-1, 1, size=(20, 3))])
+    dst = np.concatenate([a @ true[:3, :3].T + true[:3, 3], b @ tile[:3, :3].T + tile[:3, 3],
+                          rng.uniform(-1, 1, size=(20, 3))])
+    models = ransac_rigid_models(src, dst, iterations=1000, threshold=0.01, seed=0, max_models=3, min_inliers=10)
+    assert len(models) >= 2
+    assert transform_error(models[0][0], tile)[1] < 1e-6 and models[0][1][15:45].all()
+    assert transform_error(models[1][0], true)[1] < 1e-6 and models[1][1][:15].all() and not models[1][1][15:].any()
+    # the first fit is returned even below min_inliers, for the caller to report
+    assert len(ransac_rigid_models(src[:15], dst[:15], 200, 0.01, min_inliers=20)) == 1
+
+
+def test_geometric_score_prefers_the_true_alignment(kitchen):
+    view = kitchen.views[0]
+    T = rigid(np.radians([3.0, -6.0, 2.0]), [0.08, -0.03, 0.05])
+    cloud = view_cloud(warp_view(view, T), 0.01)
+    wrong = T @ rigid([0.0, 0.0, 0.0], [1.5, 0.0, 0.0])
+    good, bad = geometric_score(view, cloud, T), geometric_score(view, cloud, wrong)
+    assert good > 0.5 and bad < 0.2, (good, bad)
+
+
 # ---------------------------------------------------------------- pairs
 
 def test_pair_recovers_known_transform_on_a_warped_real_frame(kitchen):
@@ -117,8 +143,12 @@ def test_tum_pair_relative_motion_matches_motion_capture(shared_data):
     est = np.linalg.inv(res.poses[0]) @ res.poses[1]
     truth = np.linalg.inv(seq.views[0].pose) @ seq.views[1].pose
     rot, trans = transform_error(est, truth)
-    # measured 0.97 deg / 4.3 mm; the target (0.3 deg) is not met yet, see the registration note
+    # measured 0.99 deg / 3.3 mm by ICP alone; the target (0.3 deg) needs the photometric refinement
     assert rot < 1.5 and trans < 0.01, (rot, trans)
+    res = register_sequence(seq.views, False, gravity=False, photometric=True)
+    assert res.pairs[0].method.endswith("photometric")
+    rot, trans = transform_error(np.linalg.inv(res.poses[0]) @ res.poses[1], truth)
+    assert rot < 0.45 and trans < 0.005, (rot, trans)  # measured 0.26 deg, 2.5 mm
 
 
 def test_pair_without_overlap_is_failed_and_view_reported(kitchen, shared_data):

@@ -43,3 +43,16 @@ def test_gravity_puts_the_table_normal_at_plus_z(ring):
     up = r @ np.array([0.0, 0.0, 1.0])
     assert np.degrees(np.arccos(np.clip(up[2], -1.0, 1.0))) < 2.0  # measured 0.22 deg
     assert np.allclose(res.gravity[:3, :3] @ res.gravity[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_views_far_apart_are_reported_not_silently_misplaced(ring):
+    seq, _ = ring
+    # four of the ten views, 70-110 degrees apart (a sparse capture around the pile)
+    views = [seq.views[k] for k in (0, 3, 5, 8)]
+    res = register_sequence(views, True)
+    assert any("degrees apart" in w and "capture more views" in w for w in res.warnings), res.warnings
+    # what is registered is near the truth; what is not is reported by name, never placed far off
+    rot, trans = pose_errors(res.poses, [v.pose for v in views])
+    assert len(rot) >= 2 and rot.max() < 2.0 and trans.max() < 0.05, (rot, trans)  # measured 0.6 deg, 3.2 cm
+    for k in res.failed_views:
+        assert any(views[k].name in w and "left out" in w for w in res.warnings)

@@ -1,9 +1,11 @@
 """Registration benchmark: supportmap's backends vs Open3D's RGB-D odometry and multiway-registration recipes.
 
-Runs on the first 12 and all 40 7-Scenes kitchen frames, the TUM fr1/xyz pair and
-(optionally) generated 10-view circular scenes, and prints markdown tables.
+Runs on the first 12 and all 40 7-Scenes kitchen frames, the TUM fr1/xyz pair,
+(optionally) generated 10-view circular scenes and the scenes of a generated data set
+(per-scene ATE), and prints markdown tables. Seconds are wall clock; CPU seconds
+(all threads) are given beside them, as wall time is inflated on a shared machine.
 
-    .venv/bin/python tools/bench_registration.py [--frames 12,40] [--colmap] [--synthetic 5]
+    .venv/bin/python tools/bench_registration.py [--frames 12,40] [--colmap] [--synthetic 5] [--scenes /tmp/D20]
 """
 
 from __future__ import annotations
@@ -83,16 +85,18 @@ def open3d_multiway(views, voxel: float = 0.05, seed: int = 0) -> list[np.ndarra
     return [np.asarray(nd.pose) for nd in graph.nodes]
 
 
-def row(name: str, poses, gt, seconds: float) -> str:
+def row(name: str, poses, gt, seconds: tuple[float, float]) -> str:
     rd, rt = rpe(poses, gt)
     lost = sum(p is None for p in poses)
-    return (f"| {name} | {100 * ate_rmse(poses, gt):.1f} | {rd:.2f} / {100 * rt:.1f} | {seconds:.2f} | {lost} |")
+    return (f"| {name} | {100 * ate_rmse(poses, gt):.1f} | {rd:.2f} / {100 * rt:.1f} | {seconds[0]:.2f} | "
+            f"{seconds[1]:.2f} | {lost} |")
 
 
 def timed(fn, *a, **kw):
-    t = time.perf_counter()
+    """fn(*a, **kw) and its (wall, CPU) seconds."""
+    t, c = time.perf_counter(), time.process_time()
     out = fn(*a, **kw)
-    return out, time.perf_counter() - t
+    return out, (time.perf_counter() - t, time.process_time() - c)
 
 
 def bench_kitchen(n: int, colmap: bool) -> None:
@@ -102,9 +106,11 @@ def bench_kitchen(n: int, colmap: bool) -> None:
     gt = [v.pose for v in views]
     register_sequence(views[:2], False)  # warm-up: first-call library initialisation is not registration time
     print(f"\n### 7-Scenes kitchen, first {n} frames\n")
-    print("| method | ATE cm | RPE deg / cm | seconds | lost views |\n|---|---|---|---|---|")
+    print("| method | ATE cm | RPE deg / cm | seconds | CPU seconds | lost views |\n|---|---|---|---|---|---|")
     ours, s_ours = timed(register_sequence, views, False)
-    print(row("supportmap sift-icp", ours.poses, gt, s_ours))
+    print(row("supportmap sift-icp (default)", ours.poses, gt, s_ours))
+    photo, s = timed(register_sequence, views, False, photometric=True)
+    print(row("supportmap sift-icp + photometric", photo.poses, gt, s))
     kiss, s = timed(register_sequence, views, False, "kiss-icp")
     print(row("supportmap kiss-icp", kiss.poses, gt, s))
     if colmap:
@@ -115,8 +121,8 @@ def bench_kitchen(n: int, colmap: bool) -> None:
     mw, s_mw = timed(open3d_multiway, views)
     print(row("Open3D multiway (FPFH+RANSAC, ICP, pose graph)", mw, gt, s_mw))
     print(f"\nratios theirs / sift-icp: odometry ATE {ate_rmse(odo, gt) / ate_rmse(ours.poses, gt):.1f}, "
-          f"time {s_odo / s_ours:.1f}; multiway ATE {ate_rmse(mw, gt) / ate_rmse(ours.poses, gt):.1f}, "
-          f"time {s_mw / s_ours:.1f}. sift-icp stages (s): "
+          f"CPU time {s_odo[1] / s_ours[1]:.1f}; multiway ATE {ate_rmse(mw, gt) / ate_rmse(ours.poses, gt):.1f}, "
+          f"CPU time {s_mw[1] / s_ours[1]:.1f}. sift-icp stages (wall s): "
           + ", ".join(f"{k} {v:.2f}" for k, v in ours.seconds.items()))
 
 
@@ -126,16 +132,18 @@ def bench_tum() -> None:
     seq = load_tum(DATA / "tum-fr1-xyz-pair")
     truth = np.linalg.inv(seq.views[0].pose) @ seq.views[1].pose
     print("\n### TUM fr1/xyz pair: relative motion vs motion capture\n")
-    print("| method | translation error mm | rotation error deg | seconds |\n|---|---|---|---|")
-    for name in ("sift-icp", "kiss-icp"):
-        res, s = timed(register_sequence, seq.views, False, name, gravity=False)
+    print("| method | translation error mm | rotation error deg | seconds | CPU seconds |\n|---|---|---|---|---|")
+    for label, name, kw in (("sift-icp (default)", "sift-icp", {}), ("sift-icp + photometric", "sift-icp",
+                                                                      {"photometric": True}),
+                            ("kiss-icp", "kiss-icp", {})):
+        res, s = timed(register_sequence, seq.views, False, name, gravity=False, **kw)
         e = np.linalg.inv(truth) @ (np.linalg.inv(res.poses[0]) @ res.poses[1])
-        print(f"| supportmap {name} | {1000 * np.linalg.norm(e[:3, 3]):.1f} | "
-              f"{rotation_angle_deg(e[:3, :3]):.2f} | {s:.2f} |")
+        print(f"| supportmap {label} | {1000 * np.linalg.norm(e[:3, 3]):.1f} | "
+              f"{rotation_angle_deg(e[:3, :3]):.2f} | {s[0]:.2f} | {s[1]:.2f} |")
     odo, s = timed(open3d_odometry, seq.views)
     e = np.linalg.inv(truth) @ odo[1]
     print(f"| Open3D RGB-D odometry (hybrid) | {1000 * np.linalg.norm(e[:3, 3]):.1f} | "
-          f"{rotation_angle_deg(e[:3, :3]):.2f} | {s:.2f} |")
+          f"{rotation_angle_deg(e[:3, :3]):.2f} | {s[0]:.2f} | {s[1]:.2f} |")
 
 
 def bench_synthetic(n_scenes: int, n_views: int = 10) -> None:
@@ -143,7 +151,8 @@ def bench_synthetic(n_scenes: int, n_views: int = 10) -> None:
     from supportmap.datasets.synthetic import generate_sequence
 
     print(f"\n### Synthetic circular scenes ({n_scenes} scenes x {n_views} views)\n")
-    print("| backend | median rot deg | median trans mm | scenes with no view lost | mean seconds |\n|---|---|---|---|---|")
+    print("| backend | median rot deg | median trans mm | scenes with no view lost | mean seconds | "
+          "mean CPU seconds |\n|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         seqs = [read_sequence(generate_sequence(Path(tmp) / f"s{k}", seed=100 + k, n_views=n_views))
                 for k in range(n_scenes)]
@@ -157,7 +166,27 @@ def bench_synthetic(n_scenes: int, n_views: int = 10) -> None:
                 complete += not res.failed_views
                 secs.append(s)
             print(f"| {name} | {np.median(rots):.2f} | {1000 * np.median(trans):.1f} | "
-                  f"{100 * complete / n_scenes:.0f} % | {np.mean(secs):.2f} |")
+                  f"{100 * complete / n_scenes:.0f} % | {np.mean([w for w, _ in secs]):.2f} | "
+                  f"{np.mean([c for _, c in secs]):.2f} |")
+
+
+def bench_scenes(root: Path) -> None:
+    """Per-scene ATE, lost views and times over every native scene folder under ``root``."""
+    from supportmap.datasets.native import read_sequence
+
+    print(f"\n### Scenes under {root}\n")
+    print("| scene | views | ATE mm | max rotation error deg | lost views | seconds | CPU seconds |\n"
+          "|---|---|---|---|---|---|---|")
+    ates = []
+    for d in sorted(p for p in root.iterdir() if (p / "camera.json").exists()):
+        seq = read_sequence(d)
+        res, s = timed(register_sequence, seq.views, seq.circular)
+        gt = [v.pose for v in seq.views]
+        r, _ = pose_errors(res.poses, gt)
+        ates.append(ate_rmse(res.poses, gt))
+        print(f"| {d.name} | {len(seq.views)} | {1000 * ates[-1]:.1f} | {r.max():.2f} | {res.failed_views} | "
+              f"{s[0]:.2f} | {s[1]:.2f} |")
+    print(f"\nmedian ATE {1000 * np.median(ates):.1f} mm, max {1000 * np.max(ates):.1f} mm over {len(ates)} scenes")
 
 
 def main() -> None:
@@ -165,6 +194,7 @@ def main() -> None:
     ap.add_argument("--frames", default="12,40", help="comma-separated numbers of 7-Scenes frames")
     ap.add_argument("--colmap", action="store_true", help="also run the pycolmap backend (slow)")
     ap.add_argument("--synthetic", type=int, default=0, help="number of generated 10-view scenes")
+    ap.add_argument("--scenes", type=Path, default=None, help="a folder of native scenes: per-scene ATE")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     for n in (int(x) for x in args.frames.split(",") if x):
@@ -172,6 +202,8 @@ def main() -> None:
     bench_tum()
     if args.synthetic:
         bench_synthetic(args.synthetic)
+    if args.scenes is not None:
+        bench_scenes(args.scenes)
 
 
 if __name__ == "__main__":
