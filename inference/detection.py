@@ -7,11 +7,19 @@ the inliers are dropped, fewer than TH_INLIERS inliers means "not found",
 connected blobs farther than TH_DISTANCE pixels from the blob with the most
 inliers are dropped, and the rest is merged. The template with the most
 inliers wins.
+
+Beyond the thesis, a colour cue takes over when SIFT finds too few inliers (small,
+weakly textured props): the segment whose HSV histogram is closest to the templates'
+(Bhattacharyya coefficient at least TH_COLOUR) is the target, merged with touching
+segments that pass too. Such a detection scores its colour similarity (under 1), so a
+SIFT detection (score = inliers >= TH_INLIERS) always ranks above it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,7 +42,8 @@ class Detection:
     mask: np.ndarray | None = None  # HxW bool, the merged target region
     inliers: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # kept inlier pixels (u, v) in the view
     template_index: int = -1
-    score: float = 0.0  # number of kept inliers
+    score: float = 0.0  # number of kept inliers (SIFT), or the colour similarity in [0, 1] (colour cue)
+    cue: str = "sift"  # "sift" (Procedure 1) or "colour" (the histogram cue)
 
 
 def load_templates(seq: Sequence, obj_id: int) -> list[np.ndarray]:
@@ -69,6 +78,32 @@ def sift_features(image: np.ndarray, n_features: int = 0, contrast: float = 0.04
     if upscale != 1.0:
         pts = (pts + 0.5) / upscale - 0.5
     return pts, desc.astype(np.float32)
+
+
+_FEATURE_CACHE: OrderedDict = OrderedDict()
+_FEATURE_CACHE_SIZE = 64  # a few views and their objects' templates
+
+
+def _memo(image: np.ndarray, params: tuple, compute):
+    """``compute(image)`` remembered by the image's content and ``params`` (a small LRU cache)."""
+    img = np.ascontiguousarray(image)
+    key = (hashlib.blake2b(img.data, digest_size=16).digest(), img.shape, params)
+    hit = _FEATURE_CACHE.get(key)
+    if hit is not None:
+        _FEATURE_CACHE.move_to_end(key)
+        return hit
+    out = compute(img)
+    _FEATURE_CACHE[key] = out
+    if len(_FEATURE_CACHE) > _FEATURE_CACHE_SIZE:
+        _FEATURE_CACHE.popitem(last=False)
+    return out
+
+
+def cached_features(image: np.ndarray, contrast: float = 0.04, upscale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """sift_features of ``image``, remembered by content: every template of every object is
+    matched against the same view, and every template against many views."""
+    return _memo(image, ("sift", float(contrast), float(upscale)),
+                 lambda img: sift_features(img, contrast=contrast, upscale=upscale))
 
 
 def match_template(t_pts: np.ndarray, t_desc: np.ndarray, v_pts: np.ndarray, v_desc: np.ndarray,
@@ -178,24 +213,105 @@ def merge_inlier_segments(labels: np.ndarray, inliers: np.ndarray, th_contri: fl
     return Detection(True, regions, mask, final, -1, float(final.shape[0]))
 
 
+# ---------------------------------------------------------------- the colour cue
+
+COLOUR_BINS = (36, 16, 8)  # hue x saturation x value; finer than 18 x 8 x 1, which confuses absent
+# objects of a similar hue with present ones (tools/bench_detection.py on generated scenes)
+
+
+def _colour_bins(image: np.ndarray, bins: tuple[int, int, int] = COLOUR_BINS) -> np.ndarray:
+    """The HSV histogram bin of every pixel of an RGB image (HxW int32)."""
+    hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV).astype(np.int32)
+    nh, ns, nv = bins
+    h = np.minimum(hsv[..., 0] * nh // 180, nh - 1)
+    return (h * ns + hsv[..., 1] * ns // 256) * nv + hsv[..., 2] * nv // 256
+
+
+def colour_histogram(image: np.ndarray, mask: np.ndarray | None = None,
+                     bins: tuple[int, int, int] = COLOUR_BINS) -> np.ndarray:
+    """Normalised HSV histogram of the pixels of ``image`` under ``mask`` (default: its non-black pixels)."""
+    if mask is None:
+        mask = _gray(image) > 0
+    hist = np.bincount(_colour_bins(image, bins)[mask], minlength=int(np.prod(bins))).astype(np.float64)
+    return hist / max(hist.sum(), 1.0)
+
+
+def region_histograms(image: np.ndarray, labels: np.ndarray,
+                      bins: tuple[int, int, int] = COLOUR_BINS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(region ids, pixel counts, R x B normalised HSV histograms) of the labelled regions of ``image``."""
+    nb = int(np.prod(bins))
+    sel = labels > 0
+    ids, inv = np.unique(labels[sel], return_inverse=True)
+    pixel_bins = _memo(image, ("bins", tuple(bins)), lambda img: _colour_bins(img, bins))
+    flat = inv.ravel() * nb + pixel_bins[sel]
+    hist = np.bincount(flat, minlength=ids.size * nb).reshape(ids.size, nb).astype(np.float64)
+    counts = hist.sum(1)
+    return ids, counts.astype(np.int64), hist / np.maximum(counts, 1.0)[:, None]
+
+
+def effective_colours(hist: np.ndarray) -> float:
+    """exp(entropy) of a normalised histogram: the number of equally filled bins it amounts to."""
+    p = hist[hist > 0]
+    return float(np.exp(-np.sum(p * np.log(p))))
+
+
+def colour_detection(view: View, labels: np.ndarray, templates: list[np.ndarray], th_colour: float = 0.6,
+                     min_pixels: int = 30, max_share: float = 0.25, min_valid: float = 0.5,
+                     max_colours: float = 100.0, bins: tuple[int, int, int] = COLOUR_BINS) -> Detection:
+    """The colour cue: the segment most similar in HSV histogram to a template, with its touching look-alikes.
+
+    Similarity is the Bhattacharyya coefficient sum(sqrt(p q)) (1 = same histogram); a segment
+    needs at least ``th_colour`` (measured: present props >= 0.59, absent ones mostly < 0.53),
+    ``min_pixels`` pixels, under ``max_share`` of the view (not a floor, wall or table top) and a
+    depth reading on ``min_valid`` of its pixels. Look-alike segments (score >= ``th_colour``)
+    connected to the best one are merged into it, as Procedure 1 merges segments. Only
+    templates of a few dominant colours speak (``max_colours`` effective bins; measured:
+    generated props 7-21, multi-coloured noise textures 560-1020): colour says nothing
+    about an object printed in every colour.
+    """
+    tpl = [colour_histogram(t, bins=bins) for t in templates]
+    speaks = [i for i, h in enumerate(tpl) if effective_colours(h) <= max_colours]
+    ids, counts, hist = region_histograms(view.color, labels, bins)
+    if ids.size == 0 or not speaks:
+        return Detection(False, cue="colour")
+    tpl = np.stack([tpl[i] for i in speaks])
+    sim = np.sqrt(hist) @ np.sqrt(tpl).T  # R x T Bhattacharyya coefficients
+    best_t = np.argmax(sim, axis=1)
+    score = sim[np.arange(ids.size), best_t]
+    valid = np.bincount(np.searchsorted(ids, labels[(labels > 0) & view.valid]), minlength=ids.size)
+    ok = (counts >= min_pixels) & (counts < max_share * labels.size) & (valid >= min_valid * counts)
+    score = np.where(ok, score, 0.0)
+    b = int(np.argmax(score))
+    if score[b] < th_colour:
+        return Detection(False, score=0.0, cue="colour")
+    look_alike = ids[score >= th_colour]
+    _, cc = cv2.connectedComponents(np.isin(labels, look_alike).astype(np.uint8), connectivity=8)
+    mask = np.isin(cc, np.unique(cc[labels == ids[b]]))
+    regions = sorted(int(r) for r in np.unique(labels[mask]) if r > 0)
+    return Detection(True, regions, mask, np.zeros((0, 2)), speaks[int(best_t[b])], float(score[b]), cue="colour")
+
+
 def detect_target(view: View, labels: np.ndarray, templates: list[np.ndarray], th_contri: float = 0.1,
                   th_inliers: int = 7, th_distance: float = 100.0, *, ratio: float = 0.85,
                   geometry: str = "homography", ransac_px: float = 5.0, contrast: float = 0.01,
-                  upscale: float = 2.0, min_cover: float = 0.3, seed: int = 0) -> Detection:
+                  upscale: float = 2.0, min_cover: float = 0.3, colour: bool = True, th_colour: float = 0.6,
+                  seed: int = 0) -> Detection:
     """Detect the object of ``templates`` in ``view`` over the segmentation ``labels`` (Procedure 1).
 
     Every template is tried; the one whose merged region keeps the most inliers wins.
     ``th_distance`` is in pixels of the view; ``min_cover`` > 0 adds the footprint check of
     merge_inlier_segments (0 = Procedure 1 alone). ``ratio``, ``contrast`` and ``upscale``
     (SIFT on weakly textured, small props) were measured on generated scenes with
-    tools/bench_segmentation.py --detection; the thesis used dense SIFT.
+    tools/bench_segmentation.py --detection; the thesis used dense SIFT. When no template
+    keeps ``th_inliers`` inliers and ``colour`` is on, the colour cue decides (colour_detection
+    with ``th_colour``).
     """
     if labels.shape != view.shape:
         raise DataFormatError(view.name or "view", f"labels {labels.shape} do not match the view {view.shape}")
-    v_pts, v_desc = sift_features(view.color, contrast=contrast, upscale=upscale)
+    v_pts, v_desc = cached_features(view.color, contrast=contrast, upscale=upscale)
     best = Detection(False)
     for i, tpl in enumerate(templates):
-        t_pts, t_desc = sift_features(tpl, contrast=contrast)
+        t_pts, t_desc = cached_features(tpl, contrast=contrast)
         inl, hom = match_template(t_pts, t_desc, v_pts, v_desc, ratio=ratio, geometry=geometry,
                                   ransac_px=ransac_px, seed=seed)
         foot = None
@@ -208,4 +324,8 @@ def detect_target(view: View, labels: np.ndarray, templates: list[np.ndarray], t
         det.template_index = i
         if (det.found, det.score) > (best.found, best.score):
             best = det
+    if not best.found and colour:
+        det = colour_detection(view, labels, templates, th_colour)
+        if det.found:
+            return det
     return best
