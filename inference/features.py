@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from supportmap.inference.regions import Region
+from supportmap.inference.regions import Region, sorted_percentile, sorted_quantile
 
 FLOOR = 0
 
@@ -39,11 +39,15 @@ def _side_distance(border: np.ndarray, band: np.ndarray, k: int, max_points: int
     if len(border) > max_points:
         border = border[np.linspace(0, len(border) - 1, max_points).astype(np.int64)]
     k = min(k, len(band))
-    _, idx = cKDTree(band).query(border, k=k)
+    _, idx = cKDTree(band, balanced_tree=False, compact_nodes=False).query(border, k=k)  # faster build
     nb = band[idx.reshape(len(border), k)]
     centre = nb.mean(axis=1, keepdims=True)
-    _, s, vt = np.linalg.svd(nb - centre)
-    normal = vt[:, 2]
+    # plane of the neighbours: the scatter's eigenvector of the smallest eigenvalue (= the SVD's last
+    # right singular vector, singular values = sqrt(eigenvalues)); batched 3x3 eigh is the cheaper route
+    q = nb - centre
+    ev, vec = np.linalg.eigh(q.transpose(0, 2, 1) @ q)
+    normal = vec[:, :, 0]
+    s = np.sqrt(np.maximum(ev[:, ::-1], 0.0))
     dist = np.abs(((border - centre[:, 0]) * normal).sum(axis=1))
     # a line of neighbours fixes no plane: fall back to the point distance
     line = s[:, 1] < 0.05 * np.maximum(s[:, 0], 1e-12)
@@ -64,10 +68,13 @@ def boundary_distance(a: Region, b: Region, *, quantile: float = 0.25, k: int = 
         return None
     d = []
     for r, o in ((a, b), (b, a)):
-        border, band = r.border.get(o.id), o.band.get(r.id)
-        if border is None or band is None or len(border) == 0 or len(band) < 3:
-            continue
-        d.append(np.quantile(_side_distance(border, band, k, max_points), quantile))
+        key = ("side", o.id, quantile, k, max_points)  # one side's value serves a-b and b-a alike
+        if key not in r.extra:
+            border, band = r.border.get(o.id), o.band.get(r.id)
+            r.extra[key] = None if border is None or band is None or len(border) == 0 or len(band) < 3 else \
+                float(sorted_quantile(np.sort(_side_distance(border, band, k, max_points)), quantile))
+        if r.extra[key] is not None:
+            d.append(r.extra[key])
     return float(np.mean(d)) if d else None
 
 
@@ -90,26 +97,50 @@ def _inside_hull(eq: np.ndarray, pts: np.ndarray, tol: float = 1e-9) -> np.ndarr
     return (pts @ eq[:, :-1].T + eq[:, -1]).max(axis=1) <= tol
 
 
-def _aabb(r: Region) -> tuple[list[float], list[float]]:
-    """Axis-aligned bounding box of the region's points as plain floats (cached)."""
-    if "aabb" not in r.extra:
-        r.extra["aabb"] = (r.points.min(axis=0).tolist(), r.points.max(axis=0).tolist()) if len(r.points) else \
-            ([np.inf] * 3, [-np.inf] * 3)
-    return r.extra["aabb"]
+def _share_inside(eq: np.ndarray, pts: np.ndarray) -> float:
+    """Share of ``pts`` inside the convex hull with facet equations ``eq``."""
+    return float(np.count_nonzero(_inside_hull(eq, pts))) / len(pts) if len(pts) else 0.0
+
+
+def _aabb(r: Region) -> tuple[float, ...]:
+    """Axis-aligned bounding box of the region's points, (x0, y0, z0, x1, y1, z1) as plain floats (cached)."""
+    box = r.extra.get("aabb")
+    if box is None:
+        box = r.extra["aabb"] = tuple(np.concatenate([r.points.min(axis=0), r.points.max(axis=0)]).tolist()) \
+            if len(r.points) else (np.inf,) * 3 + (-np.inf,) * 3
+    return box
 
 
 def _boxes_apart(a: Region, b: Region, dims: int, pad: float = 0.0) -> bool:
     """True when the bounding boxes of a and b (first ``dims`` axes, grown by ``pad``) do not meet."""
-    (alo, ahi), (blo, bhi) = _aabb(a), _aabb(b)
-    return any(alo[k] - pad > bhi[k] or blo[k] - pad > ahi[k] for k in range(dims))
+    ba, bb = _aabb(a), _aabb(b)
+    for k in range(dims):
+        if ba[k] - pad > bb[k + 3] or bb[k] - pad > ba[k + 3]:
+            return True
+    return False
+
+
+def _hull_box(r: Region) -> tuple[np.ndarray, np.ndarray] | None:
+    """Box of the points the region's 3D hull is built on, grown by 1 um (cached); None when too few."""
+    if "hull_box" not in r.extra:
+        p = r.hull_points
+        r.extra["hull_box"] = (p.min(axis=0) - 1e-6, p.max(axis=0) + 1e-6) if len(p) >= 5 else None
+    return r.extra["hull_box"]
 
 
 def containment(a: Region, b: Region, *, max_points: int = 500) -> float:
     """f_cnt (eq. 2.4): fraction of a's points inside the 3D convex hull of b (on <= max_points of a)."""
-    if len(a.points) == 0 or _boxes_apart(a, b, 3) or b.hull is None:
-        return 0.0
-    pts = a.points[:: max(1, len(a.points) // max_points)]
-    return float(_inside_hull(b.hull.equations, pts).mean())
+    key = ("cnt", b.id, max_points)
+    if key not in a.extra:
+        a.extra[key] = 0.0
+        box = _hull_box(b)
+        if len(a.points) and box is not None and not _boxes_apart(a, b, 3):
+            # only a's points within the box of b's hull points can be inside the hull: none, no hull needed
+            pts = a.points[:: max(1, len(a.points) // max_points)]
+            near = pts[np.all((pts >= box[0]) & (pts <= box[1]), axis=1)]
+            if len(near) and b.hull is not None:
+                a.extra[key] = float(np.count_nonzero(_inside_hull(b.hull.equations, near))) / len(pts)
+    return a.extra[key]
 
 
 def is_stable(a: Region, *, margin: float = 0.015, sweep: bool = True) -> bool:
@@ -166,21 +197,20 @@ def _hull_xy(r: Region) -> np.ndarray | None:
     """Facet equations of the region's horizontal footprint (2D convex hull), cached."""
     if "hull_xy" not in r.extra:
         try:
-            eq = ConvexHull(r.points[:: max(1, len(r.points) // 500), :2]).equations
+            r.extra["hull_xy"] = ConvexHull(r.points[:: max(1, len(r.points) // 500), :2]).equations
         except (QhullError, ValueError):
-            eq = None
-        r.extra["hull_xy"] = eq
+            r.extra["hull_xy"] = None
     return r.extra["hull_xy"]
 
 
 def horizontal_overlap(a: Region, b: Region, *, max_points: int = 500) -> float:
     """Fraction of a's points whose horizontal projection falls in b's footprint (2D hull)."""
-    if _boxes_apart(a, b, 2):
-        return 0.0
-    eq = _hull_xy(b)
-    if eq is None:
-        return 0.0
-    return float(_inside_hull(eq, a.points[:: max(1, len(a.points) // max_points), :2]).mean())
+    key = ("ovl", b.id, max_points)
+    if key not in a.extra:
+        hull = None if _boxes_apart(a, b, 2) else _hull_xy(b)
+        a.extra[key] = 0.0 if hull is None else \
+            _share_inside(hull, a.points[:: max(1, len(a.points) // max_points), :2])
+    return a.extra[key]
 
 
 def height_difference(a: Region, b: Region) -> float:
@@ -201,11 +231,14 @@ def vertical_gap(a: Region, b: Region, *, reach: float = 0.03, max_points: int =
     else:
         tree = a.extra.get("kd_xy")
         if tree is None:
-            tree = a.extra["kd_xy"] = cKDTree(a.points[:, :2])
+            tree = a.extra["kd_xy"] = cKDTree(a.points[:, :2], balanced_tree=False, compact_nodes=False)
         pts = b.points[:: max(1, len(b.points) // max_points)]
+        box = _aabb(a)  # only b's points within reach of a's box can be within reach of a point of a
+        pts = pts[(pts[:, 0] >= box[0] - reach) & (pts[:, 0] <= box[3] + reach)
+                  & (pts[:, 1] >= box[1] - reach) & (pts[:, 1] <= box[4] + reach)]
         dist, _ = tree.query(pts[:, :2], k=1, distance_upper_bound=reach)
         near = pts[np.isfinite(dist), 2]
-        top = min(np.percentile(near, 95), b.body_top) if len(near) >= 3 else b.z_max
+        top = min(float(sorted_percentile(np.sort(near), 95.0)), b.body_top) if len(near) >= 3 else b.z_max
     a.extra[key] = gap = float(a.z_min - top)
     return gap
 

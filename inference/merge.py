@@ -30,56 +30,94 @@ def _lab(color: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(color.astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
 
 
+def pixel_channels(pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, color: np.ndarray) -> dict:
+    """Per-pixel inputs of ``pair_features`` that do not change while segments merge (computed once)."""
+    okf = ok.ravel()
+    lab = _lab(color)
+    ch = {"okf": okf.astype(np.float64)}
+    for i, c in enumerate("xyz"):  # float64 weights: bincount would convert them on every call
+        p = pts[..., i].ravel()
+        ch["p" + c] = (p * okf).astype(np.float64)
+        ch["q" + c] = ((p ** 2) * okf).astype(np.float64)
+        ch["n" + c] = normals[..., i].ravel().astype(np.float64)
+        ch["c" + c] = lab[..., i].ravel().astype(np.float64)
+    ch["lab"] = lab
+    # contiguous flat planes x, y, z, n_x, n_y, n_z, L, a, b for the boundary gathers
+    ch["planes"] = [np.ascontiguousarray(a[..., i]).ravel() for a in (pts, normals, lab) for i in range(3)]
+    return ch
+
+
+SUM_CHANNELS = ("okf", "px", "py", "pz", "qx", "qy", "qz", "nx", "ny", "nz", "cx", "cy", "cz")
+
+
+def region_sums(seg: np.ndarray, channels: dict) -> np.ndarray:
+    """Per-segment pixel count and sums of the ``SUM_CHANNELS`` of ``pixel_channels`` (k x 14)."""
+    flat = seg.ravel().astype(np.intp)
+    k = int(seg.max()) + 1
+    return np.stack([np.bincount(flat, minlength=k).astype(np.float64)]
+                    + [np.bincount(flat, weights=channels[c], minlength=k) for c in SUM_CHANNELS], axis=1)
+
+
+def merged_sums(sums: np.ndarray, roots: np.ndarray, k: int) -> np.ndarray:
+    """``region_sums`` after merging: segment i joined ``roots[i]``; k = new largest label + 1."""
+    return np.stack([np.bincount(roots, weights=sums[:, c], minlength=k)[:k] for c in range(sums.shape[1])], 1)
+
+
 def pair_features(seg: np.ndarray, pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, color: np.ndarray,
-                  n_planes: int, offset: int = 2) -> tuple[np.ndarray, np.ndarray]:
+                  n_planes: int, offset: int = 2, channels: dict | None = None,
+                  sums: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Adjacent segment pairs (P x 2, a < b) and their boundary features (P x len(FEATURES)).
 
     Features pair pixels straddling the boundary ``offset`` pixels deep on each side:
     depth jump, convexity (n_q - n_p) . d / |d|, colour difference; plus region-level
     colour, normal, coplanarity and size terms. Segments 1..``n_planes`` are planes.
+    ``channels``: ``pixel_channels`` of the same grid, to reuse over merge rounds; ``sums``: the
+    segments' ``region_sums`` (after a merge, ``merged_sums`` of the previous ones).
     """
     h, w = seg.shape
     k = int(seg.max()) + 1
-    lab = _lab(color)
+    ch = pixel_channels(pts, normals, ok, color) if channels is None else channels
     z = pts[..., 2]
-    flat = seg.ravel()
-    # region statistics by bincount
-    area = np.bincount(flat, minlength=k).astype(np.float64)
-    okf = ok.ravel()
-    cnt_n = np.bincount(flat, weights=okf, minlength=k)
-    sum_p = np.stack([np.bincount(flat, weights=pts[..., i].ravel() * okf, minlength=k) for i in range(3)], 1)
-    sum_n = np.stack([np.bincount(flat, weights=normals[..., i].ravel(), minlength=k) for i in range(3)], 1)
-    sum_c = np.stack([np.bincount(flat, weights=lab[..., i].ravel(), minlength=k) for i in range(3)], 1)
+    flat = seg.ravel().astype(np.intp)
+
+    sums = region_sums(seg, ch) if sums is None else sums
+    # region statistics from the per-segment sums (SUM_CHANNELS order, pixel count first)
+    area, cnt_n = sums[:, 0], sums[:, 1]
+    sum_p, sum_q, sum_n, sum_c = sums[:, 2:5], sums[:, 5:8], sums[:, 8:11], sums[:, 11:14]
     cen = sum_p / np.maximum(cnt_n, 1)[:, None]
     mn = sum_n / np.maximum(np.linalg.norm(sum_n, axis=1), 1e-9)[:, None]
     mc = sum_c / np.maximum(area, 1)[:, None]
-    rad = np.sqrt(np.maximum(np.stack([np.bincount(flat, weights=(pts[..., i].ravel() ** 2) * okf, minlength=k)
-                                       for i in range(3)], 1).sum(1) / np.maximum(cnt_n, 1) - (cen ** 2).sum(1), 0))
+    rad = np.sqrt(np.maximum(sum_q.sum(1) / np.maximum(cnt_n, 1) - (cen ** 2).sum(1), 0))
 
+    planes = ch["planes"]
+    okf = ch["okf"] > 0
     keys, jump, conc, dcol, zb = [], [], [], [], []
     perim = np.zeros(k)
     for dv, du in ((0, 1), (1, 0)):
         a = seg[: h - dv, : w - du]
         b = seg[dv:, du:]
         diff = a != b
-        np.add.at(perim, a[diff], 1)
-        np.add.at(perim, b[diff], 1)
+        perim += np.bincount(a[diff], minlength=k) + np.bincount(b[diff], minlength=k)
         m = diff & (a > 0) & (b > 0)
         vv, uu = np.nonzero(m)
         # straddling pixels offset deep on each side, clipped to the image
         pv, pu = np.clip(vv - dv * (offset - 1), 0, h - 1), np.clip(uu - du * (offset - 1), 0, w - 1)
         qv, qu = np.clip(vv + dv * offset, 0, h - 1), np.clip(uu + du * offset, 0, w - 1)
         sa, sb = a[vv, uu], b[vv, uu]
-        good = (seg[pv, pu] == sa) & (seg[qv, qu] == sb) & ok[pv, pu] & ok[qv, qu]
-        xp, xq = pts[pv, pu], pts[qv, qu]
-        d = xq - xp
-        c = np.sum((normals[qv, qu] - normals[pv, pu]) * d, axis=1) / np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-        zz = np.maximum(np.maximum(xp[:, 2], xq[:, 2]), 1e-3)
+        ip, iq = pv * w + pu, qv * w + qu  # flat indices into the channel planes (1-D gathers are cheaper)
+        good = (flat[ip] == sa) & (flat[iq] == sb) & okf[ip] & okf[iq]
+        P, Q = [c[ip] for c in planes[:3]], [c[iq] for c in planes[:3]]
+        dx, dy, dz = Q[0] - P[0], Q[1] - P[1], Q[2] - P[2]
+        nq, np_ = [c[iq] for c in planes[3:6]], [c[ip] for c in planes[3:6]]
+        c = ((nq[0] - np_[0]) * dx + (nq[1] - np_[1]) * dy + (nq[2] - np_[2]) * dz) \
+            / np.maximum(np.sqrt(dx * dx + dy * dy + dz * dz), 1e-9)
+        zz = np.maximum(np.maximum(P[2], Q[2]), 1e-3)
         lo, hi = np.minimum(sa, sb), np.maximum(sa, sb)
         keys.append(lo.astype(np.int64) * k + hi)
-        jump.append(np.where(good, np.minimum(np.abs(xq[:, 2] - xp[:, 2]) / zz, 0.2), np.nan))
+        jump.append(np.where(good, np.minimum(np.abs(Q[2] - P[2]) / zz, 0.2), np.nan))
         conc.append(np.where(good, c, np.nan))
-        dcol.append(np.linalg.norm(lab[pv, pu] - lab[qv, qu], axis=1))
+        la = [c[ip] - c[iq] for c in planes[6:]]
+        dcol.append(np.sqrt(la[0] * la[0] + la[1] * la[1] + la[2] * la[2]))
         zb.append(z[vv, uu])
     if not keys or sum(x.size for x in keys) == 0:
         return np.zeros((0, 2), np.int64), np.zeros((0, len(FEATURES)))
@@ -225,22 +263,32 @@ def merge_pairs(seg: np.ndarray, pairs: np.ndarray, prob: np.ndarray, threshold:
     A merge is refused when it would join two segments whose own pair is below
     ``cannot`` (stops chains such as table - leg - floor from fusing two objects).
     """
-    k = int(seg.max()) + 1
+    return merge_roots(int(seg.max()) + 1, pairs, prob, threshold, cannot)[seg]
+
+
+def merge_roots(k: int, pairs: np.ndarray, prob: np.ndarray, threshold: float, cannot: float = 0.05) -> np.ndarray:
+    """The union-find of ``merge_pairs`` over labels 0..k-1: each label's new label (its component's smallest)."""
     parent = np.arange(k)
     sel = prob > threshold
     order = np.argsort(-prob[sel], kind="stable")
-    forbid = pairs[prob < cannot]
-    for a, b in pairs[sel][order]:  # loop over candidate merges (tens), not pixels
+    # for every current root, the roots it must never join (a forbidden pair links their components)
+    banned: dict[int, set[int]] = {}
+    for x, y in pairs[prob < cannot].tolist():
+        banned.setdefault(x, set()).add(y)
+        banned.setdefault(y, set()).add(x)
+    for a, b in pairs[sel][order].tolist():  # loop over candidate merges (tens), not pixels
         ra, rb = _root(parent, a), _root(parent, b)
-        if ra == rb:
+        if ra == rb or rb in banned.get(ra, ()):
             continue
-        if forbid.size:
-            roots = _roots(parent)
-            fa, fb = roots[forbid[:, 0]], roots[forbid[:, 1]]
-            if np.any(((fa == ra) & (fb == rb)) | ((fa == rb) & (fb == ra))):
-                continue
-        parent[max(ra, rb)] = min(ra, rb)
-    return _roots(parent)[seg]
+        keep, gone = min(ra, rb), max(ra, rb)
+        parent[gone] = keep
+        moved = banned.pop(gone, set())
+        for r in moved:  # gone's partners now ban keep instead
+            banned[r].discard(gone)
+            banned[r].add(keep)
+        if moved:
+            banned.setdefault(keep, set()).update(moved)
+    return _roots(parent)
 
 
 def _roots(parent: np.ndarray) -> np.ndarray:

@@ -10,7 +10,10 @@ and the baseline, the lowest points (f_stab, eq. 2.5).
 from __future__ import annotations
 
 import logging
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from functools import partial
 
 import cv2
 import numpy as np
@@ -39,8 +42,8 @@ class Region:
     radius: float  # circumscribing sphere radius about the centroid
     perimeter: int  # number of visible boundary pixels, perim(i) of eq. 2.3
     boundary_length: dict[int, int]  # L(i, j): boundary pixels of i touching region j
-    border: dict[int, np.ndarray]  # 3D points of i's boundary pixels touching j
-    band: dict[int, np.ndarray]  # 3D points of i within a few pixels of the boundary with j
+    border: Mapping[int, np.ndarray]  # 3D points of i's boundary pixels touching j (computed on access)
+    band: Mapping[int, np.ndarray]  # 3D points of i within a few pixels of the boundary with j (idem)
     baseline: np.ndarray  # Kx3 lowest points
     z_min: float
     z_max: float
@@ -58,16 +61,23 @@ class Region:
     def hull(self) -> ConvexHull | None:
         """3D convex hull of the body points (of at most 500 of them), None when degenerate; computed once."""
         if "hull" not in self.extra:
-            pts = self.points[self.points[:, 2] <= self.body_top] if len(self.points) else self.points
-            self.extra["hull"] = _hull(pts[:: max(1, len(pts) // 500)])
+            self.extra["hull"] = _hull(self.hull_points)
         return self.extra["hull"]
+
+    @property
+    def hull_points(self) -> np.ndarray:
+        """The body points (at most about 500, evenly thinned) the 3D hull is built on; computed once."""
+        if "hull_points" not in self.extra:
+            pts = self.points[self.points[:, 2] <= self.body_top] if len(self.points) else self.points
+            self.extra["hull_points"] = pts[:: max(1, len(pts) // 500)]
+        return self.extra["hull_points"]
 
     @property
     def body_top(self) -> float:
         """Top of the region's body: its 95th height percentile plus 2 cm (FRINGE_TOP); higher points
         are a fringe of the objects resting on it that segmentation left in the region."""
         if "body_top" not in self.extra:
-            self.extra["body_top"] = float(np.percentile(self.points[:, 2], 95)) + FRINGE_TOP \
+            self.extra["body_top"] = float(sorted_percentile(np.sort(self.points[:, 2]), 95.0)) + FRINGE_TOP \
                 if len(self.points) else np.inf
         return self.extra["body_top"]
 
@@ -175,41 +185,55 @@ def compute_regions(view: View, labels: np.ndarray, up: np.ndarray | None = None
 
     def world(p: np.ndarray) -> np.ndarray:  # gravity-frame points of flat pixels, back-projected on demand
         zz = z[p].astype(np.float64)
-        x, y = (p % w - cx) * zz / fx, (p // w - cy) * zz / fy
+        row, col = np.divmod(p, w)
+        x, y = (col - cx) * zz / fx, (row - cy) * zz / fy
         # explicit broadcasting: a BLAS matmul with a 3-wide inner dimension is slower here
         return x[:, None] * rot[:, 0] + y[:, None] * rot[:, 1] + zz[:, None] * rot[:, 2] + trans
 
-    ids, starts, groups = _group_pixels(flat_lab)
+    order, ids, starts, counts = _group_pixels(flat_lab)
     contacts = _contacts(labels, world, valid, boundary_px, band_px)
+    # image-side statistics of every region at once, over the label-sorted pixels (raster order within)
+    ends = starts + counts
+    rows_s, cols_s = np.divmod(order, w)
+    row_lo, row_hi = rows_s[starts], rows_s[ends - 1]
+    col_lo, col_hi = np.minimum.reduceat(cols_s, starts), np.maximum.reduceat(cols_s, starts)
+    row_mean = np.add.reduceat(rows_s, starts) / counts
+    col_mean = np.add.reduceat(cols_s, starts) / counts
+    # valid pixels of each region, evenly thinned to max_points, back-projected in one call
+    vsorted = valid[order]
+    nvalid = np.add.reduceat(vsorted.astype(np.int64), starts)
+    keep = np.flatnonzero(nvalid >= max(min_pixels, 1))
+    vpos = np.cumsum(vsorted) - 1  # rank of each valid sorted pixel among the valid ones
+    order_v = order[vsorted]
+    vstart = vpos[starts] + ~vsorted[starts]  # first valid rank of each region
+    sels = [order_v[vstart[k] + (np.arange(nvalid[k]) if nvalid[k] <= max_points else
+                                 np.linspace(0, nvalid[k] - 1, max_points).astype(np.int64))] for k in keep]
+    all_pts = world(np.concatenate(sels)) if sels else np.empty((0, 3))
+    splits = np.cumsum([len(x) for x in sels])[:-1]
+    normals = _region_normals(world, valid, flat_lab, h, w, [sel[:: max(1, len(sel) // 500)] for sel in sels])
 
     regions: dict[int, Region] = {}
     ground_z = np.inf
-    for rid, pix in zip(ids, groups):
-        pix_valid = pix[valid[pix]]
-        if len(pix_valid) < min_pixels:
-            continue
-        sel = pix_valid if len(pix_valid) <= max_points else \
-            pix_valid[np.linspace(0, len(pix_valid) - 1, max_points).astype(np.int64)]
-        pts = world(sel)
-        ground_z = min(ground_z, float(np.percentile(pts[:, 2], 1)))
+    for k, pts, mean_n in zip(keep, np.split(all_pts, splits), normals):
+        rid = int(ids[k])
+        zs = np.sort(pts[:, 2])
+        zlo, zhi = sorted_percentile(zs, (1.0, 99.0))
+        ground_z = min(ground_z, float(zlo))
         centroid = pts.mean(axis=0)
-        radius = float(np.sqrt(((pts - centroid) ** 2).sum(axis=1).max()))
-        zlo, zhi = np.percentile(pts[:, 2], [1, 99])
-        rows, cols = pix // w, pix % w
-        nrm = _pixel_normals(world, valid, flat_lab, h, w, sel[:: max(1, len(sel) // 500)])
-        mean_n = nrm.mean(axis=0) if len(nrm) else np.array([0.0, 0.0, 1.0])
-        mean_n /= max(np.linalg.norm(mean_n), 1e-9)
-        cont = contacts.get(int(rid), {})
-        regions[int(rid)] = Region(
-            id=int(rid), n_pixels=int(len(pix)),
-            bbox=(int(rows.min()), int(cols.min()), int(rows.max()) + 1, int(cols.max()) + 1),
-            pixels=pix, points=pts, centroid=centroid, radius=radius,
+        q = pts - centroid
+        radius = float(np.sqrt((q ** 2).sum(axis=1).max()))
+        cont = contacts.get(rid, {})
+        planarity, extent = _shape(pts, q, zs)
+        regions[rid] = Region(
+            id=rid, n_pixels=int(counts[k]),
+            bbox=(int(row_lo[k]), int(col_lo[k]), int(row_hi[k]) + 1, int(col_hi[k]) + 1),
+            pixels=order[starts[k]:ends[k]], points=pts, centroid=centroid, radius=radius,
             perimeter=int(cont.get("perimeter", 0)),
             boundary_length=cont.get("length", {}), border=cont.get("border", {}), band=cont.get("band", {}),
             baseline=pts[pts[:, 2] <= zlo + baseline_tol], z_min=float(zlo), z_max=float(zhi),
-            ground_z=0.0, normal=mean_n, planarity=_planarity(pts), extent=_extent(pts),
-            image_centroid=np.array([rows.mean() / h, cols.mean() / w]),
-            touches_border=bool(rows.min() == 0 or cols.min() == 0 or rows.max() == h - 1 or cols.max() == w - 1),
+            ground_z=0.0, normal=mean_n, planarity=planarity, extent=extent,
+            image_centroid=np.array([row_mean[k] / h, col_mean[k] / w]),
+            touches_border=bool(row_lo[k] == 0 or col_lo[k] == 0 or row_hi[k] == h - 1 or col_hi[k] == w - 1),
             image_shape=(h, w), camera=np.asarray(trans, float),
         )
     for r in regions.values():  # the lowest point of the view: floor, or the lowest visible surface
@@ -217,34 +241,101 @@ def compute_regions(view: View, labels: np.ndarray, up: np.ndarray | None = None
     return regions
 
 
-def _group_pixels(flat_lab: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
-    """Flat pixel indices of every positive label, grouped by label (one argsort)."""
-    order = np.argsort(flat_lab, kind="stable")
-    sorted_lab = flat_lab[order]
-    ids, starts = np.unique(sorted_lab, return_index=True)
-    ends = np.append(starts[1:], len(sorted_lab))
-    keep = ids > 0
-    groups = [order[s:e] for s, e in zip(starts[keep], ends[keep])]
-    return ids[keep], starts[keep], groups
+def sorted_percentile(s: np.ndarray, q) -> np.ndarray:
+    """``np.percentile(x, q, axis=0)`` (linear method, same arithmetic) of ``s = np.sort(x, axis=0)``.
+
+    Sorting once and indexing is several times cheaper than np.percentile on the few thousand
+    points of a region, and several percentiles share the sort.
+    """
+    return sorted_quantile(s, np.asarray(q, np.float64) / 100)
 
 
-def _pixel_normals(world, valid: np.ndarray, lab: np.ndarray, h: int, w: int,
-                   pix: np.ndarray) -> np.ndarray:
-    """Normals at flat pixels ``pix`` from central differences inside the same region (undefined dropped)."""
+def sorted_quantile(s: np.ndarray, q) -> np.ndarray:
+    """``np.quantile(x, q, axis=0)`` (linear method, same arithmetic) of ``s = np.sort(x, axis=0)``."""
+    n = s.shape[0]
+    if np.ndim(q) == 0:  # one quantile: scalar arithmetic, no array overhead
+        vi = (n - 1) * float(q)
+        if vi >= n - 1:
+            return s[n - 1]
+        lo = max(math.floor(vi), 0)
+        t = vi - math.floor(vi)
+        a, b = s[lo], s[lo + 1]
+        return b - (b - a) * (1 - t) if t >= 0.5 else a + (b - a) * t
+    qq = np.asarray(q, np.float64)
+    vi = (n - 1) * qq  # numpy's virtual index of the linear method
+    lo = np.floor(vi)
+    gamma = vi - lo
+    top = vi >= n - 1
+    lo = np.clip(lo, 0, n - 1).astype(np.intp)
+    hi = np.where(top, n - 1, np.minimum(lo + 1, n - 1))
+    lo = np.where(top, n - 1, lo)
+    a, b = s[lo], s[hi]
+    t = gamma.reshape(gamma.shape + (1,) * (s.ndim - 1))
+    diff = b - a
+    return np.where(t >= 0.5, b - diff * (1 - t), a + diff * t)
+
+
+def _group_pixels(flat_lab: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Flat pixel indices sorted by label (raster order within), with each positive label's start and count."""
+    lab = np.maximum(flat_lab, 0)
+    top = int(lab.max()) if lab.size else 0
+    order = np.argsort(lab.astype(np.uint8 if top < 256 else np.uint16 if top < 65536 else np.int64),
+                       kind="stable")  # a radix sort for 8- and 16-bit keys
+    counts = np.bincount(lab, minlength=top + 1)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    ids = np.flatnonzero(counts)
+    ids = ids[ids > 0]
+    return order, ids, starts[ids], counts[ids]
+
+
+def _region_normals(world, valid: np.ndarray, lab: np.ndarray, h: int, w: int,
+                    samples: list[np.ndarray]) -> list[np.ndarray]:
+    """Mean unit normal of each region from central differences at its sample pixels (same-region
+    neighbours only), +z component >= 0; [0, 0, 1] when none is defined. One pass for all regions."""
+    if not samples:
+        return []
+    pix = np.concatenate(samples)
+    owner = np.repeat(np.arange(len(samples)), [len(x) for x in samples])
     r, c = pix // w, pix % w
     ok = (r > 0) & (r < h - 1) & (c > 0) & (c < w - 1)
-    pix = pix[ok]
-    nb = [pix + 1, pix - 1, pix + w, pix - w]
+    pix, owner = pix[ok], owner[ok]
     same = np.ones(len(pix), bool)
-    for q in nb:
+    for d in (1, -1, w, -w):
+        q = pix + d
         same &= valid[q] & (lab[q] == lab[pix])
-    pix = pix[same]
+    pix, owner = pix[same], owner[same]
     p = world(np.concatenate([pix + 1, pix - 1, pix + w, pix - w])).reshape(4, len(pix), 3)  # one call
     n = np.cross(p[0] - p[1], p[2] - p[3])
     norm = np.linalg.norm(n, axis=1)
-    n = n[norm > 1e-12] / norm[norm > 1e-12, None]
+    good = norm > 1e-12
+    n, owner = n[good] / norm[good, None], owner[good]
     n[n[:, 2] < 0] *= -1  # sign ambiguity: horizontal surfaces point up, others keep |n_z|
-    return n
+    out = []
+    bounds = np.searchsorted(owner, np.arange(len(samples) + 1))
+    for k in range(len(samples)):
+        nk = n[bounds[k]:bounds[k + 1]]
+        m = nk.mean(axis=0) if len(nk) else np.array([0.0, 0.0, 1.0])
+        out.append(m / max(np.linalg.norm(m), 1e-9))
+    return out
+
+
+class PairPoints(Mapping):
+    """3D points of one region per neighbour (its border with it, or the band beside that border),
+    back-projected on first access: single-view rules look at a few of the pairs only."""
+
+    def __init__(self, pixels: dict[int, np.ndarray], make):
+        self._pixels, self._make, self._points = pixels, make, {}
+
+    def __getitem__(self, j: int) -> np.ndarray:
+        if j not in self._points:
+            self._points[j] = self._make(self._pixels[j])
+        return self._points[j]
+
+    def __iter__(self):
+        return iter(self._pixels)
+
+    def __len__(self) -> int:
+        return len(self._pixels)
 
 
 def _contacts(labels: np.ndarray, world, valid: np.ndarray, boundary_px: int,
@@ -259,33 +350,32 @@ def _contacts(labels: np.ndarray, world, valid: np.ndarray, boundary_px: int,
     cand = np.flatnonzero((lab16 > 0) & ((hi != lab16) | (lo != lab16)))
     if len(cand) == 0:
         return {}
-    flat = labels.reshape(-1).astype(np.int64)
-    r, c = cand // w, cand % w
-    own = flat[cand]
+    # neighbours through a zero-padded copy: no bounds tests, and outside the image counts as "other"
+    b, wp = boundary_px, w + 2 * boundary_px
+    padded = np.pad(labels.astype(np.int32), b).reshape(-1)
+    cp = cand + (cand // w) * (2 * b) + b * wp + b  # candidates' indices in the padded image
+    own = padded[cp]
     # perimeter: 4-neighbour differs (or image border)
-    edge = (r == 0) | (r == h - 1) | (c == 0) | (c == w - 1)
-    for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0)):
-        rr, cc = np.clip(r + dr, 0, h - 1), np.clip(c + dc, 0, w - 1)
-        edge |= flat[rr * w + cc] != own
+    edge = np.zeros(len(cand), bool)
+    for d in (1, -1, wp, -wp):
+        edge |= padded[cp + d] != own
     out: dict[int, dict] = {}
     perim_ids, perim_counts = np.unique(own[edge], return_counts=True)
     for i, n in zip(perim_ids, perim_counts):
         out.setdefault(int(i), {"length": {}, "border": {}, "band": {}})["perimeter"] = int(n)
     # touching pairs: (boundary pixel of i, label j) within boundary_px
-    cand, r, c, own = cand[edge], r[edge], c[edge], own[edge]
-    base = int(flat.max()) + 1
-    pairs = []
-    for dr in range(-boundary_px, boundary_px + 1):
-        for dc in range(-boundary_px, boundary_px + 1):
+    cand, cp, own = cand[edge], cp[edge], own[edge]
+    base = int(labels.max()) + 1
+    idx = np.arange(len(cand), dtype=np.int64) * base
+    codes = []
+    for dr in range(-b, b + 1):
+        for dc in range(-b, b + 1):
             if dr == 0 and dc == 0:
                 continue
-            rr, cc = r + dr, c + dc
-            inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-            nb = np.zeros_like(own)
-            nb[inside] = flat[rr[inside] * w + cc[inside]]
+            nb = padded[cp + (dr * wp + dc)]
             hit = np.flatnonzero((nb > 0) & (nb != own))
-            pairs.append(hit * base + nb[hit])
-    code = np.concatenate(pairs)
+            codes.append(idx[hit] + nb[hit])
+    code = np.concatenate(codes)
     if len(code) == 0:
         return out
     if len(cand) * base <= 50_000_000:  # unique (candidate, neighbour) codes through a bitmap: no sort
@@ -294,23 +384,21 @@ def _contacts(labels: np.ndarray, world, valid: np.ndarray, boundary_px: int,
         code = np.flatnonzero(seen)
     else:
         code = np.unique(code)
-    pairs = np.stack([cand[code // base], code % base], axis=1)
-    owner = flat[pairs[:, 0]]
-    key = owner * base + pairs[:, 1]
-    order = np.argsort(key, kind="stable")
-    key, pairs, owner = key[order], pairs[order], owner[order]
-    uniq, starts = np.unique(key, return_index=True)
+    pix_all, nbr = cand[code // base], code % base
+    owner = own[code // base]
+    order = np.argsort(owner * base + nbr, kind="stable")
+    pix_all, nbr, owner = pix_all[order], nbr[order], owner[order]
+    key = owner * base + nbr
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     ends = np.append(starts[1:], len(key))
     kern_band = np.ones((2 * band_px + 1, 2 * band_px + 1), np.uint8)
     valid2d = valid.reshape(h, w)
-    wanted: list[tuple[dict, int, np.ndarray]] = []  # (border or band dict, neighbour, pixels)
-    for s, e in zip(starts, ends):
-        i, j = int(owner[s]), int(pairs[s, 1])
-        pix = pairs[s:e, 0]
-        entry = out.setdefault(i, {"length": {}, "border": {}, "band": {}, "perimeter": 0})
-        entry["length"][j] = int(len(pix))
-        wanted.append((entry["border"], j, pix[valid[pix]]))
-        # band: pixels of i within band_px of its border with j (cropped dilation)
+
+    def border_points(pix: np.ndarray) -> np.ndarray:
+        return world(pix[valid[pix]])
+
+    def band_points(i: int, pix: np.ndarray) -> np.ndarray:
+        """Points of i within band_px of its border pixels ``pix`` with a neighbour (cropped dilation)."""
         pr, pc = pix // w, pix % w
         r0, r1 = max(pr.min() - band_px, 0), min(pr.max() + band_px + 1, h)
         c0, c1 = max(pc.min() - band_px, 0), min(pc.max() + band_px + 1, w)
@@ -318,12 +406,16 @@ def _contacts(labels: np.ndarray, world, valid: np.ndarray, boundary_px: int,
         m[pr - r0, pc - c0] = 1
         m = cv2.dilate(m, kern_band).astype(bool) & (labels[r0:r1, c0:c1] == i) & valid2d[r0:r1, c0:c1]
         br, bc = np.nonzero(m)
-        wanted.append((entry["band"], j, (br + r0) * w + (bc + c0)))
-    # back-project every border and band in one call
-    pts = world(np.concatenate([p for _, _, p in wanted])) if wanted else np.empty((0, 3))
-    cuts = np.cumsum([len(p) for _, _, p in wanted])[:-1]
-    for (dest, j, _), chunk in zip(wanted, np.split(pts, cuts)):
-        dest[j] = chunk
+        return world((br + r0) * w + (bc + c0))
+
+    per_region: dict[int, dict[int, np.ndarray]] = {}
+    for s, e in zip(starts.tolist(), ends.tolist()):
+        per_region.setdefault(int(owner[s]), {})[int(nbr[s])] = pix_all[s:e]
+    for i, pixels in per_region.items():
+        entry = out.setdefault(i, {"perimeter": 0})
+        entry["length"] = {j: int(len(p)) for j, p in pixels.items()}
+        entry["border"] = PairPoints(pixels, border_points)
+        entry["band"] = PairPoints(pixels, partial(band_points, i))
     return out
 
 
@@ -337,21 +429,33 @@ def _hull(pts: np.ndarray) -> ConvexHull | None:
         return None
 
 
+def _shape(pts: np.ndarray, q: np.ndarray | None = None, zs: np.ndarray | None = None) -> tuple[float, np.ndarray]:
+    """Planarity and extent (see ``_planarity``, ``_extent``) from one covariance of ``pts``
+    (``q``: the points minus their centroid, ``zs``: their sorted heights, when at hand)."""
+    n = len(pts)
+    zs = np.sort(pts[:, 2]) if zs is None else zs
+    if n < 3:
+        return 0.0, _spans(pts[:, :2] - pts[:, :2].mean(axis=0), zs)
+    q = pts - pts.mean(axis=0) if q is None else q
+    cov = (q.T @ q) / (n - 1)
+    ev = np.linalg.eigvalsh(cov)
+    planarity = float(1.0 - 3.0 * max(ev[0], 0.0) / max(ev.sum(), 1e-12))
+    _, vecs = np.linalg.eigh(cov[:2, :2])
+    return planarity, _spans(q[:, :2] @ vecs[:, ::-1], zs)
+
+
+def _spans(proj: np.ndarray, zs: np.ndarray) -> np.ndarray:
+    """2-98 percentile spans of the columns of ``proj`` and of the sorted heights ``zs``."""
+    cols = np.vstack([np.sort(proj.T, axis=1), zs[None]])  # contiguous rows sort fast
+    lo, hi = sorted_percentile(cols.T, (2.0, 98.0))
+    return hi - lo
+
+
 def _planarity(pts: np.ndarray) -> float:
-    """1 for a perfect plane, toward 0 for a volumetric blob."""
-    if len(pts) < 3:
-        return 0.0
-    ev = np.linalg.eigvalsh(np.cov(pts.T))
-    return float(1.0 - 3.0 * max(ev[0], 0.0) / max(ev.sum(), 1e-12))
+    """1 for a perfect plane, toward 0 for a volumetric blob: 1 - 3 * smallest eigenvalue / trace."""
+    return _shape(pts)[0]
 
 
 def _extent(pts: np.ndarray) -> np.ndarray:
     """Major and minor horizontal extent (PCA of x, y) and vertical extent, 2-98 percentile spans."""
-    xy = pts[:, :2] - pts[:, :2].mean(axis=0)
-    if len(pts) >= 3:
-        _, vecs = np.linalg.eigh(np.cov(xy.T))
-        proj = xy @ vecs[:, ::-1]
-    else:
-        proj = xy
-    lo, hi = np.percentile(np.column_stack([proj, pts[:, 2]]), [2, 98], axis=0)
-    return hi - lo
+    return _shape(pts)[1]

@@ -27,7 +27,8 @@ import numpy as np
 from supportmap.datasets.errors import DataFormatError, NotBuiltError
 from supportmap.datasets.types import Sequence, View
 from supportmap.inference.merge import (FEATURES, fit_merge_classifier, gbt_probability, load_merge_model,
-                                        merge_pairs, pair_features)
+                                        merge_pairs, merge_roots, merged_sums, pair_features, pixel_channels,
+                                        region_sums)
 
 log = logging.getLogger(__name__)
 
@@ -61,26 +62,33 @@ def grid_normals(pts: np.ndarray, depth: np.ndarray, step: int = 1, smooth: int 
     differences from spanning depth discontinuities.
     """
     valid = depth > 0
-    pad = np.pad(pts, ((step, step), (step, step), (0, 0)), mode="edge")
-    vpad = np.pad(valid, step, mode="constant")
     h, w = depth.shape
     s = step
-    right, left = pad[s:s + h, 2 * s:2 * s + w], pad[s:s + h, 0:w]
-    down, up = pad[2 * s:2 * s + h, s:s + w], pad[0:h, s:s + w]
-    ok = valid & vpad[s:s + h, 2 * s:2 * s + w] & vpad[s:s + h, 0:w] & vpad[2 * s:2 * s + h, s:s + w] & vpad[0:h, s:s + w]
+    X, Y, Z = (np.pad(pts[..., i], s, mode="edge") for i in range(3))
+    vpad = np.pad(valid, s, mode="constant")
+    right, left = (slice(s, s + h), slice(2 * s, 2 * s + w)), (slice(s, s + h), slice(0, w))
+    down, up = (slice(2 * s, 2 * s + h), slice(s, s + w)), (slice(0, h), slice(s, s + w))
+    ok = valid & vpad[right] & vpad[left] & vpad[down] & vpad[up]
     z = np.maximum(depth, 1e-6)
-    ok &= (np.abs(right[..., 2] - left[..., 2]) < 2 * max_jump * z) & (np.abs(down[..., 2] - up[..., 2]) < 2 * max_jump * z)
-    n = np.cross(right - left, down - up)
-    n[~ok] = 0.0
+    ok &= (np.abs(Z[right] - Z[left]) < 2 * max_jump * z) & (np.abs(Z[down] - Z[up]) < 2 * max_jump * z)
+    # n = (right - left) x (down - up), component by component (as np.cross computes it)
+    ax, ay, az = X[right] - X[left], Y[right] - Y[left], Z[right] - Z[left]
+    bx, by, bz = X[down] - X[up], Y[down] - Y[up], Z[down] - Z[up]
+    n = np.empty((h, w, 3), np.float32)
+    n[..., 0] = ay * bz - az * by
+    n[..., 1] = az * bx - ax * bz
+    n[..., 2] = ax * by - ay * bx
+    np.copyto(n, 0.0, where=~ok[..., None])
     if smooth > 1:
-        n = cv2.boxFilter(n.astype(np.float32), -1, (smooth, smooth), normalize=False)
-    norm = np.linalg.norm(n, axis=-1)
+        n = cv2.boxFilter(n, -1, (smooth, smooth), normalize=False)
+    nx, ny, nz = n[..., 0], n[..., 1], n[..., 2]
+    norm = np.sqrt(nx * nx + ny * ny + nz * nz)
     ok &= norm > 1e-9
-    n = n / np.maximum(norm, 1e-12)[..., None]
-    flip = np.sum(n * pts, axis=-1) > 0  # orient towards the camera
-    n[flip] *= -1
-    n[~ok] = 0.0
-    return n.astype(np.float32), ok
+    n /= np.maximum(norm, 1e-12)[..., None]
+    flip = (n[..., 0] * pts[..., 0] + n[..., 1] * pts[..., 1] + n[..., 2] * pts[..., 2]) > 0  # towards the camera
+    np.negative(n, out=n, where=flip[..., None])
+    np.copyto(n, 0.0, where=~ok[..., None])
+    return n, ok
 
 
 # ---------------------------------------------------------------- support planes
@@ -108,8 +116,13 @@ def find_planes(pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, focal: flo
     dist_thr = np.maximum(distance, 3.0 * kinect_sigma(z)).astype(np.float32)
     cos_grid = np.cos(np.deg2rad(np.minimum(normal_angle * np.maximum(1.0, z / 1.5), 60.0))).astype(np.float32)
     dflat, cflat = dist_thr.ravel(), cos_grid.ravel()
-    # pixel footprint in m^2 (times 1/|cos| of viewing angle) for area measurements
-    ray = pts / np.maximum(np.linalg.norm(pts, axis=-1, keepdims=True), 1e-9)
+    X, Y, Z = (np.ascontiguousarray(pts[..., i]) for i in range(3))  # channel planes: fast full-grid tests
+    NX, NY, NZ = (np.ascontiguousarray(normals[..., i]) for i in range(3))
+
+    def inliers(n: np.ndarray, d: np.float32) -> np.ndarray:  # the same arithmetic as pts @ n + d
+        return free & (np.abs(X * n[0] + Y * n[1] + Z * n[2] + d) < dist_thr) \
+            & (np.abs(NX * n[0] + NY * n[1] + NZ * n[2]) > cos_grid)
+
     for _ in range(max_planes):
         idx = np.flatnonzero(free)
         if idx.size < 500:
@@ -133,18 +146,21 @@ def find_planes(pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, focal: flo
         n, d = hn[best], hd[best]
         # refine on the free inliers by least squares (smallest eigenvector of the scatter), then re-test
         for _refine in range(1):
-            inl = free & (np.abs(pts @ n + d) < dist_thr) & (np.abs(normals @ n) > cos_grid)
-            q = pts[inl].astype(np.float64)
+            inl = inliers(n, d)
+            q = np.stack([X[inl], Y[inl], Z[inl]], axis=1).astype(np.float64)
             if q.shape[0] < 50:
                 break
             c = q.mean(axis=0)
-            _, vecs = np.linalg.eigh((q - c).T @ (q - c))
+            qc = q - c
+            _, vecs = np.linalg.eigh(qc.T @ qc)
             n2 = vecs[:, 0] * (1 if vecs[:, 0] @ n > 0 else -1)
             n, d = n2.astype(np.float32), np.float32(-(n2 @ c))
-        inl = free & (np.abs(pts @ n + d) < dist_thr) & (np.abs(normals @ n) > cos_grid)
-        inl = _largest_parts(inl, min_fraction=0.05)
-        cosv = np.abs(ray[inl] @ n)
-        area = float(np.sum(z[inl] ** 2 / np.maximum(cosv, 0.2))) / focal
+        inl = _largest_parts(inliers(n, d), min_fraction=0.05)
+        # pixel footprint in m^2 (times 1/|cos| of viewing angle) for area measurements
+        px, py, pz = X[inl], Y[inl], Z[inl]
+        rn = np.maximum(np.sqrt(px * px + py * py + pz * pz), 1e-9)  # |cos| of the viewing ray and the normal
+        cosv = np.abs((px / rn) * n[0] + (py / rn) * n[1] + (pz / rn) * n[2])
+        area = float(np.sum(pz ** 2 / np.maximum(cosv, 0.2))) / focal
         free &= ~inl
         if area < min_area:
             break  # RANSAC takes the best-supported plane first: the rest are smaller
@@ -155,12 +171,12 @@ def find_planes(pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, focal: flo
 
 def _largest_parts(mask: np.ndarray, min_fraction: float = 0.05) -> np.ndarray:
     """Keep the connected parts of ``mask`` holding at least ``min_fraction`` of its largest part."""
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    n, lab = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)  # stats by bincount: cheaper
     if n <= 1:
         return mask
-    areas = stats[1:, cv2.CC_STAT_AREA]
+    areas = np.bincount(lab.ravel(), minlength=n)[1:]
     keep = np.concatenate([[False], areas >= max(min_fraction * areas.max(), 20)])
-    return keep[lab]
+    return mask if keep[1:].all() else keep[lab]
 
 
 # ---------------------------------------------------------------- over-segmentation
@@ -175,6 +191,13 @@ def _shift(a: np.ndarray, dv: int, du: int, fill=0) -> np.ndarray:
     return out
 
 
+def _pair_views(h: int, w: int, dv: int, du: int) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
+    """Slices (p, q) of an h x w grid pairing each pixel p with q = p + (dv, du) where both exist."""
+    pv, qv = (slice(0, h - dv), slice(dv, h)) if dv >= 0 else (slice(-dv, h), slice(0, h + dv))
+    pu, qu = (slice(0, w - du), slice(du, w)) if du >= 0 else (slice(-du, w), slice(0, w + du))
+    return (pv, pu), (qv, qu)
+
+
 def color_edges(color: np.ndarray, valid: np.ndarray, step: int = 2, chroma: float = 14.0,
                 blur: int = 5) -> np.ndarray:
     """Pixels where the chroma (CIE a*, b*) changes by more than ``chroma`` over ``step`` pixels.
@@ -184,12 +207,15 @@ def color_edges(color: np.ndarray, valid: np.ndarray, step: int = 2, chroma: flo
     difference, Sharma 2003).
     """
     lab = cv2.cvtColor(cv2.blur(color, (blur, blur)).astype(np.float32) / 255.0, cv2.COLOR_RGB2Lab)
-    ab = lab[..., 1:]
+    ca, cb = np.ascontiguousarray(lab[..., 1]), np.ascontiguousarray(lab[..., 2])
+    h, w = valid.shape
     edge = np.zeros(valid.shape, bool)
     for dv, du in ((0, step), (step, 0)):
-        d = np.linalg.norm(_shift(ab, dv, du) - ab, axis=-1)
-        cut = valid & _shift(valid, dv, du, False) & (d > chroma)
-        edge |= cut | _shift(cut, -dv, -du, False)
+        p, q = _pair_views(h, w, dv, du)
+        da, db = ca[q] - ca[p], cb[q] - cb[p]
+        cut = valid[p] & valid[q] & (np.sqrt(da * da + db * db) > chroma)
+        edge[p] |= cut
+        edge[q] |= cut
     return edge
 
 
@@ -204,31 +230,33 @@ def crease_edges(pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, step: int
     a step when two nearly parallel normals see an offset along them above ``step_abs`` +
     ``step_rel`` z (about three times Kinect's depth noise at 1 m, Khoshelham & Elberink 2012).
     """
-    z = pts[..., 2]
+    h, w = ok.shape
+    X, Y, Z = (np.ascontiguousarray(pts[..., i]) for i in range(3))
+    NX, NY, NZ = (np.ascontiguousarray(normals[..., i]) for i in range(3))
     edge = np.zeros(ok.shape, bool)
     directions = ((0, step), (step, 0), (step, step), (step, -step))
-    sig = kinect_sigma(z)
+    sig = kinect_sigma(Z)
     # normals get noisier with depth relative to the pixel spacing: scale the crease test with it
-    noise_gain = np.maximum(1.0, (sig / np.maximum(z, 1e-3)) / kinect_sigma(np.float32(1.0)))
+    noise_gain = np.maximum(1.0, (sig / np.maximum(Z, 1e-3)) / kinect_sigma(np.float32(1.0)))
     for dv, du in directions[:n_directions]:
-        q = _shift(pts, dv, du)
-        nq = _shift(normals, dv, du)
-        okq = _shift(ok, dv, du, False)
-        zq = q[..., 2]
+        p, q = _pair_views(h, w, dv, du)  # pairs whose partner falls outside the grid are never cut
+        z, zq, sp = Z[p], Z[q], sig[p]
         both = (z > 0) & (zq > 0)
         zz = np.maximum(z, zq)
-        jump = both & (np.abs(zq - z) > np.maximum(jump_rel * zz + jump_abs, 6.0 * sig))
-        d = q - pts
-        dn = np.linalg.norm(d, axis=-1)
-        c = np.sum((nq - normals) * d, axis=-1) / np.maximum(dn, 1e-9)
-        conc = ok & okq & ~jump & (c < -concave * noise_gain)
+        jump = both & (np.abs(zq - z) > np.maximum(jump_rel * zz + jump_abs, 6.0 * sp))
+        dx, dy, dz = X[q] - X[p], Y[q] - Y[p], zq - z
+        nx, ny, nz, mx, my, mz = NX[p], NY[p], NZ[p], NX[q], NY[q], NZ[q]
+        dn = np.sqrt(dx * dx + dy * dy + dz * dz)
+        c = ((mx - nx) * dx + (my - ny) * dy + (mz - nz) * dz) / np.maximum(dn, 1e-9)
+        okpq = ok[p] & ok[q]
+        conc = okpq & ~jump & (c < -concave * noise_gain[p])
         # a step between parallel faces (a flat box on a flat box): offset along the shared normal
-        nm = normals + nq
-        off = np.abs(np.sum(nm * d, axis=-1)) / np.maximum(np.linalg.norm(nm, axis=-1), 1e-9)
-        stepped = ok & okq & (np.sum(normals * nq, axis=-1) > 0.9) & (off > np.maximum(step_abs + step_rel * z, 3.0 * sig))
+        sx, sy, sz = nx + mx, ny + my, nz + mz
+        off = np.abs(sx * dx + sy * dy + sz * dz) / np.maximum(np.sqrt(sx * sx + sy * sy + sz * sz), 1e-9)
+        stepped = okpq & ((nx * mx + ny * my + nz * mz) > 0.9) & (off > np.maximum(step_abs + step_rel * z, 3.0 * sp))
         cut = jump | conc | stepped
-        edge |= cut
-        edge |= _shift(cut, -dv, -du, False)  # mark both ends of the pair
+        edge[p] |= cut
+        edge[q] |= cut  # mark both ends of the pair
     return edge
 
 
@@ -242,8 +270,8 @@ def over_segment(depth: np.ndarray, plane_grid: np.ndarray, edges: np.ndarray,
     valid = depth > 0
     k = int(plane_grid.max())
     free = valid & (plane_grid == 0) & ~edges
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(free.astype(np.uint8), connectivity=4)
-    big = np.concatenate([[False], stats[1:, cv2.CC_STAT_AREA] >= min_segment])
+    n, lab = cv2.connectedComponents(free.astype(np.uint8), connectivity=4)
+    big = np.concatenate([[False], np.bincount(lab.ravel(), minlength=n)[1:] >= min_segment])
     remap = np.zeros(n, np.int32)
     remap[big] = np.arange(1, int(big.sum()) + 1) + k
     seg = np.where(plane_grid > 0, plane_grid, remap[lab]).astype(np.int32)
@@ -266,11 +294,18 @@ def fill_nearest(seg: np.ndarray, valid: np.ndarray) -> np.ndarray:
 def relabel_sequential(seg: np.ndarray) -> np.ndarray:
     """Labels renumbered 1..n in raster order of first appearance (0 stays 0)."""
     flat = seg.ravel()
-    ids, first = np.unique(flat, return_index=True)
+    top = int(flat.max()) if flat.size else 0
+    if 0 <= int(flat.min(initial=0)) and top < 65536:  # first appearances by a stable radix sort of the labels
+        srt = np.argsort(flat.astype(np.uint16), kind="stable")
+        counts = np.bincount(flat, minlength=top + 1)
+        ids = np.flatnonzero(counts)
+        first = srt[(np.cumsum(counts) - counts)[ids]]
+    else:
+        ids, first = np.unique(flat, return_index=True)
     order = np.argsort(first)
     ids = ids[order]
     ids = ids[ids != 0]
-    lut = np.zeros(int(flat.max()) + 1, np.int32)
+    lut = np.zeros(top + 1, np.int32)
     lut[ids] = np.arange(1, ids.size + 1, dtype=np.int32)
     return lut[seg]
 
@@ -325,8 +360,11 @@ def segment_view(view: View, up: np.ndarray | None = None, model: dict | None = 
     seg = g["seg"]
     model = model if model is not None else _default_model()
     if model:
+        channels = pixel_channels(g["pts"], g["normals"], g["ok"], g["color"])
+        sums = region_sums(seg, channels)
         for _ in range(merge_rounds):
-            pairs, X = pair_features(seg, g["pts"], g["normals"], g["ok"], g["color"], g["n_planes"])
+            pairs, X = pair_features(seg, g["pts"], g["normals"], g["ok"], g["color"], g["n_planes"],
+                                     channels=channels, sums=sums)
             prob = gbt_probability(model, X)
             # a support plane and a surface behind a depth jump along most of their boundary are two
             # objects (wall behind a table top): such pairs are never merged, nor chained together
@@ -336,7 +374,9 @@ def segment_view(view: View, up: np.ndarray | None = None, model: dict | None = 
             prob[cut] = 0.0
             if not np.any(prob > merge_threshold):
                 break
-            seg = merge_pairs(seg, pairs, prob, merge_threshold)
+            roots = merge_roots(int(seg.max()) + 1, pairs, prob, merge_threshold)
+            seg = roots[seg]
+            sums = merged_sums(sums, roots, int(seg.max()) + 1)  # segment sums add up: no pixel pass
     # tiny regions join their nearest neighbour
     area = np.bincount(seg.ravel())
     small = area < max(min_pixels // (factor * factor), 1)

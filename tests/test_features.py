@@ -199,3 +199,49 @@ def test_segmentation_fringe_does_not_make_a_table_a_container():
     basket = region_from_points(3, np.random.default_rng(0).permutation(walls))  # no aliasing in subsampling
     bottle = region_from_points(4, box_points((0, 0, 0.1), (0.03, 0.03, 0.09)))
     assert F.containment(bottle, basket) > 0.6
+
+
+# ---------------------------------------------------------------- fast paths give the reference answers
+
+def test_sorted_percentile_matches_numpy():
+    from supportmap.inference.regions import sorted_percentile, sorted_quantile
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 5, 17, 2000):
+        x = rng.normal(size=(n, 3)) * 0.3
+        s = np.sort(x, axis=0)
+        for q in ((1.0, 99.0), (2.0, 98.0), (95.0,), (0.0, 100.0)):
+            assert np.array_equal(sorted_percentile(s, q), np.percentile(x, q, axis=0))
+            assert np.array_equal(sorted_percentile(s[:, 0], q), np.percentile(x[:, 0], q))
+        assert sorted_quantile(s[:, 1], 0.25) == np.quantile(x[:, 1], 0.25)
+        assert sorted_percentile(s[:, 2], 95.0) == np.percentile(x[:, 2], 95.0)  # the scalar path
+
+
+def test_containment_matches_brute_force_hull_test():
+    from scipy.spatial import Delaunay
+
+    rng = np.random.default_rng(5)
+    container = region_from_points(1, rng.normal(size=(800, 3)) * [0.2, 0.1, 0.15] + [0, 0, 0.3])
+    item = region_from_points(2, rng.uniform(-0.4, 0.4, size=(600, 3)) + [0.1, 0, 0.3])
+    body = container.hull_points
+    expected = np.mean(Delaunay(body).find_simplex(item.points[:: max(1, len(item.points) // 500)]) >= 0)
+    assert 0.05 < expected < 0.6
+    assert F.containment(item, container) == pytest.approx(expected, abs=0.01)
+    far = region_from_points(3, item.points + [5.0, 0, 0])  # nothing near the hull: 0 without a hull
+    assert F.containment(far, container) == 0.0
+
+
+def test_boundary_distance_is_symmetric_and_lazy_points_match_pixels():
+    view = render_boxes([FLOOR_BOX, WALL_BOX, (4, (-0.3, 0.3, 0.1), (0.1, 0.1, 0.1)),
+                         (3, (-0.3, 0.3, 0.25), (0.06, 0.06, 0.05))])
+    regions = compute_regions(view, view.labels)
+    a, b = regions[3], regions[4]
+    assert set(a.border) == set(a.boundary_length) and 4 in a.border
+    assert len(a.border[4]) <= a.boundary_length[4]
+    # a's border with b lies on the contact: 5 cm below a's centre, right above b's top face (z = 0.2)
+    assert np.median(a.border[4][:, 2]) == pytest.approx(0.2, abs=0.01)
+    assert np.all(np.abs(b.band[3][:, 2] - 0.2) < 0.03)  # b's band beside the contact: its top face
+    d_ab = F.boundary_distance(a, b)
+    for r in regions.values():
+        r.extra.clear()
+    assert F.boundary_distance(b, a) == d_ab  # one value per pair, whichever side asks

@@ -142,3 +142,56 @@ def test_train_merge_model_is_deterministic(stack3):
     b = train_merge_model([stack3], seed=0)
     assert all(np.array_equal(a[k], b[k]) for k in a)
     assert a["feature"].shape[0] == 120
+
+
+def test_relabel_sequential_first_appearance():
+    from supportmap.inference.segmentation import relabel_sequential
+
+    seg = np.array([[0, 5, 5], [3, 0, 7], [5, 3, 9]], np.int32)
+    assert relabel_sequential(seg).tolist() == [[0, 1, 1], [2, 0, 3], [1, 2, 4]]
+    big = seg.astype(np.int64) * 30000  # labels beyond 16 bits take the general path
+    assert relabel_sequential(big).tolist() == [[0, 1, 1], [2, 0, 3], [1, 2, 4]]
+
+
+def test_grid_edges_and_normals_on_a_depth_step():
+    from supportmap.inference.segmentation import color_edges, crease_edges, grid_normals
+
+    h, w, f = 40, 60, 100.0
+    depth = np.where(np.arange(w) < 30, 1.0, 1.4).astype(np.float32)[None].repeat(h, 0)  # step at column 30
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    pts = np.stack([(u - w / 2) * depth / f, (v - h / 2) * depth / f, depth], -1)
+    normals, ok = grid_normals(pts, depth)
+    inner = ok[5:-5, 5:25]
+    assert inner.all() and np.allclose(normals[5:-5, 5:25], [0, 0, -1], atol=1e-5)  # facing the camera
+    assert not ok[:, 29:31].any()  # differences across the step are refused
+    edges = crease_edges(pts, normals, ok)
+    cols = np.flatnonzero(edges.any(axis=0))
+    assert cols.tolist() == [28, 29, 30, 31]  # pairs 2 px apart straddling the step, both ends marked
+    color = np.zeros((h, w, 3), np.uint8)
+    color[:, :20] = (200, 30, 30)
+    color[:, 20:] = (30, 30, 200)
+    cols = np.flatnonzero(color_edges(color, depth > 0).any(axis=0))
+    assert cols.min() >= 15 and cols.max() <= 24 and 19 in cols and 20 in cols
+
+
+def test_merge_bookkeeping_matches_a_fresh_pixel_pass():
+    from supportmap.inference.merge import merge_pairs, merge_roots, merged_sums, pixel_channels, region_sums
+
+    rng = np.random.default_rng(2)
+    h, w = 30, 40
+    seg = (np.arange(h)[:, None] // 10) * 4 + np.arange(w)[None, :] // 10 + 1  # 12 blocks, labels 1..12
+    pts = rng.normal(size=(h, w, 3)).astype(np.float32)
+    normals = rng.normal(size=(h, w, 3)).astype(np.float32)
+    ok = rng.random((h, w)) > 0.1
+    color = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    ch = pixel_channels(pts, normals, ok, color)
+    pairs = np.array([[1, 2], [2, 3], [3, 4], [5, 9], [1, 5]])
+    prob = np.array([0.9, 0.8, 0.7, 0.95, 0.01])  # 1-5 is forbidden, so 5-9 stays apart from 1-2-3-4
+    roots = merge_roots(int(seg.max()) + 1, pairs, prob, 0.5)
+    merged = roots[seg]
+    assert np.array_equal(merged, merge_pairs(seg, pairs, prob, 0.5))
+    assert sorted(np.unique(merged).tolist()) == [1, 5, 6, 7, 8, 10, 11, 12]
+    fresh = region_sums(merged, ch)
+    carried = merged_sums(region_sums(seg, ch), roots, int(merged.max()) + 1)
+    assert np.array_equal(carried[:, :2], fresh[:, :2])  # pixel and valid-pixel counts exactly
+    assert np.allclose(carried, fresh, rtol=1e-12, atol=1e-9)

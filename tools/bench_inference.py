@@ -9,7 +9,9 @@ ones), floor regions become supporter 0 with a ``[floor, 0, 0]`` row, and each r
 (most likely) predicted relation is scored: right (type-agnostic) when its supporter is one of
 the region's true supporters, right (type-aware) when the type matches too. The trivial
 baseline puts every prop on the largest predicted furniture region and the rest on the floor.
-Per-view time is CPU time of segmentation + region features + structure classes + inference.
+Per-view time is CPU time (time.process_time) of segmentation + region features + structure classes +
+inference on the segmented view; the stage medians split it (segmentation, regions = compute_regions,
+classes = classify_structure, inference per method).
 """
 
 from __future__ import annotations
@@ -87,7 +89,8 @@ def main() -> None:
     seg_score = {"weighted": [], "unweighted": []}
     n_regions = {"gt": [], "seg": []}
     calls = {"all_pairs": [], "one_target": [], "n_props": []}
-    stage = {"segmentation": [], "features_and_classes": []}
+    stage: dict[str, list[float]] = {"segmentation": [], "regions": [], "classes": [], "features_and_classes": []}
+    stage.update({f"inference_{m}": [] for m in methods})
     scenes = find_scenes(args.data)[: args.limit]
     for scene in scenes:
         seq = read_sequence(scene)
@@ -116,11 +119,14 @@ def main() -> None:
         for kind, labels in (("gt", gt_labels), ("seg", seg)):
             t1 = time.process_time()
             regions = compute_regions(view, labels)
+            t_reg = time.process_time() - t1
             classes = classify_structure(regions, smodel)
             t_feat = time.process_time() - t1
             n_regions[kind].append(len(regions))
             if kind == "seg":
                 stage["segmentation"].append(t_seg)
+                stage["regions"].append(t_reg)
+                stage["classes"].append(t_feat - t_reg)
                 stage["features_and_classes"].append(t_feat)
             if kind == "gt":
                 gt = M.ground_truth_on_regions(gt_labels, gt_labels, support, gt_labels, floor_ids)
@@ -137,7 +143,9 @@ def main() -> None:
                 t2 = time.process_time()
                 rels, _ = infer_support_calls(regions, classes, m, None, mmodel, smodel)
                 if kind == "seg":
-                    times[m].append(t_seg + t_feat + time.process_time() - t2)
+                    t_inf = time.process_time() - t2
+                    times[m].append(t_seg + t_feat + t_inf)
+                    stage[f"inference_{m}"].append(t_inf)
                 counts[m, kind] = counts[m, kind] + view_scores(regions, classes, rels, gt)
                 if m == "hierarchical" and kind == "gt" and args.calls:
                     props = [i for i, c in classes.items() if c == StructureClass.PROP]
@@ -174,7 +182,8 @@ def main() -> None:
         print(f"time {m}: median {t['median']:.0f} ms, max {t['max']:.0f} ms per view "
               "(CPU: segmentation + features + inference)")
     if res["ms_stage_median"]:
-        print("stage medians (segmented view): " + ", ".join(f"{k} {v:.0f} ms" for k, v in res["ms_stage_median"].items()))
+        print("stage medians (segmented view, CPU): " + ", ".join(f"{k} {v:.1f} ms"
+                                                               for k, v in res["ms_stage_median"].items()))
     if calls["all_pairs"]:
         res["classifier_calls"] = {k: float(np.mean(v)) for k, v in calls.items() if v}
         print("hierarchical classifier calls per view (GT regions): all pairs {all_pairs:.1f}, breadth-first "
