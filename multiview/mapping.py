@@ -158,6 +158,58 @@ def sift_counts(a: RegionCues, b: RegionCues, ratio: float = 0.75, inlier_thresh
     return counts
 
 
+def project(points: np.ndarray, pose: np.ndarray, k) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel column, row (rounded) and depth of world ``points`` in a camera (pose camera-to-world)."""
+    cam = (points - pose[:3, 3]) @ pose[:3, :3]  # world -> camera frame
+    z = cam[:, 2]
+    zs = np.where(z > 1e-3, z, 1.0)
+    u = np.rint(cam[:, 0] * k.fx / zs + k.cx).astype(np.int64)
+    v = np.rint(cam[:, 1] * k.fy / zs + k.cy).astype(np.int64)
+    return u, v, np.where(z > 1e-3, z, -1.0)
+
+
+def image_shift(u: np.ndarray, v: np.ndarray, z: np.ndarray, depth: np.ndarray, tolerance: float,
+                search: int, n_sample: int = 1000, padded: np.ndarray | None = None,
+                min_gain: float = 0.05) -> tuple[int, int]:
+    """Image offset (within +-``search`` px) under which most projected depths agree with ``depth``.
+
+    Coarse-to-fine (4 px steps, then 2 and 1 around the best) on an evenly spaced subsample of
+    ``n_sample`` points: a small registration error moves a whole view by a few pixels. The
+    depth image is padded by ``search`` so that each candidate offset is one gather (``padded``:
+    that padded image, when the caller keeps it for several calls). A shift is taken only when it
+    agrees on ``min_gain`` more points than none (5 %: measured on generated 12-view scenes).
+    """
+    if search <= 0 or not len(z):
+        return 0, 0
+    h, w = depth.shape
+    keep = np.nonzero((z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h))[0]
+    if not len(keep):
+        return 0, 0
+    sub = keep[np.linspace(0, len(keep) - 1, min(n_sample, len(keep))).astype(np.int64)]
+    wp = w + 2 * search
+    flat = (np.pad(depth, search) if padded is None else padded).ravel()  # 0 = no reading, as outside
+    base = (v[sub] + search) * wp + (u[sub] + search)
+    z = z[sub]
+    slack = tolerance + 0.01 * z
+
+    def best_of(cands: np.ndarray) -> tuple[int, int, int]:
+        cands = cands[np.abs(cands).max(axis=1) <= search]
+        hits = (np.abs(flat[base[None, :] + (cands[:, 1] * wp + cands[:, 0])[:, None]] - z) < slack).sum(axis=1)
+        # most agreeing points; among equals the smallest shift
+        k = int(np.lexsort((np.abs(cands).sum(axis=1), -hits))[0])
+        return int(hits[k]), int(cands[k, 0]), int(cands[k, 1])
+
+    grid = np.arange(-search, search + 1, 4)
+    coarse = np.stack(np.meshgrid(grid, grid), axis=-1).reshape(-1, 2)
+    n, du, dv = best_of(np.concatenate([coarse, [[0, 0]]]))
+    ring = np.array([(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)])
+    for step in (2, 1):
+        n, du, dv = best_of(np.array([du, dv]) + step * ring)
+    n0 = best_of(np.zeros((1, 2), dtype=np.int64))[0]
+    # the poses are kept unless a shift is clearly better: on a large plane many shifts agree almost equally
+    return (du, dv) if n > n0 * (1.0 + min_gain) else (0, 0)
+
+
 def projective_counts(a: RegionCues, b: RegionCues, tolerance: float = 0.02, behind: float = 0.0,
                       search: int = 0) -> np.ndarray:
     """(1+nA)x(1+nB) counts of A's region points that B sees at the same depth, by B's region there.
@@ -173,32 +225,17 @@ def projective_counts(a: RegionCues, b: RegionCues, tolerance: float = 0.02, beh
     counts = np.zeros((len(a.ids) + 1, len(b.ids) + 1), dtype=np.int64)
     if a.points is None or b.depth is None or b.pose is None or not len(a.points):
         return counts
-    cam = (a.points - b.pose[:3, 3]) @ b.pose[:3, :3]  # world -> B's camera frame
-    k = b.intrinsics
-    z = cam[:, 2]
-    front = z > 1e-3
-    zs = np.where(front, z, 1.0)
-    u = np.rint(cam[:, 0] * k.fx / zs + k.cx).astype(np.int64)
-    v = np.rint(cam[:, 1] * k.fy / zs + k.cy).astype(np.int64)
+    u, v, z = project(a.points, b.pose, b.intrinsics)
     h, w = b.depth.shape
-    slack_all = tolerance + 0.01 * z
-    if search > 0:  # absorb a small pose error: the image shift that best aligns the depths
-        sub = np.nonzero(front)[0][::4]
-        best, shift = -1, (0, 0)
-        for du in range(-search, search + 1, 2):
-            for dv in range(-search, search + 1, 2):
-                uu, vv = u[sub] + du, v[sub] + dv
-                ok = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
-                agree = int((np.abs(b.depth[vv[ok], uu[ok]] - z[sub][ok]) < slack_all[sub][ok]).sum())
-                if agree > best or (agree == best and abs(du) + abs(dv) < abs(shift[0]) + abs(shift[1])):
-                    best, shift = agree, (du, dv)
-        u, v = u + shift[0], v + shift[1]
-    inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    u, v, z, la = u[inside], v[inside], z[inside], a.point_labels[inside]
-    zb = b.depth[v, u]
-    slack = slack_all[inside]
-    seen = (zb > 0) & (np.abs(zb - z) < slack) | ((zb > 0) & (z > zb) & (z - zb < behind + slack))
-    np.add.at(counts, (_index(la[seen], a.ids), _index(b.labels[v[seen], u[seen]], b.ids)), 1)
+    du, dv = image_shift(u, v, z, b.depth, tolerance, search)
+    u, v = u + du, v + dv
+    inside = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    pix = v[inside] * w + u[inside]
+    z, la = z[inside], a.point_labels[inside]
+    zb = b.depth.ravel()[pix]
+    slack = tolerance + 0.01 * z
+    seen = (zb > 0) & ((np.abs(zb - z) < slack) | ((z > zb) & (z - zb < behind + slack)))
+    np.add.at(counts, (_index(la[seen], a.ids), _index(b.labels.ravel()[pix[seen]], b.ids)), 1)
     return counts
 
 
@@ -225,7 +262,7 @@ def map_two_views(view_a: View | RegionCues, labels_a: np.ndarray | None, view_b
                   labels_b: np.ndarray | None, evidence: str = DEFAULT_EVIDENCE, min_matches: int = 4,
                   min_points: int = 10, min_share: float = 0.5, ratio: float = 0.75,
                   inlier_threshold: float = 0.03, depth_tolerance: float = 0.02, behind: float = 0.0,
-                  split_share: float = 0.8, search: int = 8, voxel_size: float = 0.02,
+                  split_share: float = 0.8, search: int = 12, voxel_size: float = 0.02,
                   seed: int = 0) -> RegionMatch:
     """Region correspondence between views A and B (thesis 4.3.1); views may be given as cached RegionCues.
 
@@ -235,7 +272,7 @@ def map_two_views(view_a: View | RegionCues, labels_a: np.ndarray | None, view_b
     depth_tolerance: depth agreement for co-visibility (2 cm ~ Kinect noise at 1.5 m);
     behind: a point this far behind the other view's surface still votes for the region seen there
     (0 by default: on generated circular scenes any slack merged touching objects);
-    search: pixels of image shift tried to absorb registration error (8 px ~ 1 deg at 525 px focal).
+    search: pixels of image shift tried to absorb registration error (1 deg ~ 9 px at 525 px focal, + 5 mm).
     """
     _check_evidence(evidence)
     a = view_a if isinstance(view_a, RegionCues) else region_cues(view_a, labels_a, evidence, voxel_size)

@@ -26,7 +26,9 @@ from supportmap.datasets.errors import ConfigError, DataFormatError
 from supportmap.datasets.types import View
 from supportmap.multiview.mapping import (
     DEFAULT_EVIDENCE,
+    image_shift,
     map_two_views,
+    project,
     region_cues,
     sorted_unique,
 )
@@ -214,7 +216,8 @@ def _merge_by_overlap(comps: _Components, cues: list, min_overlap: float, notes:
             notes.append(f"regions {a} and {b} joined: same place in space (overlap {score[k]:.2f})")
 
 
-def _merge_reappearing(comps: _Components, cues: list, notes: list[str], max_gap: float) -> None:
+def _merge_reappearing(comps: _Components, cues: list, notes: list[str], max_gap: float,
+                       query_cap: int = 300) -> None:
     """Join a region of view b absent from view b-1 to a region of an earlier, non-adjacent view that left
     when their 3D points lie together (10th percentile of nearest-neighbour gaps under ``max_gap``), mutually.
 
@@ -223,6 +226,15 @@ def _merge_reappearing(comps: _Components, cues: list, notes: list[str], max_gap
     """
     def views_of(node: tuple[int, int]) -> set[int]:
         return {v for v, _ in comps.members[comps.find(node)]}
+
+    groups = [_points_by_region(c) for c in cues]
+    trees: dict[tuple[int, int], cKDTree] = {}
+
+    def tree(node: tuple[int, int]) -> cKDTree | None:
+        if node not in trees:
+            p = groups[node[0]].get(node[1])
+            trees[node] = cKDTree(p) if p is not None and len(p) else None
+        return trees[node]
 
     for b in range(2, len(cues)):
         if cues[b].points is None:
@@ -236,16 +248,16 @@ def _merge_reappearing(comps: _Components, cues: list, notes: list[str], max_gap
             gone_k = [int(loc) for loc in cues[k].ids if not views_of((k, int(loc))) & {b - 1, b}]
             if not gone_k:
                 continue
-            pts_b = {j: cues[b].points[cues[b].point_labels == j] for j in new_b}
-            pts_k = {i: cues[k].points[cues[k].point_labels == i] for i in gone_k}
-            trees = {i: cKDTree(p) for i, p in pts_k.items() if len(p)}
             gap = np.full((len(new_b), len(gone_k)), np.inf)
             for r, j in enumerate(new_b):
-                if not len(pts_b[j]):
+                q = groups[b].get(j)
+                if q is None or not len(q):
                     continue
+                q = q[np.linspace(0, len(q) - 1, min(len(q), query_cap)).astype(np.int64)]
                 for c, i in enumerate(gone_k):
-                    if i in trees:
-                        gap[r, c] = float(np.percentile(trees[i].query(pts_b[j], k=1)[0], 10))
+                    t = tree((k, i))
+                    if t is not None:
+                        gap[r, c] = float(np.percentile(t.query(q, k=1)[0], 10))
             for r, j in enumerate(new_b):
                 c = int(np.argmin(gap[r]))
                 i = gone_k[c]
@@ -256,6 +268,110 @@ def _merge_reappearing(comps: _Components, cues: list, notes: list[str], max_gap
             new_b = [j for j in new_b if b - 1 not in views_of((b, j))]
 
 
+def _points_by_region(c) -> dict[int, np.ndarray]:
+    """A view's world points grouped by local region id (one stable sort, no per-region scan)."""
+    if c.points is None or not len(c.points):
+        return {}
+    order = np.argsort(c.point_labels, kind="stable")
+    lab = c.point_labels[order]
+    ids, start = np.unique(lab, return_index=True)
+    ends = np.append(start[1:], len(lab))
+    return {int(i): c.points[order[s:e]] for i, s, e in zip(ids, start, ends)}
+
+
+def _component_luts(comps: _Components, cues: list) -> tuple[list, list[np.ndarray]]:
+    """Current component roots and, per view, an array local id -> component index."""
+    roots = sorted({comps.find(n) for n in comps.parent})
+    rid = {r: k for k, r in enumerate(roots)}
+    luts = []
+    for v, c in enumerate(cues):
+        top = max(int(np.max(c.ids, initial=0)), int(c.point_labels.max(initial=0)) if c.points is not None else 0)
+        lut = np.full(top + 1, -1, dtype=np.int64)
+        for loc in c.ids:
+            lut[loc] = rid[comps.find((v, int(loc)))]
+        luts.append(lut)
+    return roots, luts
+
+
+def covisible_votes(cues: list, luts: list[np.ndarray], n_comp: int, v: int, tolerance: float = 0.02,
+                    search: int = 12, cell: int = 3, step: int = 2) -> np.ndarray:
+    """(1+n_v)x(n_comp) votes of the other views' points for view ``v``'s regions, by their component.
+
+    A point votes for the region ``v`` sees where it projects when ``v``'s depth agrees
+    (co-visibility, as ``projective_counts``). Where ``v`` has a region but no depth reading
+    (thin or dark objects lose their depth), the front-most projected point of each
+    ``cell`` x ``cell`` pixel block of that region votes instead: what ``v`` sees there is the
+    nearest surface the other views saw along the same rays. Every ``step``-th point votes.
+    """
+    c = cues[v]
+    out = np.zeros((len(c.ids) + 1, n_comp), dtype=np.int64)
+    if c.depth is None or c.pose is None:
+        return out
+    h, w = c.depth.shape
+    flat_d, flat_l = c.depth.ravel(), c.labels.ravel()
+    lab_idx = np.zeros(int(np.max(c.ids, initial=0)) + 1, dtype=np.int64)
+    lab_idx[c.ids] = np.arange(1, len(c.ids) + 1)
+    hole_pix, hole_z, hole_comp = [], [], []
+    padded = np.pad(c.depth, search) if search > 0 else None
+    for o, co in enumerate(cues):
+        if o == v or co.points is None or not len(co.points):
+            continue
+        u, vv, z = project(co.points[::step], c.pose, c.intrinsics)
+        du, dv = image_shift(u, vv, z, c.depth, tolerance, search, padded=padded)
+        u, vv = u + du, vv + dv
+        inside = (z > 0) & (u >= 0) & (u < w) & (vv >= 0) & (vv < h)
+        pix, z, comp = vv[inside] * w + u[inside], z[inside], luts[o][co.point_labels[::step][inside]]
+        lab, zb = flat_l[pix], flat_d[pix]
+        ok = (lab > 0) & (comp >= 0)
+        seen = ok & (zb > 0) & (np.abs(zb - z) < tolerance + 0.01 * z)
+        np.add.at(out, (lab_idx[lab[seen]], comp[seen]), 1)
+        hole = ok & (zb == 0)
+        hole_pix.append(pix[hole])
+        hole_z.append(z[hole])
+        hole_comp.append(comp[hole])
+    if hole_pix and sum(len(x) for x in hole_pix):
+        pix, z, comp = np.concatenate(hole_pix), np.concatenate(hole_z), np.concatenate(hole_comp)
+        lab = flat_l[pix]
+        block = (lab.astype(np.int64) * (h // cell + 1) + (pix // w) // cell) * (w // cell + 1) + (pix % w) // cell
+        order = np.lexsort((z, block))  # by block, nearest first
+        first = order[np.concatenate([[True], block[order][1:] != block[order][:-1]])]
+        np.add.at(out, (lab_idx[lab[first]], comp[first]), 1)
+    return out
+
+
+def _merge_covisible(comps: _Components, cues: list, notes: list[str], min_points: int = 10,
+                     min_share: float = 0.5, own_ratio: float = 0.5, tolerance: float = 0.02,
+                     search: int = 12) -> None:
+    """Join a region of one view to another component that the other views' points place on it.
+
+    Pairwise mapping of neighbouring views misses an object whose faces seen by two adjacent
+    views differ, or a sliver too small there. Here every view is checked against all the
+    others at once (``covisible_votes``): region j of view v joins component K when K is j's
+    best other component (>= ``min_points`` votes, >= ``min_share`` of j's votes for other
+    components, >= ``own_ratio`` of the votes j's own component gives it) and j takes
+    >= ``min_share`` of K's votes in v (mutual), and the union is consistent with every view.
+    """
+    for v in range(len(cues)):
+        roots, luts = _component_luts(comps, cues)
+        votes = covisible_votes(cues, luts, len(roots), v, tolerance, search)
+        if votes.shape[0] < 2:
+            continue
+        own = luts[v][cues[v].ids]
+        rows = np.arange(1, len(cues[v].ids) + 1)
+        own_votes = votes[rows, own]
+        other = votes[1:].copy()
+        other[rows - 1, own] = 0
+        best = np.argmax(other, axis=1)
+        n = other[rows - 1, best]
+        col = votes[1:, :].sum(axis=0)
+        ok = (n >= min_points) & (n >= min_share * other.sum(axis=1)) & (n >= own_ratio * own_votes) \
+            & (n >= min_share * col[best])
+        for r in np.nonzero(ok)[0]:
+            j, k = int(cues[v].ids[r]), roots[int(best[r])]
+            if comps.union(k, (v, j)):
+                notes.append(f"region {j} of view {v} joined {k}: {int(n[r])} co-visible points of other views")
+
+
 def _merge_orphans(comps: _Components, cues: list, notes: list[str], orphan_gap: float) -> None:
     """Join a region seen by one view only to the one component whose 3D points it lies on.
 
@@ -264,9 +380,10 @@ def _merge_orphans(comps: _Components, cues: list, notes: list[str], orphan_gap:
     views saw it. Joined when the median nearest-neighbour gap to the best component is under
     ``orphan_gap`` and under half the gap to the second best, and the two never share a view.
     """
+    groups = [_points_by_region(c) for c in cues]
+
     def pts(node: tuple[int, int]) -> np.ndarray:
-        c = cues[node[0]]
-        return np.zeros((0, 3)) if c.points is None else c.points[c.point_labels == node[1]]
+        return groups[node[0]].get(node[1], np.zeros((0, 3)))
 
     roots = sorted({comps.find(n) for n in comps.parent})
     orphans = [r for r in roots if len(comps.members[r]) == 1 and len(pts(comps.members[r][0]))]
@@ -292,8 +409,8 @@ def build_region_table(views: list[View], labels: list[np.ndarray], circular: bo
                        nonadjacent: bool = True, min_overlap: float = 0.5, max_gap: float = 0.08,
                        voxel_size: float = 0.02, min_matches: int = 4, min_points: int = 10,
                        min_share: float = 0.5, depth_tolerance: float = 0.02, split_share: float = 0.8,
-                       search: int = 8, seed: int = 0, features: list | None = None, orphan_gap: float = 0.02,
-                       **params) -> RegionTable:
+                       search: int = 12, seed: int = 0, features: list | None = None, orphan_gap: float = 0.02,
+                       covisible: bool = True, covisible_points: int = 10, **params) -> RegionTable:
     """Build T_R over N views (thesis 4.3.2) from each view's local label image.
 
     ``poses`` (camera-to-world) override the views' own. Pairs of views are matched by
@@ -303,7 +420,10 @@ def build_region_table(views: list[View], labels: list[np.ndarray], circular: bo
     smaller region (a majority: 0.5); ``max_gap`` the 3D gap (10th percentile of
     nearest-neighbour distances) under which a region that reappears joins one that left
     (8 cm: opposite faces of a small prop); ``orphan_gap`` the median 3D gap under which a region
-    seen by one view only joins the component it lies on (1 cm ~ Kinect noise; 0 = off).
+    seen by one view only joins the component it lies on (1 cm ~ Kinect noise; 0 = off);
+    ``covisible`` checks every view against all the others (``_merge_covisible``), a region
+    joining another component on ``covisible_points`` co-visible points (every second point
+    of the other views: 10 ~ the pairwise ``min_points``; measured on 20 generated scenes).
     ``features``: per-view SIFT features to reuse.
     """
     params = dict(params, min_matches=min_matches, min_points=min_points, min_share=min_share,
@@ -329,6 +449,8 @@ def build_region_table(views: list[View], labels: list[np.ndarray], circular: bo
                 notes.append(f"views {a}->{b}: region {i} -> {j} inconsistent with the table; not joined")
     if nonadjacent and evidence != "sift" and n > 2:
         _merge_by_overlap(comps, cues, min_overlap, notes)
+        if covisible:
+            _merge_covisible(comps, cues, notes, covisible_points, min_share, tolerance=depth_tolerance, search=search)
         _merge_reappearing(comps, cues, notes, max_gap)
         if orphan_gap > 0:
             _merge_orphans(comps, cues, notes, orphan_gap)

@@ -166,7 +166,71 @@ def test_sliver_seen_in_one_view_joins_its_object(seq):
         return table.global_of(v, lid if v == 3 else int(np.bincount(local[v][truth[v] == x]).argmax()))
 
     # min_points above the patch evidence, voxel-overlap pass off: only the orphan pass can link it
-    off = build_region_table(seq.views, local, evidence="geometric", min_points=40, min_overlap=1.01, orphan_gap=0.0)
-    on = build_region_table(seq.views, local, evidence="geometric", min_points=40, min_overlap=1.01)
+    off = build_region_table(seq.views, local, evidence="geometric", min_points=40, min_overlap=1.01, orphan_gap=0.0,
+                             covisible=False)
+    on = build_region_table(seq.views, local, evidence="geometric", min_points=40, min_overlap=1.01, covisible=False)
     assert gid(off, 3) != gid(off, 2)
     assert gid(on, 3) == gid(on, 2) == gid(on, 4)
+
+
+def _gid_of(table, local, truth, v, x):
+    """Global id of the local region covering most of object ``x`` in view ``v``."""
+    return table.global_of(v, int(np.bincount(local[v][truth[v] == x]).argmax()))
+
+
+def _prop_in_all_views(truth):
+    return next(g for g in sorted(counts(truth[0]), key=lambda g: -counts(truth[0])[g])
+                if g >= 10 and all(counts(t).get(g, 0) >= MIN_PX for t in truth))
+
+
+def test_region_without_depth_joins_its_object(seq):
+    import dataclasses
+
+    truth = [v.labels for v in seq.views]
+    x = _prop_in_all_views(truth)
+    # view 3 reads no depth on x (a thin or dark object): only the front-most points of the
+    # other views, projected onto x's pixels, can say which object it is
+    views = list(seq.views)
+    views[3] = dataclasses.replace(views[3], depth=np.where(truth[3] == x, 0.0, views[3].depth).astype(np.float32))
+    local = [permute_labels(t, seed=60 + i)[0] for i, t in enumerate(truth)]
+    off = build_region_table(views, local, circular=True, covisible=False)
+    on = build_region_table(views, local, circular=True)
+    assert _gid_of(off, local, truth, 3, x) != _gid_of(off, local, truth, 2, x)
+    assert len({_gid_of(on, local, truth, v, x) for v in range(len(views))}) == 1
+    assert mapping_scores(on, truth, local)["purity"] >= 0.99
+
+
+def test_covisible_pass_links_what_adjacent_views_miss(seq):
+    truth = [v.labels for v in seq.views]
+    x = _prop_in_all_views(truth)
+    rows, cols = np.nonzero(truth[3] == x)
+    r0, c0 = int(np.median(rows)), int(np.median(cols))
+    keep = (np.abs(rows - r0) <= 4) & (np.abs(cols - c0) <= 4)
+    sliver = truth[3].copy()
+    sliver[rows[~keep], cols[~keep]] = 0
+    local = [permute_labels(sliver if i == 3 else t, seed=70 + i)[0] for i, t in enumerate(truth)]
+    lid = int(np.bincount(local[3][sliver == x]).argmax())
+    # pairwise evidence too weak (min_points), voxel, reappearance and orphan passes off
+    kw = dict(circular=True, min_points=40, min_overlap=1.01, max_gap=0.0, orphan_gap=0.0)
+    off = build_region_table(seq.views, local, covisible=False, **kw)
+    on = build_region_table(seq.views, local, covisible_points=10, **kw)
+    assert off.global_of(3, lid) != _gid_of(off, local, truth, 2, x)
+    assert on.global_of(3, lid) == _gid_of(on, local, truth, 2, x) == _gid_of(on, local, truth, 4, x)
+
+
+@pytest.mark.parametrize("metres,degrees", [(0.005, 1.0)])
+def test_table_tolerates_small_registration_error(seq, metres, degrees):
+    import dataclasses
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("bench_mapping", Path(__file__).parents[1] / "tools/bench_mapping.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    rng = np.random.default_rng(5)
+    views = [seq.views[0]] + [dataclasses.replace(v, pose=bench.perturb(v.pose, rng, metres, degrees))
+                              for v in seq.views[1:]]
+    truth = [v.labels for v in seq.views]
+    local = [permute_labels(t, seed=80 + i)[0] for i, t in enumerate(truth)]
+    scores = mapping_scores(build_region_table(views, local, circular=True), truth, local)
+    assert scores["unique_rate"] >= 0.95 and scores["purity"] >= 0.98, scores
