@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from supportmap.datasets.types import StructureClass, SupportRelation, SupportType
 from supportmap.inference import features as F
 from supportmap.inference.hierarchical import floor_region
@@ -12,7 +14,8 @@ def rules_support(regions: dict[int, Region], classes: dict[int, StructureClass]
                   overlap_min: float = 0.1, gap_tol: float = 0.03, prox_max: float = 1.5,
                   br_keep: float = 0.35, cnt_min: float = 0.25, depth_min: float = 0.5,
                   sink_min: float = 0.01, sink_overlap: float = 0.8,
-                  beta1: float = -150.0, beta2: float = 4.5) -> list[SupportRelation]:
+                  beta1: float = -150.0, beta2: float = 4.5, lean_planarity: float = 0.9,
+                  lean_tilt: tuple[float, float] = (0.15, 0.6), lean_min: float = 0.015) -> list[SupportRelation]:
     """Support relations of every region by Procedure 2 (local ids; supporter 0 = the unseen floor).
 
     overlap_min: share of the supported footprint over the supporter for "horzSupport";
@@ -25,6 +28,11 @@ def rules_support(regions: dict[int, Region], classes: dict[int, StructureClass]
     regions are in contact; sink_min, sink_overlap: a region whose footprint lies within a prop's
     (sink_overlap) and whose visible bottom is 1 cm (sink_min, about the rim noise) below that prop's
     rim comes out of it, so it is contained even when only its top shows above the rim (f_cnt small).
+    lean_planarity, lean_tilt, lean_min: a flat slab (planarity >= 0.9) whose face is tilted from
+    vertical (|n_z| of its face normal within 0.15-0.6, about 9-37 degrees) and whose top lies at least
+    1.5 cm further toward a touching region than its bottom leans on it: it is supported from the side
+    even where the stability test of eq. 2.5 passes (its foot is seen in front of its centroid; measured
+    on the leaning books of 20 generated scenes).
     """
     floor = floor_region(classes, regions)  # CanSeeFloor / findFloorRegion
     rels: list[SupportRelation] = []
@@ -44,7 +52,8 @@ def rules_support(regions: dict[int, Region], classes: dict[int, StructureClass]
                 classes.get(j) == StructureClass.PROP and _sunk(regions[i], regions[j], sink_min, sink_overlap)))
             t = SupportType.CONTAINMENT if contained else SupportType.BELOW  # findContainment
             rels.append(SupportRelation(i, j, t))
-        for j in _support_from_side(regions, classes, i, below, below_of, depth_min, beta1, beta2):
+        lean = (lean_planarity, lean_tilt, lean_min)
+        for j in _support_from_side(regions, classes, i, below, below_of, depth_min, beta1, beta2, lean):
             rels.append(SupportRelation(i, j, SupportType.SIDE))
     return rels
 
@@ -88,9 +97,31 @@ def _sunk(a: Region, b: Region, sink_min: float, sink_overlap: float) -> bool:
     return a.z_min < rim - sink_min and F.horizontal_overlap(a, b) >= sink_overlap
 
 
+def _face_tilt(a: Region) -> float:
+    """|n_z| of the region's least-variance axis (its face normal for a flat slab); cached."""
+    if "face_tilt" not in a.extra:
+        q = a.points - a.points.mean(axis=0) if len(a.points) >= 3 else np.zeros((3, 3))
+        _, vec = np.linalg.eigh(q.T @ q)
+        a.extra["face_tilt"] = float(abs(vec[2, 0]))
+    return a.extra["face_tilt"]
+
+
+def _leans_on(a: Region, b: Region, planarity: float, tilt: tuple[float, float], lean_min: float) -> bool:
+    """a is a flat slab tilted from vertical whose top lies further toward b than its bottom."""
+    if len(a.points) < 30 or a.planarity < planarity or not tilt[0] <= _face_tilt(a) <= tilt[1]:
+        return False
+    z = a.points[:, 2]
+    lo, hi = np.quantile(z, [0.15, 0.85])
+    shift = a.points[z >= hi, :2].mean(axis=0) - a.points[z <= lo, :2].mean(axis=0)
+    towards = b.centroid[:2] - a.centroid[:2]
+    return float(shift @ towards) >= lean_min * max(float(np.linalg.norm(towards)), 1e-9)
+
+
 def _support_from_side(regions: dict[int, Region], classes: dict[int, StructureClass], i: int, below: list[int],
-                       below_of: dict[int, list[int]], depth_min: float, beta1: float, beta2: float) -> list[int]:
-    """findRegionsInContact (f_depth), minus regions below and regions i supports, kept if stable (f_stab)."""
+                       below_of: dict[int, list[int]], depth_min: float, beta1: float, beta2: float,
+                       lean: tuple[float, tuple[float, float], float] = (0.9, (0.15, 0.6), 0.015)) -> list[int]:
+    """findRegionsInContact (f_depth), minus regions below and regions i supports, kept if stable (f_stab)
+    or when i leans on the region (a tilted slab, ``_leans_on``)."""
     a = regions[i]
     out = []
     for j in sorted(a.boundary_length):
@@ -101,6 +132,7 @@ def _support_from_side(regions: dict[int, Region], classes: dict[int, StructureC
         b = regions[j]
         if F.depth_boundary(a, b, beta1=beta1, beta2=beta2) < depth_min:
             continue
-        if F.relative_stability(a, b) == 1:  # chooseStableRegions: i unstable, j stable
+        if F.relative_stability(a, b) == 1 or (  # chooseStableRegions: i unstable, j stable
+                classes.get(j) == StructureClass.PROP and _leans_on(a, b, *lean)):
             out.append(j)
     return out

@@ -9,7 +9,10 @@ Conflicts, in the thesis' order:
 
 1. one pair with different types -> the type of highest f_o; ties side > below > containment;
 2. one region with rival supporters of one type -> highest f_o, except that supporters
-   whose f_o is within ``margin`` of the best are partial support and are all kept;
+   whose f_o is within ``margin`` of the best are partial support and are all kept; with
+   co-visibility, a rival inferred by more than ``keep_share`` of the views showing both regions
+   is kept as partial support too (an object resting on the table and on another object is seen
+   on the smaller supporter only from the views that see that contact);
 3. loops (R by S and S by R, or longer cycles) -> the weakest relation on a cycle is
    dropped (lowest f_o, then side < below < containment, then ids) until none is left.
 
@@ -116,9 +119,12 @@ def _resolve_types(freq: Counter) -> tuple[dict[tuple[int, int], SupportRelation
     return chosen, entries
 
 
-def _resolve_rivals(chosen: dict[tuple[int, int], SupportRelation], freq: Counter,
-                    margin: float) -> tuple[dict[SupportRelation, bool], list[dict]]:
-    """Rule 2: rival supporters of one type -> highest f_o; near-equal ones kept as partial support."""
+def _resolve_rivals(chosen: dict[tuple[int, int], SupportRelation], freq: Counter, margin: float,
+                    share: dict[tuple[int, int], float] | None = None,
+                    keep_share: float = 1.0) -> tuple[dict[SupportRelation, bool], list[dict]]:
+    """Rule 2: rival supporters of one type -> highest f_o; near-equal ones, and ones inferred by
+    more than ``keep_share`` of the views showing the pair (``share``), kept as partial support."""
+    share = share or {}
     groups: dict[tuple[int, SupportType], list[SupportRelation]] = {}
     for rel in chosen.values():
         groups.setdefault((rel.supported, rel.type), []).append(rel)
@@ -128,7 +134,8 @@ def _resolve_rivals(chosen: dict[tuple[int, int], SupportRelation], freq: Counte
             kept[rels[0]] = False
             continue
         top = max(freq[r] for r in rels)
-        near = [r for r in rels if freq[r] >= (1.0 - margin) * top]  # margin: thesis "nearly equal"
+        near = [r for r in rels if freq[r] >= (1.0 - margin) * top  # margin: thesis "nearly equal"
+                or (freq[r] >= 2 and share.get((r.supported, r.supporter), 0.0) > keep_share)]
         far = [r for r in rels if r not in near]
         for r in near:
             kept[r] = len(near) > 1
@@ -136,11 +143,12 @@ def _resolve_rivals(chosen: dict[tuple[int, int], SupportRelation], freq: Counte
         if far:
             entries.append(_entry("rival_supporters", near, far,
                                   f"region {region} supported from {stype.label} by {desc}; highest f_o kept"
-                                  + (", near-equal ones as partial support" if len(near) > 1 else "")))
+                                  + (", near-equal or reliably seen ones as partial support" if len(near) > 1 else "")))
         else:
             entries.append(_entry("partial_support", near, [],
                                   f"region {region} supported from {stype.label} by {desc}; frequencies "
-                                  f"within {margin:.0%} of each other: all kept as partial support"))
+                                  f"within {margin:.0%} of each other or each inferred by at least "
+                                  f"{keep_share:.0%} of the views showing it: all kept as partial support"))
     return kept, entries
 
 
@@ -153,8 +161,18 @@ def covisibility(visible: Iterable[Iterable[int]]) -> Counter:
     return cov
 
 
-def _drop_rare(freq: Counter, visible: list[set[int]], min_share: float) -> list[dict]:
-    """Remove pairs inferred (any type) in fewer than ``min_share`` of the views showing both regions."""
+def pair_shares(freq: Counter, visible: list[set[int]]) -> dict[tuple[int, int], float]:
+    """Per (supported, supporter) pair: the share of the views showing both regions that infer it (any type)."""
+    cov = covisibility(visible)
+    pair_f: Counter = Counter()
+    for rel, f in freq.items():
+        pair_f[(rel.supported, rel.supporter)] += f
+    return {(a, b): f / max(cov[frozenset((a, b))], f) for (a, b), f in pair_f.items()}
+
+
+def _drop_rare(freq: Counter, visible: list[set[int]], min_share: float, side_factor: float = 1.0) -> list[dict]:
+    """Remove pairs inferred (any type) in fewer than ``min_share`` of the views showing both regions
+    (``side_factor * min_share`` for pairs some view infers as side support)."""
     cov = covisibility(visible)
     pair_f: Counter = Counter()
     for rel, f in freq.items():
@@ -162,35 +180,48 @@ def _drop_rare(freq: Counter, visible: list[set[int]], min_share: float) -> list
     entries = []
     for (a, b), f in sorted(pair_f.items()):
         n = max(cov[frozenset((a, b))], f)  # a view that infers the pair shows both
-        if f < min_share * n:
-            rels = [r for r in freq if (r.supported, r.supporter) == (a, b)]
+        rels = [r for r in freq if (r.supported, r.supporter) == (a, b)]
+        side = f >= 2 and any(r.type == SupportType.SIDE for r in rels)  # one view alone is never enough
+        share = min_share * (side_factor if side else 1.0)
+        if f < share * n:
             for r in rels:
                 del freq[r]
             entries.append(_entry("rare", [], rels, f"region {a} on {b} inferred in {f} of the {n} views "
-                                  f"showing both (< {min_share:.0%})"))
+                                  f"showing both (< {share:.0%})"))
     return entries
 
 
 def fuse_support(per_view: list[list[SupportRelation]], margin: float = 0.2,
                  known_ids: set[int] | None = None, visible: list[set[int]] | None = None,
-                 min_share: float = 0.0) -> FusedSupport:
+                 min_share: float = 0.0, keep_share: float = 0.35, side_factor: float = 0.5) -> FusedSupport:
     """Merge per-view relations (global ids) into one acyclic global support graph (thesis 4.4.2).
 
     ``visible``: per view, the global ids it shows (same order as ``per_view``); with it,
-    pairs inferred in fewer than ``min_share`` of the views showing both are dropped.
+    pairs inferred in fewer than ``min_share`` of the views showing both are dropped, and rival
+    supporters inferred by more than ``keep_share`` of those views are all kept (partial support;
+    0.35 measured on 20 generated 10-view circular scenes: every such rival was a true supporter).
+    Side support is seen only by the views that look along the contact (the gap between a leaning
+    object and its supporter shows in profile only), so pairs inferred as side support need only
+    ``side_factor`` times ``min_share`` when two or more views infer them (0.5: two views in twenty at
+    the default 0.2; a pair one view alone infers is noise as often as not with segmented regions).
     """
     if not 0.0 <= margin < 1.0:
         raise ConfigError(f"partial-support margin must be in [0, 1), got {margin}")
     if not 0.0 <= min_share <= 1.0:
         raise ConfigError(f"co-visibility share must be in [0, 1], got {min_share}")
+    if not 0.0 <= side_factor <= 1.0:
+        raise ConfigError(f"side-support share factor must be in [0, 1], got {side_factor}")
+    if not 0.0 <= keep_share <= 1.0:
+        raise ConfigError(f"rival keep share must be in [0, 1], got {keep_share}")
     if visible is not None and len(visible) != len(per_view):
         raise ConfigError(f"{len(per_view)} views of relations but {len(visible)} visibility sets")
     freq, entries = count_frequencies(per_view, known_ids)
     if visible is not None and min_share > 0:
-        entries += _drop_rare(freq, [set(v) for v in visible], min_share)
+        entries += _drop_rare(freq, [set(v) for v in visible], min_share, side_factor)
+    shares = pair_shares(freq, [set(v) for v in visible]) if visible is not None else None
     chosen, more = _resolve_types(freq)
     entries += more
-    partial, more = _resolve_rivals(chosen, freq, margin)
+    partial, more = _resolve_rivals(chosen, freq, margin, shares, keep_share if visible is not None else 1.1)
     entries += more
     kept, broken = break_cycles(list(partial), weights=freq)
     for rel in broken:

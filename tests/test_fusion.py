@@ -90,15 +90,50 @@ def test_bad_margin_rejected():
 
 
 def test_rare_pair_dropped_relative_to_covisibility():
-    # 10 views show regions 1, 2, 3; 3 on 1 in all ten; 3 on 2 (side) in one view only; 2 on 1 in three
-    views = [[R(3, 1, B)] + ([R(3, 2, S)] if v == 0 else []) + ([R(2, 1, B)] if v < 3 else []) for v in range(10)]
+    # 10 views show regions 1, 2, 3; 3 on 1 in all ten; 3 on 2 (below) in one view only; 2 on 1 in three
+    views = [[R(3, 1, B)] + ([R(3, 2, B)] if v == 0 else []) + ([R(2, 1, B)] if v < 3 else []) for v in range(10)]
     shown = [{1, 2, 3}] * 10
     fused = fuse_support(views, visible=shown, min_share=0.2)
     assert fused.support == [R(2, 1, B), R(3, 1, B)]
     (e,) = rules(fused, "rare")
-    assert e["dropped"] == [[3, 2, 2]] and "1 of the 10 views" in e["reason"]
-    # the thesis' rule (no share) keeps it
-    assert R(3, 2, S) in fuse_support(views).support
+    assert e["dropped"] == [[3, 2, 1]] and "1 of the 10 views" in e["reason"]
+    # the thesis' rule (no share) lets it through to rival resolution instead
+    thesis = fuse_support(views)
+    assert not rules(thesis, "rare") and rules(thesis, "rival_supporters")[0]["dropped"] == [[3, 2, 1]]
+
+
+def test_side_support_seen_in_profile_by_two_views_is_kept():
+    # a book (3) on the table (1) leans on a box (2): only two of twenty views see the lean (side)
+    views = [[R(3, 1, B), R(2, 1, B)] + ([R(3, 2, S)] if v < 2 else []) for v in range(20)]
+    shown = [{1, 2, 3}] * 20
+    fused = fuse_support(views, visible=shown, min_share=0.2)
+    assert fused.support == [R(2, 1, B), R(3, 1, B), R(3, 2, S)]
+    assert not rules(fused, "rare")
+    # without the side allowance it is dropped as rare like any other pair
+    strict = fuse_support(views, visible=shown, min_share=0.2, side_factor=1.0)
+    assert R(3, 2, S) not in strict.support and rules(strict, "rare")[0]["dropped"] == [[3, 2, 2]]
+    # one view alone is not enough, even for side support
+    one = [[R(3, 1, B), R(2, 1, B)] + ([R(3, 2, S)] if v == 0 else []) for v in range(10)]
+    assert R(3, 2, S) not in fuse_support(one, visible=shown[:10], min_share=0.2).support
+    with pytest.raises(ConfigError):
+        fuse_support(views, visible=shown, min_share=0.2, side_factor=2.0)
+
+
+def test_rival_seen_by_most_views_showing_it_is_partial_support():
+    # region 5 rests on the table (1) in all 9 views and on a box (2) in the 4 views that show the box
+    views = [[R(5, 1, B)] + ([R(5, 2, B)] if v < 4 else []) for v in range(9)]
+    shown = [{1, 2, 5} if v < 4 else {1, 5} for v in range(9)]
+    fused = fuse_support(views, visible=shown, min_share=0.2)
+    assert fused.support == [R(5, 1, B), R(5, 2, B)]
+    assert all(r.partial for r in fused.relations)
+    (e,) = rules(fused, "partial_support")
+    assert "4 (f_o=4)" not in e["reason"] and "2 (f_o=4)" in e["reason"]
+    # without visibility the thesis' rule keeps only the most frequent supporter
+    assert fuse_support(views).support == [R(5, 1, B)]
+    # a rival inferred by few of the views that show both regions is still dropped
+    few = [[R(5, 1, B)] + ([R(5, 2, B)] if v < 2 else []) for v in range(9)]
+    out = fuse_support(few, visible=[{1, 2, 5}] * 9, min_share=0.2)
+    assert out.support == [R(5, 1, B)] and rules(out, "rival_supporters")[0]["dropped"] == [[5, 2, 1]]
 
 
 def test_rare_counts_views_showing_both_not_all_views():

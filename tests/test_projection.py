@@ -59,3 +59,23 @@ def test_bad_csv_rejected(tmp_path):
     p.write_text("1,2\n0,1\n")
     with pytest.raises(DataFormatError, match="header"):
         RegionTable.from_csv(p)
+
+
+def test_leaning_object_seen_by_two_views_is_hidden_step_of_the_others():
+    # global 1 = table, 2 = target box, 3 = book leaning on the box; twenty views show table and box,
+    # the book shows in views 0-13 but only views 0 and 1 see its lean (side); views 14-19 do not show it.
+    S = SupportType.SIDE
+    n = 20
+    table = RegionTable(table=np.array([[1, 2, 3 if v < 14 else 0] for v in range(n)], dtype=np.int32))
+    per_view = [[R(2, 1, B)] + ([R(3, 1, B)] if v < 14 else []) + ([R(3, 2, S)] if v < 2 else []) for v in range(n)]
+    shown = [{1, 2, 3} if v < 14 else {1, 2} for v in range(n)]
+    fused = fuse_support(per_view, visible=shown, min_share=0.2)
+    assert R(3, 2, S) in fused.support and R(3, 1, B) in fused.support
+    order = support_order(fused.support, 2, removable={2, 3}, weights=fused.weights)
+    assert order.order == [3]
+    proj = project_order(order, table)
+    assert [hidden_in_view(proj, v) for v in range(n)] == [[]] * 14 + [[3]] * 6
+    assert proj[17]["steps"] == [{"region": 3, "local": 0, "visible": False}]
+    # with the rare rule applied to side support as to any pair, the book would be lost
+    strict = fuse_support(per_view, visible=shown, min_share=0.2, side_factor=1.0)
+    assert support_order(strict.support, 2, removable={2, 3}).order == []

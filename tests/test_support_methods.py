@@ -148,3 +148,34 @@ def test_rules_bottle_showing_above_basket_rim_is_contained():
     on_lid = region(2, box((0, 0, 0.215), (0.03, 0.03, 0.055)))
     rels = rules_support({3: lid, 2: on_lid}, {3: StructureClass.PROP, 2: StructureClass.PROP})
     assert SupportRelation(2, 3, SupportType.BELOW) in rels
+
+
+def _slab_region(rid: int, pts: np.ndarray):
+    from supportmap.inference.regions import Region, _extent, _planarity
+
+    c = pts.mean(axis=0)
+    return Region(rid, len(pts), (0, 0, 1, 1), np.arange(len(pts)), pts, c,
+                  float(np.linalg.norm(pts - c, axis=1).max()), 0, {}, {}, {},
+                  pts[pts[:, 2] <= pts[:, 2].min() + 0.01], float(pts[:, 2].min()), float(pts[:, 2].max()),
+                  0.0, np.array([1.0, 0.0, 0.0]), _planarity(pts), _extent(pts), np.zeros(2), False)
+
+
+def _face(theta: float, x0: float = 0.0, w: float = 0.06, h: float = 0.16, n: int = 12) -> np.ndarray:
+    """Points of a book's face tilted by ``theta`` from vertical about the y axis, foot at x = x0, top toward +x."""
+    s, t = np.meshgrid(np.linspace(0, h, n), np.linspace(-w, w, n), indexing="ij")
+    return np.stack([x0 + s.ravel() * np.sin(theta), t.ravel(), s.ravel() * np.cos(theta)], axis=1)
+
+
+def test_rules_leaning_slab_detected_only_toward_what_it_leans_on():
+    from supportmap.inference.rules import _leans_on
+
+    box = _slab_region(2, np.array([[0.12, 0.0, 0.07], [0.2, 0.0, 0.07], [0.16, 0.05, 0.0], [0.16, -0.05, 0.14]]))
+    behind = _slab_region(3, np.array([[-0.12, 0.0, 0.07], [-0.2, 0.0, 0.07], [-0.16, 0.05, 0.0],
+                                       [-0.16, -0.05, 0.14]]))
+    book = _slab_region(1, _face(0.32))  # tilted about 18 degrees, its top toward the box
+    lean = (0.9, (0.15, 0.6), 0.015)
+    assert _leans_on(book, box, *lean)
+    assert not _leans_on(book, behind, *lean)  # it leans away from that one
+    upright = _slab_region(4, _face(0.0))
+    flat = _slab_region(5, _face(np.pi / 2 - 0.05))  # a plate lying (almost) flat: support from below
+    assert not _leans_on(upright, box, *lean) and not _leans_on(flat, box, *lean)
