@@ -114,3 +114,38 @@ def test_fuse_map_streamed_equals_open3d_voxel_average():
     b = np.hstack([np.asarray(want.points), np.asarray(want.colors)])
     a, b = a[np.lexsort(a[:, :3].T)], b[np.lexsort(b[:, :3].T)]
     np.testing.assert_allclose(a, b, atol=1e-9)
+
+
+def test_markdown_objects_sweep_shows_props_and_classifier_calls(bench):
+    row = {"scene": "v008_p40", "n_views": 8, "n_processed": 8, "n_objects": 47, "n_props": 40,
+           "seconds": {"end_to_end": 20.0}, "cpu_seconds": {"end_to_end": 10.0}, "traced_peak_mib": {"load": 5.0},
+           "maxrss_mib": 400.0, "load_average_end": 2.0}
+    calls = {"scene": "v008_p40", "n_regions": 44, "n_props": 38, "hierarchical_mean": 30.5, "hierarchical_max": 70,
+             "all_pairs": 1400}
+    data = {"machine": {"cpu": "c", "cores": 2, "memory_gib": 8.0, "platform": "p", "python": "3"},
+            "command": "python tools/bench.py", "objects": [row], "calls": [calls]}
+    md = bench.markdown(data)
+    assert "| v008_p40 | 8 (8) | 47 (40) | — |" in md
+    assert "| v008_p40 | 44 | 38 | 30.5 | 70 | 1400 |" in md
+
+
+def test_view_substage_timers_keep_signatures_and_add_up(bench, monkeypatch):
+    import inspect
+
+    import supportmap.inference.segmentation as segmentation
+    import supportmap.inference.support as support
+
+    def fake_segment(view, up=None, *, factor=2):
+        return ("segmented", factor)
+
+    def fake_infer(view, labels, method="rules"):
+        return ("inferred", method)
+
+    monkeypatch.setattr(segmentation, "segment_view", fake_segment)  # restored, wrappers and all, after the test
+    monkeypatch.setattr(support, "infer_view_support", fake_infer)
+    acc = bench.time_view_substages()
+    assert segmentation.segment_view(None, factor=3) == ("segmented", 3)
+    assert support.infer_view_support(None, None, method="map") == ("inferred", "map")
+    assert support.infer_view_support(None, None) == ("inferred", "rules")
+    assert list(inspect.signature(segmentation.segment_view).parameters) == ["view", "up", "factor"]
+    assert acc["segmentation"]["seconds"] > 0 and acc["inference"]["seconds"] > 0

@@ -271,3 +271,98 @@ def test_memo_replay_runs_each_order_once_and_counts_nonempty_targets():
     assert (single["n_nonempty"], single["success_nonempty"], single["success"]) == (1, 0, 2)
     tot = batch._physics_totals([multi, single])
     assert tot["success_rate_nonempty"] == pytest.approx(0.5) and tot["success_rate"] == pytest.approx(5 / 6)
+
+
+def _support_summary(**extra) -> dict:
+    sup = {"agnostic": 0.5, "aware": 0.25, "baseline_agnostic": 0.4, "baseline_aware": 0.2, "precision": 0.5,
+           "recall": 0.5, "f1": 0.5, **extra}
+    order = {"accuracy": 1.0, "correct": 1, "n": 1, "accuracy_nonempty": 1.0, "correct_nonempty": 1, "n_nonempty": 1}
+    return {"support": sup, "order": order, "order_baseline": order}
+
+
+def test_comparison_table_has_strict_accuracy_column():
+    # 8 matched rows (4 right agnostic, 2 aware) and 2 supported regions left without a prediction
+    evals = [{"support": {"counts": {"num_match": 8, "correct_agnostic": 4, "correct_aware": 2, "num_missing": 2},
+                          "baseline_counts": {"num_match": 8, "correct_agnostic": 1, "correct_aware": 1,
+                                              "num_missing": 0},
+                          "prf": {"tp": 1, "n_true": 2, "n_pred": 2}}}]
+    tot = batch._support_totals(evals)
+    assert tot["strict_agnostic"] == pytest.approx(0.4) and tot["strict_aware"] == pytest.approx(0.2)
+    assert tot["agnostic"] == pytest.approx(0.5)
+    text = tables.comparison_table({"summary": {"multi": _support_summary(**tot)}})
+    header, _, row = text.splitlines()
+    assert "strict agnostic / aware" in header
+    assert header.count("|") == row.count("|")
+    assert "| 40.0 / 20.0 (2 unpredicted) |" in row
+
+
+def test_detection_counts_summed_into_precision_and_recall(tmp_path):
+    seq = tiny_sequence()
+    assert "error" in batch.scene_detection(seq, counts=lambda s, **kw: {})  # no templates: not scored
+    seq.templates = {4: [tmp_path / "t.png"]}
+    a = batch.scene_detection(seq, counts=lambda s, **kw: {"tp": 3, "fp": 1, "fn": 2, "tn": 4, "calls": 10,
+                                                            "seconds": 1.5})
+    b = {"tp": 1, "fp": 0, "fn": 2, "tn": 1, "calls": 4, "seconds": 0.5}
+
+    def broken(s, **kw):
+        raise RuntimeError("no SIFT")
+
+    c = batch.scene_detection(seq, counts=broken)
+    assert c["error"] == "RuntimeError: no SIFT"
+    tot = batch.detection_totals([a, b, c])
+    # tp 4, fp 1, fn 4: precision 4/5, recall 4/8; the failed scene is left out
+    assert (tot["tp"], tot["fp"], tot["fn"], tot["tn"], tot["calls"], tot["n_scenes"]) == (4, 1, 4, 5, 14, 2)
+    assert tot["precision"] == pytest.approx(0.8) and tot["recall"] == pytest.approx(0.5)
+    assert tot["seconds"] == pytest.approx(2.0)
+    assert np.isnan(batch.detection_totals([{"tp": 0, "fp": 0, "fn": 0}])["precision"])
+    results = [{"scene": "s0", "ok": True, "multi": _ev_stub(), "detection": a},
+               {"scene": "s1", "ok": True, "multi": _ev_stub(), "detection": b},
+               {"scene": "s2", "ok": True, "multi": _ev_stub(), "detection": c}]
+    s = batch.summarise(results)
+    assert s["detection"]["precision"] == pytest.approx(0.8) and s["detection"]["n_scenes"] == 2
+    assert "| target detection precision / recall (templates; 2 views per scene) | 80.0 / 50.0 (tp 4, fp 1, fn 4" \
+        in tables.other_table({"summary": s, "options": {"detection_views": 2}})
+
+
+def _ev_stub() -> dict:
+    """A per-scene evaluation with every field summarise reads, all empty."""
+    counts = {"num_match": 0, "correct_agnostic": 0, "correct_aware": 0, "num_missing": 0}
+    order = {"n": 0, "correct": 0, "n_nonempty": 0, "correct_nonempty": 0}
+    return {"support": {"counts": counts, "baseline_counts": counts, "prf": {"tp": 0, "n_true": 0, "n_pred": 0}},
+            "order_score": order, "order_baseline": order, "segmentation": {"weighted": 1.0, "unweighted": 1.0},
+            "mapping": {"single": 1.0, "purity": 1.0}, "structure": {"correct": 0, "n": 0}}
+
+
+def test_detection_runs_on_an_even_view_sample_with_the_detection_config(tmp_path):
+    from supportmap.config import DetectionConfig, load_config
+
+    assert batch.detection_view_sample(10, 2) == [0, 5]  # opposite sides of the circle
+    assert batch.detection_view_sample(10, 3) == [0, 3, 7]
+    assert batch.detection_view_sample(3, 0) == [0, 1, 2] and batch.detection_view_sample(3, 5) == [0, 1, 2]
+    seq = tiny_sequence(n_views=4)
+    seq.templates = {4: [tmp_path / "t.png"]}
+    seen = {}
+
+    def fake(s, config=None, regions="labels"):
+        seen.update(names=[v.name for v in s.views], config=config, regions=regions)
+        return {"tp": 1, "fp": 0, "fn": 0, "tn": 0, "calls": 1, "seconds": 0.1}
+
+    d = batch.scene_detection(seq, load_config(), regions="segment", n_views=2, counts=fake)
+    assert d["views"] == [0, 2] and seen["names"] == ["000000", "000002"]
+    assert isinstance(seen["config"], DetectionConfig) and seen["regions"] == "segment"
+    assert len(seq) == 4  # the sequence itself is left whole
+
+
+def test_detection_scored_by_the_real_detector_on_a_generated_view(circular_scene):
+    from supportmap.config import load_config
+    from supportmap.datasets.native import read_sequence
+
+    seq = read_sequence(circular_scene)
+    lab = seq.views[0].labels
+    ids, px = np.unique(lab[lab > 0], return_counts=True)
+    shown = [(int(n), int(i)) for i, n in zip(ids, px) if int(i) in seq.templates]
+    biggest = max(shown)[1]  # the template object with most pixels in view 0
+    seq.templates = {biggest: seq.templates[biggest]}
+    d = batch.scene_detection(seq, load_config(), n_views=1)
+    assert d["views"] == [0] and d["calls"] == 1
+    assert (d["tp"], d["fp"], d["fn"], d["tn"]) == (1, 0, 0, 0)

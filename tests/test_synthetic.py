@@ -213,3 +213,27 @@ def test_noise_free_render_is_exact(tmp_path: Path) -> None:
         assert pts[:, 2].max() == pytest.approx(half[2], abs=0.003)
         top = view.points(view.labels == 4, world=True)
         assert np.median(top[top[:, 2] > 0.6, 2]) == pytest.approx(0.72, abs=0.002)  # table top height
+
+
+def test_layout_places_40_props_on_the_large_table_and_leaves_small_scenes_as_they_were() -> None:
+    from supportmap.datasets.synthetic.layout import BIG_TABLE_HALF, TABLE_HALF, random_layout
+
+    # drawn before the large table existed: the same seeds still give the same scenes
+    pinned = {2027: (["two_level", "occlusion", "stack2", "occlusion"], 10, 0.723153),
+              2028: (["two_level", "stack3", "leaning", "single"], 10, 0.735553),
+              2029: (["stack3", "two_level"], 7, 0.702305)}
+    for seed, (arr, n, top) in pinned.items():
+        lay = random_layout(np.random.default_rng([seed, 0]), None)
+        assert lay.arrangements == arr and sum(b.free for b in lay.bodies) == n
+        assert lay.table_top == pytest.approx(top, abs=1e-6)
+        assert lay.body(4).geoms[0].size[:2] == TABLE_HALF
+    for seed in range(4):
+        lay = random_layout(np.random.default_rng([seed, 0]), 40)
+        props = [b for b in lay.bodies if b.free]
+        assert len(props) == 40 and len({b.id for b in props}) == 40
+        assert lay.body(4).geoms[0].size[:2] == BIG_TABLE_HALF
+        xy = np.array([b.pos[:2] for b in props])
+        assert np.all(np.abs(xy) < np.array(BIG_TABLE_HALF))  # every prop starts over the table top
+        again = random_layout(np.random.default_rng([seed, 0]), 40)
+        assert [b.pos for b in again.bodies] == [b.pos for b in lay.bodies]  # deterministic
+    assert sum(b.free for b in random_layout(np.random.default_rng([0, 0]), 24).bodies) == 24

@@ -68,6 +68,39 @@ def scene(root: Path, n_views: int, n_props: int, seed: int) -> Path:
 
 # ---------------------------------------------------------------- one measured configuration (in a subprocess)
 
+def time_view_substages() -> dict[str, dict[str, float]]:
+    """Wrap the per-view stage's two steps (segment_view, infer_view_support) to add up their wall and thread-CPU s.
+
+    The pipeline looks both up by name when it runs a view, so the wrappers see every call made in this
+    process (the default threads mode); sums over views run on 2 threads can exceed the per_view wall time.
+    """
+    import functools
+    import threading
+
+    import supportmap.inference.segmentation as segmentation
+    import supportmap.inference.support as support
+    import supportmap.registration.sequence  # noqa: F401 - imported here, not raced by the pipeline's prewarm thread
+
+    acc = {"segmentation": {"seconds": 0.0, "cpu": 0.0}, "inference": {"seconds": 0.0, "cpu": 0.0}}
+    lock = threading.Lock()
+    steps = ((segmentation, "segment_view", "segmentation"), (support, "infer_view_support", "inference"))
+    for mod, name, key in steps:
+        fn = getattr(mod, name)
+
+        @functools.wraps(fn)  # keeps the signature, which the pipeline inspects for keyword arguments
+        def timed(*args, _fn=fn, _key=key, **kwargs):
+            t, c = time.perf_counter(), time.thread_time()
+            try:
+                return _fn(*args, **kwargs)
+            finally:
+                with lock:
+                    acc[_key]["seconds"] += time.perf_counter() - t
+                    acc[_key]["cpu"] += time.thread_time() - c
+
+        setattr(mod, name, timed)
+    return acc
+
+
 def measure_pipeline(path: Path, regions: str, stage_memory: bool = True, given_poses: bool = False) -> dict:
     """Load, run and write one scene; wall and CPU seconds and peak traced memory per stage, maxrss overall."""
     import tempfile
@@ -95,6 +128,11 @@ def measure_pipeline(path: Path, regions: str, stage_memory: bool = True, given_
             tracemalloc.reset_peak()
 
     c0 = cpu_seconds()
+    t_start = time.perf_counter()
+    # the stage modules are imported up front (the pipeline would import them while registering): own entry
+    sub = time_view_substages()
+    t_imports = time.perf_counter() - t_start
+    mark("imports")
     t0 = time.perf_counter()
     seq = read_sequence(path)
     t_load = time.perf_counter() - t0
@@ -107,10 +145,14 @@ def measure_pipeline(path: Path, regions: str, stage_memory: bool = True, given_
         write_results(Path(tmp) / "out", res)
     t_write = time.perf_counter() - t
     mark("writing")
-    seconds = {"load": t_load, **{k: float(v) for k, v in res.timings.items() if k != "total"}, "writing": t_write}
-    seconds["end_to_end"] = time.perf_counter() - t0
+    seconds = {"imports": t_imports, "load": t_load, **{k: float(v) for k, v in res.timings.items() if k != "total"}, "writing": t_write}
+    seconds["end_to_end"] = time.perf_counter() - t_start
     cpu["end_to_end"] = cpu_seconds() - c0
+    for key, v in sub.items():  # inside per_view: summed over the views
+        seconds[key] = v["seconds"]
+        cpu[f"{key} (in per_view)"] = v["cpu"]
     return {"scene": path.name, "n_views": len(seq), "n_objects": len(seq.annotations.objects),
+            "n_props": sum(o.cls.value == "prop" for o in seq.annotations.objects),
             "n_processed": len(res.view_ids), "regions": regions, "given_poses": given_poses,
             "seconds": seconds, "cpu_seconds": cpu, "traced_peak_mib": peaks, "maxrss_mib": maxrss_mib(),
             "peak_rss_after_stage_mib": hwm,
@@ -270,7 +312,7 @@ def run_sub(kind: str, path: Path, regions: str = "segment", timeout: float = 36
 
 # ---------------------------------------------------------------- tables
 
-STAGES = ("load", "registration", "per_view", "mapping", "fusion", "order", "map", "overlays", "report", "writing",
+STAGES = ("imports", "load", "registration", "per_view", "segmentation", "inference", "mapping", "fusion", "order", "map", "overlays", "report", "writing",
           "end_to_end")
 
 
@@ -285,9 +327,10 @@ def markdown(data: dict) -> str:
              f"{m['platform']}, Python {m['python']}, load average {m.get('load_average_at_start', 0):.1f} at start "
              f"(other work shares the machine: wall seconds are upper bounds; CPU seconds, user + system of the "
              f"measuring process and its children, are the load-independent figure; 'load avg' columns are the "
-             f"1-minute load average when each run ended). Command: `{data['command']}`", ""]
+             f"1-minute load average when each run ended; 'segmentation' and 'inference' are the two steps of "
+             f"'per_view', summed over the views, which run on 2 threads). Command: `{data['command']}`", ""]
     for key, title in (("views", "Views sweep (seconds per stage)"), ("objects", "Objects sweep (seconds per stage)")):
-        lines += [f"## {title}", "", "| scene | views (processed) | objects | " + " | ".join(STAGES) +
+        lines += [f"## {title}", "", "| scene | views (processed) | objects (props) | " + " | ".join(STAGES) +
                   " | CPU s end to end | CPU s per stage | traced peak MiB | maxrss MiB | load avg |",
                   "|" + "---|" * (len(STAGES) + 8)]
         for r in data.get(key, []):
@@ -296,7 +339,8 @@ def markdown(data: dict) -> str:
                 continue
             s, c = r["seconds"], r.get("cpu_seconds", {})
             per = ", ".join(f"{k} {v:.1f}" for k, v in c.items() if k != "end_to_end")
-            lines.append(f"| {r['scene']} | {r['n_views']} ({r.get('n_processed', '?')}) | {r['n_objects']} | " +
+            lines.append(f"| {r['scene']} | {r['n_views']} ({r.get('n_processed', '?')}) | {r['n_objects']} "
+                         f"({r.get('n_props', '?')}) | " +
                          " | ".join(_f(s.get(k)) for k in STAGES) +
                          f" | {_f(c.get('end_to_end'))} | {per} "
                          f"| {_f(max(r['traced_peak_mib'].values(), default=None), '{:.0f}')} | "

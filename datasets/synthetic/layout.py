@@ -24,6 +24,13 @@ from supportmap.datasets.synthetic.bodies import (
 GAP = 0.001  # metres left between resting props before settling
 SLOT_X = (-0.3, 0.0, 0.3)  # table-top slots, one arrangement per slot
 SLOT_Y = (-0.15, 0.15)
+MAX_PER_SLOT = 4  # the largest arrangements (stack4, containment3, two_level) hold 4 props
+# a larger table for scenes with more props than the 6 slots hold (the objects sweep goes to 40):
+# 4 x 3 slots at the same 0.3 m spacing, the top grown so that every slot keeps the small table's margin
+BIG_TABLE_HALF = (0.65, 0.45)
+BIG_SLOT_X = (-0.45, -0.15, 0.15, 0.45)
+BIG_SLOT_Y = (-0.3, 0.0, 0.3)
+TABLE_HALF = (0.5, 0.35)
 ARRANGEMENTS = ("stack", "two_supporters", "two_level", "leaning", "containment", "occlusion", "shelf", "single")
 ARRANGEMENT_WEIGHTS = (0.22, 0.13, 0.1, 0.13, 0.13, 0.1, 0.07, 0.12)
 COLOUR_NAMES = ("red", "orange", "yellow", "lime", "green", "teal", "cyan", "blue", "indigo", "purple",
@@ -68,7 +75,8 @@ def _yaw(rng: np.random.Generator, spread: float = np.pi) -> tuple[float, float,
 
 # ---------------------------------------------------------------- room
 
-def room(rng: np.random.Generator, table_height: float = 0.72, walls: int = 2, furniture: bool = True) -> list[Body]:
+def room(rng: np.random.Generator, table_height: float = 0.72, walls: int = 2, furniture: bool = True,
+         table_half: tuple[float, float] = TABLE_HALF) -> list[Body]:
     """Floor, one or two walls, a table at the origin and optional background furniture (a chair, a cupboard)."""
     seed = lambda: int(rng.integers(0, 2**31 - 1))  # noqa: E731
     out = [Body(FLOOR_ID, "floor", "floor", "floor", [Geom("box", (3.0, 3.0, 0.05))], (0.0, 0.0, -0.05),
@@ -79,8 +87,9 @@ def room(rng: np.random.Generator, table_height: float = 0.72, walls: int = 2, f
                         color=(0.8, 0.78, 0.7), texel=0.006, seed=seed()))
     t = 0.02
     legs = [Geom("box", (0.025, 0.025, (table_height - 2 * t) / 2),
-                 (sx * 0.45, sy * 0.3, -(table_height - 2 * t) / 2 - t)) for sx in (-1, 1) for sy in (-1, 1)]
-    out.append(Body(TABLE_ID, "table", "furniture", "table", [Geom("box", (0.5, 0.35, t))] + legs,
+                 (sx * (table_half[0] - 0.05), sy * (table_half[1] - 0.05), -(table_height - 2 * t) / 2 - t))
+            for sx in (-1, 1) for sy in (-1, 1)]
+    out.append(Body(TABLE_ID, "table", "furniture", "table", [Geom("box", (*table_half, t))] + legs,
                     (0.0, 0.0, table_height - t), color=(0.62, 0.5, 0.36), texel=0.003, seed=seed()))
     if furniture:
         sh = 0.45
@@ -255,7 +264,9 @@ def random_layout(rng: np.random.Generator, n_props: int | tuple[int, int] | Non
                   arrangements: list[str] | None = None) -> SceneLayout:
     """A room and 4-14 props (or ``n_props``) in arrangements chosen at random, one per table slot.
 
-    ``arrangements`` (at most 6, e.g. ["stack3", "leaning", "containment2"]) places exactly those instead.
+    More props than the 6 slots of the table hold (over 24) get the larger table with 12 slots (up to
+    48 props); smaller counts draw exactly the scenes they always did. ``arrangements`` (at most 6,
+    e.g. ["stack3", "leaning", "containment2"]) places exactly those instead.
     """
     if arrangements is not None:
         return _fixed_layout(rng, arrangements, furniture, walls)
@@ -265,9 +276,10 @@ def random_layout(rng: np.random.Generator, n_props: int | tuple[int, int] | Non
     table_h = float(rng.uniform(0.7, 0.76))
     walls = int(rng.integers(1, 3)) if walls is None else walls
     furniture = bool(rng.random() < 0.7) if furniture is None else furniture
-    bodies = room(rng, table_h, walls, furniture)
+    big = target > MAX_PER_SLOT * len(SLOT_X) * len(SLOT_Y)
+    bodies = room(rng, table_h, walls, furniture, BIG_TABLE_HALF if big else TABLE_HALF)
     ids = _Ids(rng)
-    slots = [(sx, sy) for sy in SLOT_Y for sx in SLOT_X]
+    slots = [(sx, sy) for sy in (BIG_SLOT_Y if big else SLOT_Y) for sx in (BIG_SLOT_X if big else SLOT_X)]
     order = rng.permutation(len(slots))
     remaining = target
     used: list[str] = []
@@ -281,14 +293,18 @@ def random_layout(rng: np.random.Generator, n_props: int | tuple[int, int] | Non
             fits = [k for k in _sizes(name) if k <= remaining]
             if not fits or (name == "shelf" and shelf_used):
                 continue
-            if remaining - max(fits) > 4 * (slots_left - 1):  # leave room to reach the prop count
+            if remaining - max(fits) > MAX_PER_SLOT * (slots_left - 1):  # leave room to reach the prop count
+                if big:
+                    continue  # the large table is filled to the exact count
                 wgt *= 0.05
             names.append(name)
             weights.append(wgt)
         p = np.asarray(weights) / np.sum(weights)
         name = str(rng.choice(names, p=p))
         fits = [k for k in _sizes(name) if k <= remaining]
-        k = int(max(fits)) if remaining - max(fits) >= 4 * (slots_left - 1) else int(rng.choice(fits))
+        if big:
+            fits = [k for k in fits if remaining - k <= MAX_PER_SLOT * (slots_left - 1)]
+        k = int(max(fits)) if remaining - max(fits) >= MAX_PER_SLOT * (slots_left - 1) else int(rng.choice(fits))
         x, y = slots[s]
         x += float(rng.uniform(-0.02, 0.02))
         y += float(rng.uniform(-0.015, 0.015))

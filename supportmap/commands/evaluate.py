@@ -22,6 +22,11 @@ def add_commands(app: typer.Typer) -> None:
         single_view: bool = typer.Option(False, "--single-view", help="Also evaluate each view alone."),
         physics: bool = typer.Option(True, "--physics/--no-physics", help="Replay orders in the simulator "
                                      "(synthetic scenes)."),
+        detection: bool = typer.Option(True, "--detection/--no-detection", help="Score target detection from "
+                                       "templates/ (precision and recall)."),
+        detection_views: int = typer.Option(2, "--detection-views", min=0, help="Views per scene to score "
+                                            "detection on, spread evenly (0 = all; each costs ~0.2 CPU s per "
+                                            "template object)."),
         json_out: Optional[Path] = typer.Option(None, "--json", help="Write every number as JSON here."),
         markdown: Optional[Path] = typer.Option(None, "--markdown", help="Write the tables as markdown here."),
         workers: int = typer.Option(2, "--workers", min=1, help="Parallel processes (one scene each)."),
@@ -48,8 +53,8 @@ def add_commands(app: typer.Typer) -> None:
         if scheduler and workers != 2:
             raise ConfigError("give either --workers or --scheduler, not both")
         options = {"regions": regions, "method": method, "single_view": single_view, "physics": physics,
-                   "given_poses": given_poses, "config": str(config) if config else None,
-                   "cache": str(cache) if cache else None}
+                   "detection": detection, "detection_views": detection_views, "given_poses": given_poses,
+                   "config": str(config) if config else None, "cache": str(cache) if cache else None}
         runs = []
         if data is not None:
             from supportmap.evaluation.batch import find_sequences, run_batch

@@ -6,6 +6,7 @@ a scene that fails comes back as ``{"ok": False, "error": ...}`` and the rest fi
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -21,6 +22,10 @@ from supportmap.datasets.errors import DataFormatError
 log = logging.getLogger(__name__)
 
 DEFAULT_WORKERS = 2  # the reference machine has 2 cores
+# detection is scored on this many views per scene (spread over the circle): one detect_target call (one
+# template object in one 640x480 view) costs ~0.2 CPU s; measured on 20 generated scenes x 10 views, 2 views
+# per scene took 88 of the evaluation's 353 CPU s (--single-view), all 10 views would double the total
+DETECTION_VIEWS = 2
 
 
 def find_sequences(data: str | Path) -> list[Path]:
@@ -80,6 +85,9 @@ def _evaluate_scene(scene: Path, options: dict, t0: float) -> dict:
     out = {"scene": str(scene), "name": scene.name, "ok": True, "n_views": len(seq),
            "circular": bool(seq.circular), "timings": dict(getattr(res, "timings", {})), "multi": multi,
            "warnings": list(getattr(res, "warnings", []))}
+    if options.get("detection", True):
+        out["detection"] = scene_detection(seq, config, regions=options.get("regions", "labels"),
+                                           n_views=options.get("detection_views", DETECTION_VIEWS))
     if options.get("single_view"):
         singles = {}
         for v in range(len(seq)):
@@ -106,6 +114,30 @@ def _evaluate_scene(scene: Path, options: dict, t0: float) -> dict:
             out["physics"] = {"error": f"{type(exc).__name__}: {exc}"}
     out["seconds"] = time.perf_counter() - t0
     return out
+
+
+def detection_view_sample(n_views: int, k: int | None) -> list[int]:
+    """``k`` view indices spread evenly over ``n_views`` (around the circle; all views when ``k`` is None or 0)."""
+    if not k or k >= n_views:
+        return list(range(n_views))
+    return sorted({int(round(x)) for x in np.linspace(0, n_views, int(k), endpoint=False)})
+
+
+def scene_detection(seq, config=None, regions: str = "labels", n_views: int | None = DETECTION_VIEWS,
+                    counts: Callable | None = None) -> dict:
+    """Target-detection counts (tp/fp/fn/tn, calls, seconds) of one scene over a view sample, or ``{"error": ...}``."""
+    if not seq.templates:
+        return {"error": "no templates/ folder: nothing to detect"}
+    views = detection_view_sample(len(seq), n_views)
+    try:
+        if counts is None:
+            from supportmap.evaluation.detection_eval import detection_counts as counts
+        sub = dataclasses.replace(seq, views=[seq.views[i] for i in views])
+        det = getattr(config, "detection", None)
+        return {**dict(counts(sub, config=det, regions=regions)), "views": views}
+    except Exception as exc:  # noqa: BLE001 - detection failing leaves the support scores standing
+        log.warning("%s: detection evaluation failed: %s", seq.root, exc)
+        return {"error": f"{type(exc).__name__}: {exc}"}
 
 
 def memo_replay(replay: Callable | None = None) -> Callable:
@@ -223,6 +255,17 @@ def _physics_totals(phys: list[dict]) -> dict:
             "mean_displacement": _ratio(sum(p["displacement"] for p in phys), n)}
 
 
+def detection_totals(per_scene: Iterable[dict]) -> dict:
+    """Detection counts summed over scenes; precision = tp / (tp + fp), recall = tp / (tp + fn)."""
+    rows = [d for d in per_scene if d and "error" not in d]
+    tot = {k: sum(int(d.get(k, 0)) for d in rows) for k in ("tp", "fp", "fn", "tn", "calls")}
+    tot["seconds"] = float(sum(float(d.get("seconds", 0.0)) for d in rows))
+    tot["cpu_seconds"] = float(sum(float(d.get("cpu_seconds", 0.0)) for d in rows))
+    tot.update(n_scenes=len(rows), precision=_ratio(tot["tp"], tot["tp"] + tot["fp"]),
+               recall=_ratio(tot["tp"], tot["tp"] + tot["fn"]))
+    return tot
+
+
 def summarise(results: list[dict]) -> dict:
     """Totals over the scenes that ran: support, orders (and their baselines), segmentation, mapping, poses."""
     good = [r for r in results if r.get("ok")]
@@ -243,6 +286,9 @@ def summarise(results: list[dict]) -> dict:
                                                  sum(e.get("structure_baseline", {}).get("n", 0) for e in multi)),
                     "ate": _mean(e.get("ate") for e in multi), "rpe_deg": _mean(e.get("rpe_deg") for e in multi),
                     "rpe_m": _mean(e.get("rpe_m") for e in multi)}
+    dets = [r["detection"] for r in good if "error" not in r.get("detection", {"error": ""})]
+    if dets:
+        out["detection"] = detection_totals(dets)
     singles = [s for r in good for s in r.get("single", {}).values() if "error" not in s]
     if singles:
         out["single"] = {"support": _support_totals(singles), "order": _order_totals(singles),

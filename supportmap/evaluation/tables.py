@@ -64,15 +64,17 @@ def support_table(runs: Iterable[dict]) -> str:
 def comparison_table(run: dict) -> str:
     """Multi-view against single view: support accuracy, relation F1, order scores, each beside its baseline."""
     s = run.get("summary", {})
-    lines = ["| | support agnostic | baseline | support aware | baseline | relation P / R / F1 | "
-             "order correct | baseline | order correct (something to remove) | baseline |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| | support agnostic | baseline | support aware | baseline | strict agnostic / aware (unpredicted = "
+             "wrong) | relation P / R / F1 | order correct | baseline | order correct (something to remove) | "
+             "baseline |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for mode, label in (("multi", "multi-view"), ("single", "single view")):
         if mode not in s:
             continue
         sup, o, ob = s[mode]["support"], s[mode]["order"], s[mode]["order_baseline"]
         lines.append(f"| {label} | {pct(sup['agnostic'])} | {pct(sup['baseline_agnostic'])} | {pct(sup['aware'])} | "
-                     f"{pct(sup['baseline_aware'])} | {pct(sup['precision'])} / {pct(sup['recall'])} / "
+                     f"{pct(sup['baseline_aware'])} | {pct(sup.get('strict_agnostic'))} / "
+                     f"{pct(sup.get('strict_aware'))} ({sup.get('num_missing', 0)} unpredicted) | "
+                     f"{pct(sup['precision'])} / {pct(sup['recall'])} / "
                      f"{pct(sup['f1'])} | {pct(o['accuracy'])} ({o['correct']}/{o['n']}) | {pct(ob['accuracy'])} | "
                      f"{pct(o['accuracy_nonempty'])} ({o['correct_nonempty']}/{o['n_nonempty']}) | "
                      f"{pct(ob['accuracy_nonempty'])} |")
@@ -119,6 +121,13 @@ def other_table(run: dict) -> str:
              f"{pct(m.get('structure_baseline'))})"),
             ("registration ATE RMSE (m)", num(m.get("ate"))),
             ("registration RPE (deg / m)", f"{num(m.get('rpe_deg'), '{:.2f}')} / {num(m.get('rpe_m'))}")]
+    d = s.get("detection")
+    if d:
+        k = run.get("options", {}).get("detection_views")
+        rows += [(f"target detection precision / recall (templates; {k or 'all'} views per scene)",
+                  f"{pct(d['precision'])} / {pct(d['recall'])} (tp {d['tp']}, fp {d['fp']}, fn {d['fn']}, "
+                  f"tn {d['tn']}; {d['calls']} calls, {num(d['seconds'], '{:.1f}')} s wall / "
+                  f"{num(d.get('cpu_seconds'), '{:.1f}')} s CPU)")]
     g = s.get("fusion_gain")
     if g:
         rows += [("hidden must-remove objects recovered by fusion", f"{g['hidden_recovered']}/{g['hidden']}"),
