@@ -47,7 +47,14 @@ class RegistrationConfig(_Section):
     cloud_stride: int = Field(4, description="pixel stride of the ICP clouds (160x120 grid at 640x480)")
     icp_points: int = Field(5000, description="ICP source points per view, evenly thinned (5000 halves the "
                                               "synthetic translation error of 3000; neutral on 7-Scenes)")
-    max_depth: float = Field(4.0, description="depth readings beyond this (metres) are ignored (Kinect range)")
+    max_depth: float = Field(2.5, description="ICP ignores depth readings beyond this (metres): Kinect noise "
+                             "grows with depth squared (7-Scenes ATE, 40 frames: 3.5 cm at 4 m, 3.0 cm at 2.5 m)")
+    ransac_models: int = Field(3, description="consensus sets found per pair by sequential RANSAC; the one whose "
+                               "cloud lands best on the other view's depth is refined (a tiled floor gave 2 of 20 "
+                               "generated scenes a wrong consensus with 3x the true one's inliers)")
+    photometric: bool = Field(False, description="refine neighbouring pairs by dense photometric RGB-D odometry at "
+                              "half resolution (TUM pair rotation 0.99 -> 0.26 deg; no gain on 7-Scenes, whose "
+                              "colour and depth are not registered; +0.08 s CPU per pair)")
     extra_edges: int = Field(0, description="also register views 2..1+extra_edges apart (extra pose-graph edges); "
                                             "0 measured best on 7-Scenes")
     global_fallback: bool = Field(True, description="FPFH + RANSAC global registration for failed adjacent pairs")
@@ -98,6 +105,10 @@ class DetectionConfig(_Section):
     contrast: float = Field(0.01, description="SIFT contrast threshold (OpenCV default 0.04; lower for weak "
                             "textures, measured by tools/bench_segmentation.py --detection)")
     upscale: float = Field(2.0, description="enlarge the view before SIFT so small props yield keypoints")
+    colour: bool = Field(True, description="colour cue when SIFT keeps under th_inliers inliers (20 generated "
+                         "circular scenes: recall 0.26 -> 0.95 at precision 0.96, tools/bench_detection.py)")
+    th_colour: float = Field(0.6, description="HSV-histogram Bhattacharyya coefficient a segment needs for the "
+                             "colour cue (measured: present props >= 0.59, absent ones mostly < 0.53)")
     seed: int = 0
 
 
@@ -123,10 +134,15 @@ class MappingConfig(_Section):
     min_share: float = Field(0.5, description="share of a region's evidence that must land in one region")
     depth_tolerance: float = Field(0.02, description="depth agreement for co-visibility, metres (Kinect noise)")
     split_share: float = Field(0.8, description="evidence share needed to merge touching regions as one split object")
-    search: int = Field(8, description="image shift (pixels) tried to absorb registration error (~1 deg)")
+    search: int = Field(12, description="image shift (pixels) tried to absorb registration error: 1 deg ~ 9 px "
+                        "at 525 px focal, + 5 mm (8 -> 12: 98.1 -> 99.4 % unique under 5 mm / 1 deg noise)")
     nonadjacent: bool = Field(True, description="also join regions of non-adjacent views (registered views)")
     min_overlap: float = Field(0.5, description="shared-voxel fraction joining regions of non-adjacent views")
     max_gap: float = Field(0.08, description="3D gap under which a reappearing region joins one that left, metres")
+    covisible: bool = Field(True, description="check every view against all others (thin, depth-less and "
+                            "re-entering objects; unique 0.978 -> 1.00 on 20 generated scenes, tools/bench_mapping.py)")
+    covisible_points: int = Field(10, description="co-visible points (every second one) joining a region to "
+                                  "another component in that check (as min_points)")
     voxel_size: float = Field(0.02, description="voxel edge for 3D overlap, metres")
 
 
@@ -138,6 +154,13 @@ class FusionConfig(_Section):
     min_covisible_share: float = Field(0.2, ge=0.0, le=1.0, description="a pair inferred in fewer than this "
                                        "share of the views showing both regions is dropped (0 = thesis: any f_o; "
                                        "0.2 measured on 20 generated 10-view circular scenes, results/eval)")
+    rival_keep_share: float = Field(0.35, ge=0.0, le=1.0, description="a rival supporter inferred by two or more "
+                                    "views and more than this share of the views showing both regions is kept "
+                                    "as partial support (1 = never; 0.35: every such rival on 20 generated "
+                                    "10-view scenes was true)")
+    side_share_factor: float = Field(0.5, ge=0.0, le=1.0, description="side support is seen only from the "
+                                     "views that look along the contact: a side pair two or more views infer "
+                                     "needs this times min_covisible_share (0.5; recovers leaning objects)")
 
 
 class PipelineConfig(_Section):
@@ -145,6 +168,14 @@ class PipelineConfig(_Section):
 
     use_given_poses: bool = Field(False, description="take poses.txt as they are instead of registering "
                                   "(off by default so that registration is always exercised and measured)")
+    per_view_workers: Literal["serial", "threads", "processes"] = Field(
+        "threads", description="how the per-view stage runs its views: threads (numpy and OpenCV release the "
+        "GIL; measured fastest by tools/bench_pipeline.py), processes (each worker imports the stages "
+        "again, ~1 s CPU), or serial")
+    workers: int = Field(2, ge=1, description="threads or processes for the per-view stage, overlays and "
+                         "writing (the target machine has 2 cores)")
+    prewarm: bool = Field(True, description="`supportmap run`: import the stages on a background thread "
+                          "while the views load (their imports cost ~1 CPU s; decoding leaves a core idle)")
 
 
 class OutputConfig(_Section):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 
 import cv2
@@ -133,18 +134,24 @@ def _panel(height: int, steps: list[dict], hidden: list[tuple[int, int]], target
 
 def result_overlays(colors: list[np.ndarray], regions: list[np.ndarray], relations: list[dict], orders: list[dict],
                     view_ids: list[int], names: dict[int, str], first_is_main: bool = False,
-                    props: set[int] | None = None) -> list[np.ndarray]:
+                    props: set[int] | None = None, workers: int = 1) -> list[np.ndarray]:
     """One overlay per view with the fused relations and the order of the main target.
 
     The main target is the first order when ``first_is_main`` (a requested target), else the one with
-    the longest order (the most interesting pile).
+    the longest order (the most interesting pile). ``workers`` threads draw the views (OpenCV and
+    numpy release the GIL); the pictures do not depend on it.
     """
     main = None
     if orders:
         main = orders[0] if first_is_main else max(orders, key=lambda o: (len(o["order"]), -o["target"]))
-    out = []
-    for i, color, reg in zip(view_ids, colors, regions):
-        steps = next((pv["steps"] for pv in main["per_view"] if pv["view"] == i), None) if main else None
-        out.append(draw_overlay(color, reg, relations, steps, main["target"] if main else None, names,
-                                props=props))
-    return out
+
+    def one(k: int) -> np.ndarray:
+        steps = next((pv["steps"] for pv in main["per_view"] if pv["view"] == view_ids[k]), None) if main else None
+        return draw_overlay(colors[k], regions[k], relations, steps, main["target"] if main else None, names,
+                            props=props)
+
+    n = min(len(view_ids), len(colors), len(regions))
+    if workers <= 1 or n <= 1:
+        return [one(k) for k in range(n)]
+    with ThreadPoolExecutor(min(workers, n), thread_name_prefix="overlays") as pool:
+        return list(pool.map(one, range(n)))

@@ -4,18 +4,29 @@ global support matrix -> support order per target, projected back to every view 
 A thin orchestrator: each step is one call into a stage; this module only moves plain data between
 them, times them, and caches registration and the per-view stages (``_Cache``: npz + json, keyed by
 a hash of the input content and the config) so that ``--resume`` does not recompute finished work.
+
+Speed on two cores: ``supportmap run`` imports the stages on a background thread while the views
+load; the per-view stage runs its views on ``pipeline.workers`` threads (it needs the registered
+poses: gravity for segmentation and the frame of every region, so it cannot start before registration
+ends); the fused map is built on a background thread beside region mapping, fusion and the orders.
+Results are collected in view order, so they do not depend on any of this.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib.abc
+import importlib.machinery
 import inspect
 import json
 import logging
 import os
+import sys
+import threading
 import time
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Iterator
@@ -45,14 +56,21 @@ class _Timer:
 
     def __init__(self) -> None:
         self.seconds: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}   # process CPU (all threads) while the stage ran
 
     @contextmanager
     def __call__(self, stage: str) -> Iterator[None]:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         try:
             yield
         finally:
             self.seconds[stage] = self.seconds.get(stage, 0.0) + time.perf_counter() - t
+            self.cpu[stage] = self.cpu.get(stage, 0.0) + time.process_time() - c
+
+    def add(self, stage: str, seconds: float, cpu: float) -> None:
+        """Record a stage timed elsewhere (on a background thread)."""
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + seconds
+        self.cpu[stage] = self.cpu.get(stage, 0.0) + cpu
 
 
 def _kwargs_for(fn: Callable, params: dict) -> dict:
@@ -118,10 +136,10 @@ class _Cache:
         """Write an entry atomically (json last, so a crash never leaves a readable half entry)."""
         if self.root is None:
             return
-        tmp = self.root / f".{key}.{os.getpid()}.npz"
-        np.savez_compressed(tmp, **arrays)
+        tmp = self.root / f".{key}.{os.getpid()}.{threading.get_ident()}.npz"
+        np.savez(tmp, **arrays)   # uncompressed: 8x cheaper than savez_compressed, entries stay small
         os.replace(tmp, self.root / f"{key}.npz")
-        tmpj = self.root / f".{key}.{os.getpid()}.json"
+        tmpj = self.root / f".{key}.{os.getpid()}.{threading.get_ident()}.json"
         tmpj.write_text(json.dumps(info))
         os.replace(tmpj, self.root / f"{key}.json")
 
@@ -201,16 +219,31 @@ def _register(views: list[View], circular: bool, config: Config, cache: _Cache) 
     return list(reg.poses), pairs, list(reg.warnings)
 
 
-def _view_stage(view: View, index: int, config: Config, cache: _Cache) -> tuple[np.ndarray, dict, list]:
-    """Local regions, their structure classes and the view's support relations (local ids); cached."""
-    seg = config.segmentation
-    key = "view-" + content_hash(view, index, {"segmentation": seg.model_dump(), "seed": config.seed,
-                                                "inference": config.inference.model_dump()})
+def _view_key(view: View, index: int, config: Config) -> str:
+    """The cache key of a view's per-view stage outputs (input content and the settings that shape them)."""
+    return "view-" + content_hash(view, index, {"segmentation": config.segmentation.model_dump(),
+                                                "seed": config.seed, "inference": config.inference.model_dump()})
+
+
+def _view_from_cache(cache: _Cache, key: str) -> tuple[np.ndarray, dict, list] | None:
+    """A cached per-view result, or None."""
     hit = cache.load(key)
-    if hit is not None:
-        arrays, info = hit
-        return arrays["labels"].astype(np.int32), {int(k): v for k, v in info["classes"].items()}, \
-            _relations_from_json(info["relations"])
+    if hit is None:
+        return None
+    arrays, info = hit
+    return arrays["labels"].astype(np.int32), {int(k): v for k, v in info["classes"].items()}, \
+        _relations_from_json(info["relations"])
+
+
+def _view_to_cache(cache: _Cache, key: str, out: tuple[np.ndarray, dict, list]) -> None:
+    labels, classes, relations = out
+    cache.store(key, {"labels": labels.astype(np.uint16 if labels.max(initial=0) < 65536 else np.int32)},
+                {"classes": {str(k): c for k, c in classes.items()}, "relations": _relations_json(relations)})
+
+
+def compute_view(view: View, index: int, config: Config) -> tuple[np.ndarray, dict, list]:
+    """Local regions, their structure classes and the view's support relations (local ids) of one view."""
+    seg = config.segmentation
     up = None if view.pose is None else view.pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
     if seg.regions == "labels":
         if view.labels is None:
@@ -226,10 +259,66 @@ def _view_stage(view: View, index: int, config: Config, cache: _Cache) -> tuple[
     infer_view_support = _stage("supportmap.inference.support", "infer_view_support")
     vs = infer_view_support(dataclasses.replace(view, labels=None), labels, method=config.inference.method, up=up)
     classes = {int(k): StructureClass(c).value for k, c in vs.classes.items()}
-    relations = sorted(set(vs.relations))
-    cache.store(key, {"labels": labels.astype(np.uint16 if labels.max(initial=0) < 65536 else np.int32)},
-                {"classes": {str(k): c for k, c in classes.items()}, "relations": _relations_json(relations)})
-    return labels, classes, relations
+    return labels, classes, sorted(set(vs.relations))
+
+
+def _view_stage(view: View, index: int, config: Config, cache: _Cache) -> tuple[np.ndarray, dict, list]:
+    """Local regions, their structure classes and the view's support relations (local ids); cached."""
+    key = _view_key(view, index, config)
+    out = _view_from_cache(cache, key)
+    if out is None:
+        out = compute_view(view, index, config)
+        _view_to_cache(cache, key, out)
+    return out
+
+
+def _per_view(vws: list[View], ids: list[int], config: Config, cache: _Cache,
+              tick: Progress) -> tuple[list[np.ndarray], list[dict], list[list]]:
+    """The per-view stage of every view: cache hits first, the rest on ``pipeline.workers`` threads or processes.
+
+    Views are independent once registered, and results are collected in view order, so the outcome
+    does not depend on the mode. Finished views are cached as they finish (for ``--resume``).
+    """
+    keys = [_view_key(v, i, config) for i, v in zip(ids, vws)]
+    outs = [_view_from_cache(cache, k) for k in keys]
+    todo = [k for k, o in enumerate(outs) if o is None]
+    mode = config.pipeline.per_view_workers
+    workers = min(config.pipeline.workers, len(todo))
+    pool = None
+    threaded = mode == "threads" and workers > 1
+    if mode == "serial" or workers <= 1:
+        results: Iterator = (compute_view(vws[k], ids[k], config) for k in todo)
+    elif threaded:
+        # import the stages here, once: worker threads then only call them
+        for module in (("supportmap.inference.segmentation", "supportmap.inference.merge")
+                       if config.segmentation.regions == "segment" else ()) + ("supportmap.inference.support",):
+            importlib.import_module(module)
+
+        def job(k: int) -> tuple:
+            out = compute_view(vws[k], ids[k], config)
+            _view_to_cache(cache, keys[k], out)    # as soon as it is done: an interrupt keeps it
+            return out
+
+        pool = ThreadPoolExecutor(workers, thread_name_prefix="per-view")
+        results = pool.map(job, todo)
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
+
+        # spawn, not fork: forking a process whose OpenMP/Open3D threads are running is unsafe
+        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"))
+        results = pool.map(compute_view, [vws[k] for k in todo], [ids[k] for k in todo], [config] * len(todo))
+    try:
+        for k in range(len(vws)):
+            if outs[k] is None:
+                outs[k] = next(results)
+                if not threaded:
+                    _view_to_cache(cache, keys[k], outs[k])
+            tick(f"view {vws[k].name or ids[k]}")
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+    return [o[0] for o in outs], [o[1] for o in outs], [o[2] for o in outs]
 
 
 def _majority(values: list[str]) -> str:
@@ -311,6 +400,91 @@ def _detect(folder: Path, views: list[View], labels: list[np.ndarray], regions: 
     return best[1]
 
 
+class _NoPlotly(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Stands in for ``open3d.visualization.draw_plotly``, which imports dash and plotly on ``import open3d``.
+
+    The pipeline never draws with plotly; the import costs ~0.5 CPU s (about a sixth of a run's start-up).
+    Calling any of the module's functions raises ImportError.
+    """
+
+    NAME = "open3d.visualization.draw_plotly"
+
+    def find_spec(self, name, path, target=None):  # noqa: ANN001 - importlib protocol
+        return importlib.machinery.ModuleSpec(name, self) if name == self.NAME else None
+
+    def create_module(self, spec):  # noqa: ANN001
+        return None
+
+    def exec_module(self, module) -> None:  # noqa: ANN001
+        def missing(*args, **kwargs):
+            raise ImportError("open3d's plotly drawing is not loaded in a supportmap pipeline process")
+
+        for name in ("get_plotly_fig", "draw_plotly", "draw_plotly_server"):
+            setattr(module, name, missing)
+
+
+def skip_open3d_plotly() -> None:
+    """Keep ``import open3d`` from importing dash and plotly in this process (only before open3d is imported)."""
+    if "open3d" not in sys.modules and not any(isinstance(f, _NoPlotly) for f in sys.meta_path):
+        sys.meta_path.insert(0, _NoPlotly())
+
+
+LATER_STAGES = ("supportmap.inference.support", "supportmap.multiview.region_table", "supportmap.multiview.fusion",
+                "supportmap.multiview.projection", "supportmap.inference.order", "supportmap.overlays",
+                "supportmap.report")
+
+
+def prewarm(config: Config) -> threading.Thread | None:
+    """Import the stages on a daemon thread, so that their import runs beside loading the views (which
+    leaves a core idle while OpenCV decodes); :func:`run_pipeline` waits for it. None when switched off."""
+    skip_open3d_plotly()
+    if not config.pipeline.prewarm:
+        return None
+    names = (() if config.pipeline.use_given_poses else ("supportmap.registration.sequence",)) \
+        + (("supportmap.inference.segmentation",) if config.segmentation.regions == "segment" else ()) \
+        + LATER_STAGES
+
+    def run() -> None:
+        import importlib
+
+        for name in names:
+            if name in sys.modules:
+                continue
+            try:
+                importlib.import_module(name)
+            except Exception:  # noqa: BLE001 - the stage call itself reports a missing or broken stage
+                log.debug("prewarm: %s not importable", name, exc_info=True)
+
+    global _prewarm_thread
+    if _prewarm_thread is not None and _prewarm_thread.is_alive():
+        return _prewarm_thread
+    thread = threading.Thread(target=run, name="prewarm", daemon=True)
+    thread.start()
+    _prewarm_thread = thread
+    return thread
+
+
+_prewarm_thread: threading.Thread | None = None
+
+
+def await_prewarm() -> None:
+    """Wait for the background imports started by :func:`prewarm`: two threads importing the same package
+    at once can see it half-initialised, so no stage is imported while they run."""
+    if _prewarm_thread is not None:
+        _prewarm_thread.join()
+
+
+def _map_job(stage_views: list[View], config: Config) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """The fused map as (points, RGB colours) and its wall and thread-CPU seconds."""
+    t, c = time.perf_counter(), time.thread_time()
+    fuse_map = _stage("supportmap.registration.fusion", "fuse_map")
+    cloud = fuse_map(stage_views, [v.pose for v in stage_views], voxel_size=config.registration.map_voxel_size,
+                     **_kwargs_for(fuse_map, {"stride": config.output.map_stride}))
+    points = np.asarray(cloud.points, dtype=np.float32)
+    colors = np.clip(np.asarray(cloud.colors) * 255 + 0.5, 0, 255).astype(np.uint8)
+    return points, colors, time.perf_counter() - t, time.thread_time() - c
+
+
 def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = None,
                  views: list[int] | None = None, progress: Progress | None = None,
                  cache_dir: str | Path | None = None, resume: bool = True) -> Results:
@@ -325,6 +499,7 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
     ids = _select_views(seq, views, targets)
     circular = seq.circular and len(ids) == len(seq)
     cache = _Cache(cache_dir, read=resume)
+    await_prewarm()
 
     # 0. screening: non-finite depth becomes "no reading"; a repeated frame is left out (it would vote twice)
     requested = ids
@@ -339,17 +514,40 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
     tick("registration")
 
     # 2. per view: regions and support relations in local ids (cached for --resume)
-    labels, classes, local_rels = [], [], []
     with timer("per_view"):
-        for i, view in zip(ids, vws):
-            lab, cls, rels = _view_stage(view, i, config, cache)
-            labels.append(lab)
-            classes.append(cls)
-            local_rels.append(rels)
-            tick(f"view {view.name or i}")
+        labels, classes, local_rels = _per_view(vws, ids, config, cache, tick)
 
-    # 3. region-mapping table T_R (thesis 4.3); ground-truth labels never reach the mapper
+    # the fused map needs only the poses: it is built on a background thread beside steps 3-5
     stage_views = [dataclasses.replace(v, labels=None) for v in vws]
+    background = ThreadPoolExecutor(1, thread_name_prefix="map")
+    try:
+        if config.output.map:
+            importlib.import_module("supportmap.registration.fusion")  # imported here, called on the thread
+        map_future = background.submit(_map_job, stage_views, config) if config.output.map else None
+        res = _after_per_view(seq, config, targets, ids, vws, stage_views, labels, classes, local_rels, circular,
+                              pairs, warnings, timer, tick, map_future)
+    finally:
+        background.shutdown(wait=True, cancel_futures=True)
+    res.cache = {"hits": cache.hits, "misses": cache.misses}
+    res.cpu_timings = timer.cpu
+    res.timings = {**timer.seconds, "total": time.perf_counter() - t_start}
+    if config.output.report:
+        from supportmap.report import build_report
+
+        with timer("report"):
+            res.report_html = build_report(res, title=f"supportmap: {seq.root.name if seq.root else 'sequence'}",
+                                           workers=config.pipeline.workers)
+        res.timings = {**timer.seconds, "total": time.perf_counter() - t_start}
+    tick("outputs")
+    return res
+
+
+def _after_per_view(seq: Sequence, config: Config, targets: list[Target] | None, ids: list[int], vws: list[View],
+                    stage_views: list[View], labels: list[np.ndarray], classes: list[dict], local_rels: list[list],
+                    circular: bool, pairs: list[dict], warnings: list[str], timer: _Timer, tick: Progress,
+                    map_future) -> Results:
+    """Steps 3-6 of ``run_pipeline``: T_R, fused support, orders, and the result data with map and overlays."""
+    # 3. region-mapping table T_R (thesis 4.3); ground-truth labels never reach the mapper
     with timer("mapping"):
         build_region_table = _stage("supportmap.multiview.region_table", "build_region_table")
         rt = build_region_table(stage_views, labels, **_kwargs_for(build_region_table, {
@@ -366,7 +564,8 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
         fuse_support = _stage("supportmap.multiview.fusion", "fuse_support")
         shown = [{g for c, g in enumerate(region_ids) if table[v, c] > 0} for v in range(len(vws))]
         fused = fuse_support(per_view, margin=config.fusion.partial_support_margin, known_ids=set(region_ids),
-                             visible=shown, min_share=config.fusion.min_covisible_share)
+                             visible=shown, min_share=config.fusion.min_covisible_share,
+                             keep_share=config.fusion.rival_keep_share, side_factor=config.fusion.side_share_factor)
         gclass = _global_classes(table, region_ids, classes)
     tick("fusion")
 
@@ -385,28 +584,17 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
         regions=regions, region_ids=region_ids, table=table,
         support=_support_json(table, region_ids, gclass, ids, per_view, fused), orders=orders,
         config=config.model_dump(mode="json"), registration=pairs, warnings=warnings, names=names)
-    if config.output.map:
-        with timer("map"):
-            fuse_map = _stage("supportmap.registration.fusion", "fuse_map")
-            cloud = fuse_map(stage_views, [v.pose for v in vws], voxel_size=config.registration.map_voxel_size,
-                             **_kwargs_for(fuse_map, {"stride": config.output.map_stride}))
-            res.map_points = np.asarray(cloud.points, dtype=np.float32)
-            res.map_colors = np.clip(np.asarray(cloud.colors) * 255 + 0.5, 0, 255).astype(np.uint8)
     if config.output.overlays:
         from supportmap.overlays import result_overlays
 
         with timer("overlays"):
             res.overlays = result_overlays([v.color for v in vws], regions, res.support["global"], orders, ids,
-                                           names, first_is_main=bool(targets), props=props)
-    res.cache = {"hits": cache.hits, "misses": cache.misses}
-    res.timings = {**timer.seconds, "total": time.perf_counter() - t_start}
-    if config.output.report:
-        from supportmap.report import build_report
-
-        with timer("report"):
-            res.report_html = build_report(res, title=f"supportmap: {seq.root.name if seq.root else 'sequence'}")
-        res.timings = {**timer.seconds, "total": time.perf_counter() - t_start}
-    tick("outputs")
+                                           names, first_is_main=bool(targets), props=props,
+                                           workers=config.pipeline.workers)
+    if map_future is not None:
+        with timer("map_wait"):
+            res.map_points, res.map_colors, wall, cpu = map_future.result()
+        timer.add("map", wall, cpu)
     return res
 
 

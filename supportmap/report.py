@@ -9,12 +9,13 @@ from __future__ import annotations
 import base64
 import html
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
 
 from supportmap.overlays import TYPE_COLORS
-from supportmap.results import Results
+from supportmap.results import PNG_PICTURES, Results
 
 IMAGE_WIDTH = 480  # overlays are downscaled to this width in the report (keeps the file small and fast)
 MAX_IMAGES = 24    # at most this many views' overlays embedded (evenly spaced); all are in overlays/
@@ -35,7 +36,7 @@ def png_base64(img: np.ndarray, width: int = IMAGE_WIDTH) -> str:
     if img.shape[1] > width:
         h = max(1, int(round(img.shape[0] * width / img.shape[1])))
         img = cv2.resize(img, (width, h), interpolation=cv2.INTER_AREA)
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), PNG_PICTURES)
     return "data:image/png;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
 
 
@@ -120,8 +121,8 @@ def _name(i: int, names: dict[int, str]) -> str:
     return f"{i} ({names[i]})" if names.get(i) else str(i)
 
 
-def build_report(res: Results, title: str = "supportmap result") -> str:
-    """The report.html text for a run's results."""
+def build_report(res: Results, title: str = "supportmap result", workers: int = 1) -> str:
+    """The report.html text for a run's results (``workers`` threads encode the embedded pictures)."""
     names = res.names
     out = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{esc(title)}</title>"
            f"<style>{_CSS}</style></head><body><h1>{esc(title)}</h1>",
@@ -171,9 +172,14 @@ def build_report(res: Results, title: str = "supportmap result") -> str:
         pick = np.unique(np.linspace(0, n - 1, min(MAX_IMAGES, n)).round().astype(int))
         note = "" if len(pick) == n else f" ({len(pick)} of {n}; all in overlays/)"
         out.append(f"<h2>Views{note}</h2><div class='views'>")
-        for k in pick:
-            name, img = res.view_names[k], res.overlays[k]
-            out.append(f"<figure><img src='{png_base64(img)}' alt='{esc(name)}'><figcaption>{esc(name)}"
+        if workers > 1 and len(pick) > 1:
+            with ThreadPoolExecutor(min(workers, len(pick)), thread_name_prefix="report") as pool:
+                uris = list(pool.map(lambda k: png_base64(res.overlays[k]), pick))
+        else:
+            uris = [png_base64(res.overlays[k]) for k in pick]
+        for k, uri in zip(pick, uris):
+            name = res.view_names[k]
+            out.append(f"<figure><img src='{uri}' alt='{esc(name)}'><figcaption>{esc(name)}"
                        f"</figcaption></figure>")
         out.append("</div>")
     out.append("</body></html>\n")

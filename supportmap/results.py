@@ -28,6 +28,12 @@ from supportmap.datasets.errors import DataFormatError
 from supportmap.datasets.native import read_png, read_poses, write_poses
 
 PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # level 1: ~5x faster than the default 3, files ~20% larger
+# One fixed PNG filter and run-length zlib instead of trying every filter per row (tools/bench_pipeline.py,
+# 12 views 640x480): region images 0.08 -> 0.03 CPU s and 0.23 -> 0.16 MB; overlays 0.37 -> 0.23 s, 6.2 -> 5.5 MB.
+PNG_REGIONS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+               cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
+PNG_PICTURES = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+                cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
 WRITE_THREADS = 2  # PNG encoding in parallel: the target machine has 2 cores
 RESULT_FILES = ("poses.txt", "map.ply", "region_table.csv", "support.json", "order.json", "config.yaml")
 
@@ -49,6 +55,7 @@ class Results:
     report_html: str | None = None
     config: dict = field(default_factory=dict)      # the resolved config (Config.model_dump)
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
+    cpu_timings: dict[str, float] = field(default_factory=dict)  # process CPU seconds per stage (all threads)
     cache: dict[str, int] = field(default_factory=lambda: {"hits": 0, "misses": 0})
     registration: list[dict] = field(default_factory=list)   # per-pair registration quality
     warnings: list[str] = field(default_factory=list)
@@ -90,7 +97,7 @@ def _write_into(root: Path, res: Results) -> None:
         images += [(root / "overlays" / f"{ids[i]:06d}.png", img, True) for i, img in enumerate(res.overlays)]
     with ThreadPoolExecutor(WRITE_THREADS) as pool:   # cv2 releases the GIL while encoding
         list(pool.map(lambda item: _imwrite(item[0], cv2.cvtColor(item[1], cv2.COLOR_RGB2BGR) if item[2]
-                                            else item[1]), images))
+                                            else item[1], PNG_PICTURES if item[2] else PNG_REGIONS), images))
     (root / "region_table.csv").write_text(format_region_table(res.region_ids, res.table, ids))
     (root / "support.json").write_text(json.dumps(res.support, indent=1) + "\n")
     (root / "order.json").write_text(json.dumps({"orders": res.orders}, indent=1) + "\n")
@@ -103,8 +110,8 @@ def _write_into(root: Path, res: Results) -> None:
     (root / "timings.json").write_text(json.dumps(meta, indent=1) + "\n")
 
 
-def _imwrite(path: Path, img: np.ndarray) -> None:
-    ok, buf = cv2.imencode(".png", img, PNG_FAST)
+def _imwrite(path: Path, img: np.ndarray, params: list[int] = PNG_FAST) -> None:
+    ok, buf = cv2.imencode(".png", img, params)
     if not ok:
         raise DataFormatError(path, "cannot encode PNG")
     path.write_bytes(buf.tobytes())

@@ -327,7 +327,8 @@ def test_fusion_and_mapping_config_reach_their_stages(labelled_run):
     # the thesis' fusion keeps relations a minority of the co-visible views infer ...
     assert any(g["frequency"] < covis(res, g["supported"], g["supporter"]) for g in res.support["global"])
     strict = run_pipeline(seq, load_config(segmentation={"regions": "labels"}, pipeline={"use_given_poses": True},
-                                           fusion={"min_covisible_share": 1.0}, output=off), cache_dir=cache)
+                                           fusion={"min_covisible_share": 1.0, "side_share_factor": 1.0},
+                                           output=off), cache_dir=cache)
     # ... with a share of 1 only pairs every co-visible view infers are left, and the drops are logged
     def inferred(r, a, b):  # views inferring the pair, any type
         return sum(any((x["supported"], x["supporter"]) == (a, b) for x in v["relations"]) for v in r.support["views"])
@@ -341,3 +342,58 @@ def test_fusion_and_mapping_config_reach_their_stages(labelled_run):
                             views=[0, 1], cache_dir=cache)
     assert len(unlinked.region_ids) == sum(len(np.unique(r[r > 0])) for r in unlinked.regions)
     assert (unlinked.table > 0).sum(axis=0).max() == 1
+
+
+# ---------------------------------------------------------------- speed machinery keeps the answers
+
+def _answers(res) -> tuple:
+    return ([r.tolist() for r in res.regions], res.table.tolist(), res.region_ids, res.support, res.orders,
+            [o.tolist() for o in res.overlays])
+
+
+def test_per_view_threads_and_processes_match_serial(circular_scene):
+    from supportmap.datasets.native import read_sequence
+    from supportmap.pipeline import run_pipeline
+
+    seq = read_sequence(circular_scene)
+    base = {"pipeline": {"use_given_poses": True}, "output": {"map": False, "report": False}}
+    runs = {}
+    for mode in ("serial", "threads"):    # segmented regions: the threads share the segmentation's models
+        cfg = load_config(**{**base, "pipeline": {**base["pipeline"], "per_view_workers": mode}})
+        runs[mode] = run_pipeline(seq, cfg, views=[0, 1, 2])
+    assert runs["serial"].support["global"] and runs["serial"].orders
+    assert _answers(runs["threads"]) == _answers(runs["serial"])
+    # worker processes (spawned: each imports the stages again) on two views with ground-truth regions
+    lab = {**base, "segmentation": {"regions": "labels"}}
+    serial = run_pipeline(seq, load_config(**lab), views=[0, 1])
+    procs = run_pipeline(seq, load_config(**{**lab, "pipeline": {"use_given_poses": True,
+                                                                  "per_view_workers": "processes"}}), views=[0, 1])
+    assert _answers(procs) == _answers(serial) and len(serial.region_ids) > 3
+
+
+def test_threaded_run_caches_every_view_and_resumes(circular_scene, tmp_path):
+    from supportmap.datasets.native import read_sequence
+    from supportmap.pipeline import run_pipeline
+
+    seq = read_sequence(circular_scene)
+    cfg = load_config(segmentation={"regions": "labels"}, output={"map": False, "overlays": False, "report": False},
+                      pipeline={"use_given_poses": True, "per_view_workers": "threads"})
+    calls: list[str] = []
+    first = run_pipeline(seq, cfg, views=[0, 1, 2, 3], cache_dir=tmp_path, resume=False, progress=calls.append)
+    assert len(list(tmp_path.glob("view-*.npz"))) == 4 and not list(tmp_path.glob(".*"))
+    assert [c for c in calls if c.startswith("view")] == [f"view {seq.views[i].name or i}" for i in range(4)]
+    again = run_pipeline(seq, cfg, views=[0, 1, 2, 3], cache_dir=tmp_path, resume=True)
+    assert again.cache == {"hits": 4, "misses": 0} and again.support == first.support
+
+
+def test_open3d_loads_without_plotly_in_a_pipeline_process():
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom supportmap.pipeline import skip_open3d_plotly\nskip_open3d_plotly()\n"
+            "import open3d\nassert 'dash' not in sys.modules and 'plotly' not in sys.modules\n"
+            "assert len(open3d.geometry.PointCloud(open3d.utility.Vector3dVector([[0.0, 0, 0]])).points) == 1\n"
+            "try:\n    open3d.visualization.draw_plotly([])\nexcept ImportError:\n    print('stub')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "stub"

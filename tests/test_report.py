@@ -84,3 +84,21 @@ def test_report_embeds_at_most_max_images():
     assert page.count("data:image/png;base64,") == MAX_IMAGES
     assert f"({MAX_IMAGES} of {MAX_IMAGES + 6}; all in overlays/)" in page
     assert "alt='v0'" in page and f"alt='v{MAX_IMAGES + 5}'" in page    # first and last view kept
+
+
+def test_threads_draw_and_encode_the_same_pictures():
+    from supportmap.overlays import result_overlays
+
+    rng = np.random.default_rng(3)
+    colors = [rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(4)]
+    regions = [np.kron(rng.integers(0, 4, (6, 8)), np.ones((8, 8), np.int64)).astype(np.uint16) for _ in range(4)]
+    rels = [{"supported": 2, "supporter": 1, "type": "below"}, {"supported": 3, "supporter": 1, "type": "side"}]
+    orders = [{"target": 3, "order": [2], "per_view": [{"view": v, "steps": [{"region": 2, "visible": v % 2 == 0}]}
+                                                         for v in range(4)]}]
+    one = result_overlays(colors, regions, rels, orders, [0, 1, 2, 3], {}, workers=1)
+    two = result_overlays(colors, regions, rels, orders, [0, 1, 2, 3], {}, workers=2)
+    assert len(one) == 4 and all((a == b).all() for a, b in zip(one, two))
+    assert not (one[0] == one[1]).all()
+    res = small_results()
+    res.overlays = one[:2]
+    assert build_report(res, workers=2) == build_report(res, workers=1)

@@ -160,3 +160,15 @@ def test_interrupt_between_renames_restores_earlier_out(tmp_path, monkeypatch):
     monkeypatch.undo()
     assert read_results(out).orders == small_results().orders
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_fast_png_settings_are_lossless(tmp_path):
+    rng = np.random.default_rng(5)
+    res = small_results()
+    res.regions = [rng.integers(0, 65536, (48, 64)).astype(np.int32), np.kron(rng.integers(0, 9, (6, 8)),
+                                                                             np.ones((8, 8), np.int32))]
+    res.overlays = [rng.integers(0, 256, (48, 90, 3), dtype=np.uint8), np.full((48, 90, 3), (250, 3, 77), np.uint8)]
+    back = read_results(write_results(tmp_path / "out", res))
+    assert all((a == b).all() for a, b in zip(back.regions, res.regions))
+    assert all((a == b).all() for a, b in zip(back.overlays, res.overlays))
+    assert back.overlays[1][0, 0].tolist() == [250, 3, 77]        # RGB order kept

@@ -64,13 +64,14 @@ def run_and_write(seq_path: Path, out: Path, config: "Config", targets: list | N
     import time
 
     from supportmap.datasets.registry import load_sequence
-    from supportmap.pipeline import n_steps, run_pipeline
+    from supportmap.pipeline import n_steps, prewarm, run_pipeline
     from supportmap.datasets.atomic import interrupt_guard
     from supportmap.results import write_results
 
     existed = Path(out).exists()
     try:
         with interrupt_guard():
+            prewarm(config)   # the stages import while the images decode
             seq = load_sequence(seq_path, fmt)
             n = len(seq) if views is None else len(views)
             cache = cache_dir_for(out)
