@@ -305,7 +305,6 @@ def reconcile(a2b: dict[int, tuple[int, float]], b2a: dict[int, tuple[int, float
         if b2a.get(j, (None,))[0] == i:
             pairs[(i, j)] = s + b2a[j][1]
     paired_a = {i for i, _ in pairs}
-    paired_b = {j for _, j in pairs}
     for i, (j, s) in sorted(a2b.items()):
         if i in paired_a:
             continue

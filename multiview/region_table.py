@@ -294,14 +294,16 @@ def _component_luts(comps: _Components, cues: list) -> tuple[list, list[np.ndarr
 
 
 def covisible_votes(cues: list, luts: list[np.ndarray], n_comp: int, v: int, tolerance: float = 0.02,
-                    search: int = 12, cell: int = 3, step: int = 2) -> np.ndarray:
+                    search: int = 12, cell: int = 3, step: int = 2, neighbours: int = 16) -> np.ndarray:
     """(1+n_v)x(n_comp) votes of the other views' points for view ``v``'s regions, by their component.
 
     A point votes for the region ``v`` sees where it projects when ``v``'s depth agrees
     (co-visibility, as ``projective_counts``). Where ``v`` has a region but no depth reading
     (thin or dark objects lose their depth), the front-most projected point of each
     ``cell`` x ``cell`` pixel block of that region votes instead: what ``v`` sees there is the
-    nearest surface the other views saw along the same rays. Every ``step``-th point votes.
+    nearest surface the other views saw along the same rays. Every ``step``-th point votes. Only
+    the ``neighbours`` views whose cameras are nearest vote (all of them up to 17 views), so the
+    pass grows linearly, not quadratically, with long captures.
     """
     c = cues[v]
     out = np.zeros((len(c.ids) + 1, n_comp), dtype=np.int64)
@@ -313,9 +315,13 @@ def covisible_votes(cues: list, luts: list[np.ndarray], n_comp: int, v: int, tol
     lab_idx[c.ids] = np.arange(1, len(c.ids) + 1)
     hole_pix, hole_z, hole_comp = [], [], []
     padded = np.pad(c.depth, search) if search > 0 else None
-    for o, co in enumerate(cues):
-        if o == v or co.points is None or not len(co.points):
-            continue
+    others = [o for o, co in enumerate(cues) if o != v and co.points is not None and len(co.points)
+              and co.pose is not None]
+    if len(others) > neighbours:
+        gap = [float(np.linalg.norm(cues[o].pose[:3, 3] - c.pose[:3, 3])) for o in others]
+        others = sorted(o for _, o in sorted(zip(gap, others))[:neighbours])
+    for o in others:
+        co = cues[o]
         u, vv, z = project(co.points[::step], c.pose, c.intrinsics)
         du, dv = image_shift(u, vv, z, c.depth, tolerance, search, padded=padded)
         u, vv = u + du, vv + dv

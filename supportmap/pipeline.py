@@ -16,13 +16,11 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import importlib.abc
-import importlib.machinery
+import importlib
 import inspect
 import json
 import logging
 import os
-import sys
 import threading
 import time
 from collections import Counter
@@ -34,6 +32,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from supportmap.config import Config
+from supportmap.startup import await_prewarm
 from supportmap.datasets.errors import ConfigError, DataFormatError, NotBuiltError, RegistrationError
 from supportmap.datasets.types import Sequence, StructureClass, SupportRelation, SupportType, View
 from supportmap.results import Results
@@ -400,78 +399,7 @@ def _detect(folder: Path, views: list[View], labels: list[np.ndarray], regions: 
     return best[1]
 
 
-class _NoPlotly(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-    """Stands in for ``open3d.visualization.draw_plotly``, which imports dash and plotly on ``import open3d``.
-
-    The pipeline never draws with plotly; the import costs ~0.5 CPU s (about a sixth of a run's start-up).
-    Calling any of the module's functions raises ImportError.
-    """
-
-    NAME = "open3d.visualization.draw_plotly"
-
-    def find_spec(self, name, path, target=None):  # noqa: ANN001 - importlib protocol
-        return importlib.machinery.ModuleSpec(name, self) if name == self.NAME else None
-
-    def create_module(self, spec):  # noqa: ANN001
-        return None
-
-    def exec_module(self, module) -> None:  # noqa: ANN001
-        def missing(*args, **kwargs):
-            raise ImportError("open3d's plotly drawing is not loaded in a supportmap pipeline process")
-
-        for name in ("get_plotly_fig", "draw_plotly", "draw_plotly_server"):
-            setattr(module, name, missing)
-
-
-def skip_open3d_plotly() -> None:
-    """Keep ``import open3d`` from importing dash and plotly in this process (only before open3d is imported)."""
-    if "open3d" not in sys.modules and not any(isinstance(f, _NoPlotly) for f in sys.meta_path):
-        sys.meta_path.insert(0, _NoPlotly())
-
-
-LATER_STAGES = ("supportmap.inference.support", "supportmap.multiview.region_table", "supportmap.multiview.fusion",
-                "supportmap.multiview.projection", "supportmap.inference.order", "supportmap.overlays",
-                "supportmap.report")
-
-
-def prewarm(config: Config) -> threading.Thread | None:
-    """Import the stages on a daemon thread, so that their import runs beside loading the views (which
-    leaves a core idle while OpenCV decodes); :func:`run_pipeline` waits for it. None when switched off."""
-    skip_open3d_plotly()
-    if not config.pipeline.prewarm:
-        return None
-    names = (() if config.pipeline.use_given_poses else ("supportmap.registration.sequence",)) \
-        + (("supportmap.inference.segmentation",) if config.segmentation.regions == "segment" else ()) \
-        + LATER_STAGES
-
-    def run() -> None:
-        import importlib
-
-        for name in names:
-            if name in sys.modules:
-                continue
-            try:
-                importlib.import_module(name)
-            except Exception:  # noqa: BLE001 - the stage call itself reports a missing or broken stage
-                log.debug("prewarm: %s not importable", name, exc_info=True)
-
-    global _prewarm_thread
-    if _prewarm_thread is not None and _prewarm_thread.is_alive():
-        return _prewarm_thread
-    thread = threading.Thread(target=run, name="prewarm", daemon=True)
-    thread.start()
-    _prewarm_thread = thread
-    return thread
-
-
-_prewarm_thread: threading.Thread | None = None
-
-
-def await_prewarm() -> None:
-    """Wait for the background imports started by :func:`prewarm`: two threads importing the same package
-    at once can see it half-initialised, so no stage is imported while they run."""
-    if _prewarm_thread is not None:
-        _prewarm_thread.join()
+BACKGROUND_MAP_VIEWS = 50  # measured: 200 views peak at 2118 MiB with the map beside mapping, 1932 MiB after it
 
 
 def _map_job(stage_views: list[View], config: Config) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -521,9 +449,11 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
     stage_views = [dataclasses.replace(v, labels=None) for v in vws]
     background = ThreadPoolExecutor(1, thread_name_prefix="map")
     try:
-        if config.output.map:
+        # beyond BACKGROUND_MAP_VIEWS the map waits for mapping: their peaks together passed 2 GiB at 200 views
+        beside = config.output.map and len(vws) <= BACKGROUND_MAP_VIEWS
+        if beside:
             importlib.import_module("supportmap.registration.fusion")  # imported here, called on the thread
-        map_future = background.submit(_map_job, stage_views, config) if config.output.map else None
+        map_future = background.submit(_map_job, stage_views, config) if beside else None
         res = _after_per_view(seq, config, targets, ids, vws, stage_views, labels, classes, local_rels, circular,
                               pairs, warnings, timer, tick, map_future)
     finally:
@@ -584,6 +514,9 @@ def _after_per_view(seq: Sequence, config: Config, targets: list[Target] | None,
         regions=regions, region_ids=region_ids, table=table,
         support=_support_json(table, region_ids, gclass, ids, per_view, fused), orders=orders,
         config=config.model_dump(mode="json"), registration=pairs, warnings=warnings, names=names)
+    if config.output.map and map_future is None:  # many views: built here, before the overlays exist
+        res.map_points, res.map_colors, wall, cpu = _map_job(stage_views, config)
+        timer.add("map", wall, cpu)
     if config.output.overlays:
         from supportmap.overlays import result_overlays
 

@@ -390,7 +390,7 @@ def test_open3d_loads_without_plotly_in_a_pipeline_process():
     import subprocess
     import sys
 
-    code = ("import sys\nfrom supportmap.pipeline import skip_open3d_plotly\nskip_open3d_plotly()\n"
+    code = ("import sys\nfrom supportmap.startup import skip_open3d_plotly\nskip_open3d_plotly()\n"
             "import open3d\nassert 'dash' not in sys.modules and 'plotly' not in sys.modules\n"
             "assert len(open3d.geometry.PointCloud(open3d.utility.Vector3dVector([[0.0, 0, 0]])).points) == 1\n"
             "try:\n    open3d.visualization.draw_plotly([])\nexcept ImportError:\n    print('stub')\n")

@@ -323,7 +323,7 @@ def _f(x, fmt="{:.2f}") -> str:
 def markdown(data: dict) -> str:
     """The benchmark tables as markdown."""
     m = data["machine"]
-    lines = [f"# supportmap benchmark", "", f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']:.1f} GiB, "
+    lines = ["# supportmap benchmark", "", f"Machine: {m['cpu']}, {m['cores']} cores, {m['memory_gib']:.1f} GiB, "
              f"{m['platform']}, Python {m['python']}, load average {m.get('load_average_at_start', 0):.1f} at start "
              f"(other work shares the machine: wall seconds are upper bounds; CPU seconds, user + system of the "
              f"measuring process and its children, are the load-independent figure; 'load avg' columns are the "

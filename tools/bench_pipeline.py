@@ -88,6 +88,10 @@ def run_once(path: Path, regions: str, per_view: str | None) -> dict:
     from supportmap.pipeline import run_pipeline
     from supportmap.results import write_results
 
+    try:
+        from supportmap.startup import prewarm
+    except ImportError:  # a checkout from before it
+        prewarm = None
     if not hasattr(pipeline._Timer, "add"):
         if not hasattr(pipeline, "LAST_CPU"):
             _cpu_timer(pipeline)
@@ -99,8 +103,8 @@ def run_once(path: Path, regions: str, per_view: str | None) -> dict:
     config = load_config(**overrides)
     with tempfile.TemporaryDirectory(prefix="bench_pipeline_") as tmp:
         t0, c0, k0, m0 = time.perf_counter(), time.process_time(), children_cpu(), main_thread_running()
-        if hasattr(pipeline, "prewarm"):
-            pipeline.prewarm(config)    # as `supportmap run` does, before loading
+        if prewarm is not None:
+            prewarm(config)    # as `supportmap run` does, before loading
         seq = read_sequence(path)
         t1, c1 = time.perf_counter(), time.process_time()
         res = run_pipeline(seq, config, cache_dir=Path(tmp) / "cache", resume=False)

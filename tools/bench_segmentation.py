@@ -1,15 +1,12 @@
-"""Measure segmentation (average best overlap, Hoiem et al.; time per view) and target detection.
+"""Measure segmentation (average best overlap, Hoiem et al.; time per view).
 
-    .venv/bin/python tools/bench_segmentation.py --data DIR [--osd ../shared/data/osd] [--detection]
-    .venv/bin/python tools/bench_segmentation.py --generate 10 --seed 1000 --frontal --detection
+    .venv/bin/python tools/bench_segmentation.py --data DIR [--osd ../shared/data/osd]
+    .venv/bin/python tools/bench_segmentation.py --generate 10 --seed 1000 --frontal
 
 DIR holds native scene folders (e.g. from `generate_dataset`). Overlap is pooled
 over every ground-truth region of at least --min-pixels pixels of every view,
 counted over the pixels with a depth reading (labels are 0 elsewhere by contract).
-Detection: every prop with templates and at least --min-visible pixels in a view
-is searched for (precision/recall of the detected mask against its true mask;
-a miss counts as recall 0), and the templates of every prop of the next scene
-are searched for as absent objects (counting "not found").
+Target detection is measured by tools/bench_detection.py.
 """
 
 from __future__ import annotations
@@ -23,9 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from supportmap.datasets.native import read_sequence
-from supportmap.inference.detection import detect_target, load_templates
 from supportmap.inference.merge import load_merge_model
-from supportmap.inference.segmentation import best_overlap, regions_from_labels, segment_view
+from supportmap.inference.segmentation import best_overlap, segment_view
 
 
 def scene_dirs(root: Path) -> list[Path]:
@@ -57,38 +53,6 @@ def bench_segmentation(seqs: list, model: dict | None, min_pixels: int, max_view
             "cpu_ms_median": 1000 * float(np.median(cpu))}
 
 
-def bench_detection(seqs: list, model: dict | None, min_visible: int, use_truth: bool) -> dict:
-    """Mean precision/recall for present props and the not-found rate for absent ones."""
-    prec, rec, missed, absent, absent_nf, times = [], [], 0, 0, 0, []
-    for si, seq in enumerate(seqs):
-        v = seq.views[0]
-        labels = regions_from_labels(v.labels, 200)[0] if use_truth else segment_view(v, model=model)
-        for oid in sorted(seq.templates):
-            true = v.labels == oid
-            if true.sum() < min_visible:
-                continue
-            t0 = time.perf_counter()
-            det = detect_target(v, labels, load_templates(seq, oid))
-            times.append(time.perf_counter() - t0)
-            if det.found:
-                inter = float(np.sum(det.mask & true))
-                prec.append(inter / det.mask.sum())
-                rec.append(inter / true.sum())
-            else:
-                missed += 1
-                rec.append(0.0)
-        other = seqs[(si + 1) % len(seqs)]
-        if other is seq:
-            continue
-        for oid in sorted(other.templates):  # another scene's props: absent from this view
-            absent += 1
-            absent_nf += int(not detect_target(v, labels, load_templates(other, oid)).found)
-    return {"present": len(rec), "found": len(prec), "missed": missed,
-            "precision": float(np.mean(prec)) if prec else 0.0, "recall": float(np.mean(rec)) if rec else 0.0,
-            "absent": absent, "absent_not_found": absent_nf,
-            "ms_median": 1000 * float(np.median(times)) if times else 0.0}
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, help="folder of native scene folders")
@@ -101,8 +65,6 @@ def main() -> None:
     ap.add_argument("--model", type=Path, default=None, help="merge model (default: the shipped one)")
     ap.add_argument("--no-merge", action="store_true", help="skip the learned merge step")
     ap.add_argument("--min-pixels", type=int, default=200, help="smallest ground-truth region counted")
-    ap.add_argument("--detection", action="store_true")
-    ap.add_argument("--min-visible", type=int, default=1500, help="smallest visible prop searched for")
     args = ap.parse_args()
 
     model = {} if args.no_merge else load_merge_model(args.model)
@@ -116,9 +78,6 @@ def main() -> None:
     if root is not None:
         seqs = [read_sequence(p) for p in scene_dirs(root)]
         out["generated"] = bench_segmentation(seqs, model, args.min_pixels, args.max_views)
-        if args.detection:
-            out["detection_segmented"] = bench_detection(seqs, model, args.min_visible, use_truth=False)
-            out["detection_truth_regions"] = bench_detection(seqs, model, args.min_visible, use_truth=True)
     if args.osd is not None:
         from supportmap.datasets.loaders.osd import read_osd_view
 

@@ -64,7 +64,8 @@ def run_and_write(seq_path: Path, out: Path, config: "Config", targets: list | N
     import time
 
     from supportmap.datasets.registry import load_sequence
-    from supportmap.pipeline import n_steps, prewarm, run_pipeline
+    from supportmap.pipeline import n_steps, run_pipeline
+    from supportmap.startup import prewarm
     from supportmap.datasets.atomic import interrupt_guard
     from supportmap.results import write_results
 
