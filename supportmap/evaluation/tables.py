@@ -7,6 +7,10 @@ import math
 from pathlib import Path
 from typing import Iterable
 
+from supportmap.config import InferenceConfig
+
+DEFAULT_METHOD = InferenceConfig().method
+
 # Published support accuracies (%), columns: GT agnostic, GT aware, segmented agnostic, segmented aware.
 # Thesis Table 3.4 (single view, the thesis' own dataset), Table 4.2 (multiple views), and
 # Silberman et al. ECCV 2012 on NYU Depth v2 (LP inference with structure classes).
@@ -45,7 +49,7 @@ def support_table(runs: Iterable[dict]) -> str:
         s = run.get("summary", {})
         opt = run.get("options", {})
         regions = opt.get("regions", "labels")
-        method = opt.get("method") or "rules"
+        method = opt.get("method") or DEFAULT_METHOD
         data = f"ours, {s.get('n_ok', 0)} scenes"
         for mode in ("multi", "single"):
             if mode not in s:
@@ -162,7 +166,7 @@ def markdown_report(runs: list[dict], command: str = "") -> str:
     parts += ["## Support accuracy (layout of thesis Tables 3.4 / 4.2)", "", support_table(runs), ""]
     for run in runs:
         opt = run.get("options", {})
-        parts += [f"## Run: regions={opt.get('regions', 'labels')}, method={opt.get('method') or 'rules'}, "
+        parts += [f"## Run: regions={opt.get('regions', 'labels')}, method={opt.get('method') or DEFAULT_METHOD}, "
                   f"{run['summary'].get('n_ok', 0)}/{run['summary'].get('n_scenes', 0)} scenes", "",
                   "### Multi-view against single view", "", comparison_table(run), "",
                   "### Support order (layout of thesis Table 4.3)", "", order_table(run), "",
