@@ -69,18 +69,23 @@ def _stream_voxels(used: list, sels: list[np.ndarray], stride: int, voxel_size: 
             lo, hi = np.minimum(lo, p.min(0)), np.maximum(hi, p.max(0))
     origin = lo - voxel_size * 0.5
     dims = np.floor((hi - origin) / voxel_size).astype(np.int64) + 1
-    keys = np.zeros(0, np.int64)
-    sums = np.zeros((0, 7))                         # x y z r g b count
+    state = {"keys": np.zeros(0, np.int64), "sums": np.zeros((0, 7))}   # sums: x y z r g b count
     batch: list[np.ndarray] = []
     batch_keys: list[np.ndarray] = []
     held = 0
 
-    def reduce(keys: np.ndarray, sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        k = np.concatenate([keys, *batch_keys])
-        vals = np.concatenate([sums, *batch])
+    def reduce() -> None:
+        """Fold the batch into the cells; the old cells and the batch are freed before the new ones exist."""
+        k = np.concatenate([state.pop("keys"), *batch_keys])
+        vals = np.concatenate([state.pop("sums"), *batch])
+        batch.clear()
+        batch_keys.clear()
         uniq, inv = np.unique(k, return_inverse=True)
-        out = np.stack([np.bincount(inv, weights=vals[:, c], minlength=len(uniq)) for c in range(7)], axis=1)
-        return uniq, out
+        del k
+        out = np.empty((len(uniq), 7))              # column by column: one copy of the cells, not two
+        for c in range(7):
+            out[:, c] = np.bincount(inv, weights=vals[:, c], minlength=len(uniq))
+        state["keys"], state["sums"] = uniq, out
 
     for (view, pose), sel in zip(used, sels):
         if not sel.any():
@@ -91,10 +96,12 @@ def _stream_voxels(used: list, sels: list[np.ndarray], stride: int, voxel_size: 
         batch.append(np.concatenate([p, view.color[::stride, ::stride][sel] / 255.0, np.ones((len(p), 1))], axis=1))
         held += len(p)
         if held >= chunk_points:
-            keys, sums = reduce(keys, sums)
-            batch, batch_keys, held = [], [], 0
+            reduce()
+            held = 0
     if batch:
-        keys, sums = reduce(keys, sums)
+        reduce()
+    sums = state.pop("sums")
+    state.clear()
     cloud = o3d.geometry.PointCloud()
     cloud.points = o3d.utility.Vector3dVector(sums[:, :3] / sums[:, 6:])
     cloud.colors = o3d.utility.Vector3dVector(sums[:, 3:6] / sums[:, 6:])

@@ -399,7 +399,7 @@ def _detect(folder: Path, views: list[View], labels: list[np.ndarray], regions: 
     return best[1]
 
 
-BACKGROUND_MAP_VIEWS = 50  # measured: 200 views peak at 2118 MiB with the map beside mapping, 1932 MiB after it
+BACKGROUND_MAP_VIEWS = 50  # measured at 200 views: the map beside mapping peaked at 2118 MiB, after it at 1829 MiB
 
 
 def _map_job(stage_views: list[View], config: Config) -> tuple[np.ndarray, np.ndarray, float, float]:
