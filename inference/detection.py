@@ -302,7 +302,7 @@ def detect_target(view: View, labels: np.ndarray, templates: list[np.ndarray], t
     ``th_distance`` is in pixels of the view; ``min_cover`` > 0 adds the footprint check of
     merge_inlier_segments (0 = Procedure 1 alone). ``ratio``, ``contrast`` and ``upscale``
     (SIFT on weakly textured, small props) were measured on generated scenes with
-    tools/bench_segmentation.py --detection; the thesis used dense SIFT. When no template
+    tools/bench_detection.py; the thesis used dense SIFT. When no template
     keeps ``th_inliers`` inliers and ``colour`` is on, the colour cue decides (colour_detection
     with ``th_colour``).
     """

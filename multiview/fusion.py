@@ -161,26 +161,30 @@ def covisibility(visible: Iterable[Iterable[int]]) -> Counter:
     return cov
 
 
-def pair_shares(freq: Counter, visible: list[set[int]]) -> dict[tuple[int, int], float]:
-    """Per (supported, supporter) pair: the share of the views showing both regions that infer it (any type)."""
+def _pair_counts(freq: Counter, visible: list[set[int]]) -> dict[tuple[int, int], tuple[int, int]]:
+    """Per (supported, supporter) pair: (views inferring it, any type; views showing both regions)."""
     cov = covisibility(visible)
     pair_f: Counter = Counter()
     for rel, f in freq.items():
         pair_f[(rel.supported, rel.supporter)] += f
-    return {(a, b): f / max(cov[frozenset((a, b))], f) for (a, b), f in pair_f.items()}
+    # a view that infers the pair shows both
+    return {(a, b): (f, max(cov[frozenset((a, b))], f)) for (a, b), f in pair_f.items()}
+
+
+def pair_shares(freq: Counter, visible: list[set[int]]) -> dict[tuple[int, int], float]:
+    """Per (supported, supporter) pair: the share of the views showing both regions that infer it (any type)."""
+    return {pair: f / n for pair, (f, n) in _pair_counts(freq, visible).items()}
 
 
 def _drop_rare(freq: Counter, visible: list[set[int]], min_share: float, side_factor: float = 1.0) -> list[dict]:
     """Remove pairs inferred (any type) in fewer than ``min_share`` of the views showing both regions
     (``side_factor * min_share`` for pairs some view infers as side support)."""
-    cov = covisibility(visible)
-    pair_f: Counter = Counter()
-    for rel, f in freq.items():
-        pair_f[(rel.supported, rel.supporter)] += f
+    by_pair: dict[tuple[int, int], list[SupportRelation]] = {}
+    for r in freq:
+        by_pair.setdefault((r.supported, r.supporter), []).append(r)
     entries = []
-    for (a, b), f in sorted(pair_f.items()):
-        n = max(cov[frozenset((a, b))], f)  # a view that infers the pair shows both
-        rels = [r for r in freq if (r.supported, r.supporter) == (a, b)]
+    for (a, b), (f, n) in sorted(_pair_counts(freq, visible).items()):
+        rels = by_pair[(a, b)]
         side = f >= 2 and any(r.type == SupportType.SIDE for r in rels)  # one view alone is never enough
         share = min_share * (side_factor if side else 1.0)
         if f < share * n:
@@ -221,7 +225,7 @@ def fuse_support(per_view: list[list[SupportRelation]], margin: float = 0.2,
     shares = pair_shares(freq, [set(v) for v in visible]) if visible is not None else None
     chosen, more = _resolve_types(freq)
     entries += more
-    partial, more = _resolve_rivals(chosen, freq, margin, shares, keep_share if visible is not None else 1.1)
+    partial, more = _resolve_rivals(chosen, freq, margin, shares, keep_share)
     entries += more
     kept, broken = break_cycles(list(partial), weights=freq)
     for rel in broken:

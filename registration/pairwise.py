@@ -10,6 +10,7 @@ import open3d as o3d
 
 from supportmap.datasets.types import View
 from supportmap.registration.features import ViewFeatures, match_features
+from supportmap.registration.metrics import rotation_angle_deg
 from supportmap.registration.ransac import ransac_rigid_models
 
 reg = o3d.pipelines.registration
@@ -293,7 +294,7 @@ def photometric_refine(view_i: View, view_j: View, init: np.ndarray, max_depth: 
     if not ok:
         return init, False
     d = np.linalg.inv(init) @ t
-    turn = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    turn = float(rotation_angle_deg(d[:3, :3]))
     if np.linalg.norm(d[:3, 3]) > max_shift or turn > max_turn_deg:
         return init, False
     return np.asarray(t), True

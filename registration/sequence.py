@@ -15,6 +15,7 @@ from supportmap.registration.consistency import colour_outliers, focal_scale_fit
 from supportmap.registration.features import ViewFeatures, extract_all, match_features
 from supportmap.registration.fusion import fuse_map
 from supportmap.registration.gravity import estimate_gravity
+from supportmap.registration.metrics import rotation_angle_deg
 from supportmap.registration.pairwise import (PairReport, icp_source, overlap_fraction, register_pair,
                                               photometric_refine, register_pair_from_poses, register_pair_global,
                                               view_cloud)
@@ -318,7 +319,7 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
             warnings.append(f"{lost_adjacent} of {len(adjacent)} neighbouring view pairs could not be registered: "
                             "the views are probably too far apart (SIFT matching needs less than about 45 degrees "
                             f"between neighbours{step}); capture more views")
-        turns = [(p, float(np.degrees(np.arccos(np.clip((np.trace(p.transform[:3, :3]) - 1) / 2, -1, 1)))))
+        turns = [(p, float(rotation_angle_deg(p.transform[:3, :3])))
                  for p in adjacent if not p.failed]
         for p, deg in turns:
             if deg > wide_angle_deg:

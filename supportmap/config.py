@@ -103,7 +103,7 @@ class DetectionConfig(_Section):
                          "scenes: recall up, no absent object found)")
     geometry: Literal["homography", "fundamental", "both"] = Field("homography", description="RANSAC model")
     contrast: float = Field(0.01, description="SIFT contrast threshold (OpenCV default 0.04; lower for weak "
-                            "textures, measured by tools/bench_segmentation.py --detection)")
+                            "textures, measured by tools/bench_detection.py)")
     upscale: float = Field(2.0, description="enlarge the view before SIFT so small props yield keypoints")
     colour: bool = Field(True, description="colour cue when SIFT keeps under th_inliers inliers (20 generated "
                          "circular scenes: recall 0.26 -> 0.95 at precision 0.96, tools/bench_detection.py)")

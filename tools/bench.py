@@ -79,7 +79,6 @@ def time_view_substages() -> dict[str, dict[str, float]]:
 
     import supportmap.inference.segmentation as segmentation
     import supportmap.inference.support as support
-    import supportmap.registration.sequence  # noqa: F401 - imported here, not raced by the pipeline's prewarm thread
 
     acc = {"segmentation": {"seconds": 0.0, "cpu": 0.0}, "inference": {"seconds": 0.0, "cpu": 0.0}}
     lock = threading.Lock()
