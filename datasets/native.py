@@ -6,6 +6,7 @@ import json
 import logging
 import math
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable
 
@@ -29,6 +30,7 @@ log = logging.getLogger(__name__)
 CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
 MAX_SIDE = 8192  # refuse absurd image sizes before allocating anything
 ORTHONORMAL_TOL = 1e-3
+READ_THREADS = 4  # views decoded at once by read_sequence
 
 
 # ---------------------------------------------------------------- images
@@ -321,6 +323,28 @@ def scene_to_json(ann: SceneAnnotations) -> dict:
 
 # ---------------------------------------------------------------- sequence
 
+def _read_view_images(cf: Path, df: Path, lf: Path | None,
+                      intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """One view's colour, raw depth and (with ``lf``) labels, each checked against camera.json's size."""
+    color = read_color(cf)
+    raw = read_depth_u16(df)
+    if color.shape[:2] != (intr.height, intr.width):
+        raise DataFormatError(cf, f"size {color.shape[1]}x{color.shape[0]} differs from camera.json "
+                                  f"{intr.width}x{intr.height}")
+    if raw.shape != color.shape[:2]:
+        raise DataFormatError(df, f"size {raw.shape[1]}x{raw.shape[0]} differs from its colour image "
+                                  f"{color.shape[1]}x{color.shape[0]}")
+    if lf is None:
+        return color, raw, None
+    lab = read_png(lf)
+    if lab.ndim != 2 or lab.dtype not in (np.uint8, np.uint16):
+        raise DataFormatError(lf, f"labels must be single-channel 8/16-bit, got {lab.dtype} {lab.shape}")
+    if lab.shape != raw.shape:
+        raise DataFormatError(lf, f"size {lab.shape[1]}x{lab.shape[0]} differs from the view "
+                                  f"{raw.shape[1]}x{raw.shape[0]}")
+    return color, raw, lab.astype(np.int32)
+
+
 def read_sequence(root: str | Path, load_labels: bool = True) -> Sequence:
     """Read and validate a native sequence folder (FORMAT.md)."""
     root = Path(root)
@@ -348,27 +372,13 @@ def read_sequence(root: str | Path, load_labels: bool = True) -> Sequence:
     if poses and (max(poses) >= len(color_files) or min(poses) < 0):
         raise DataFormatError(root / "poses.txt", f"pose index out of range for {len(color_files)} views")
     ann = read_scene(root / "scene.json") if (root / "scene.json").is_file() else None
-    views = []
-    for i, (cf, df) in enumerate(zip(color_files, depth_files)):
-        color = read_color(cf)
-        raw = read_depth_u16(df)
-        if color.shape[:2] != (intr.height, intr.width):
-            raise DataFormatError(cf, f"size {color.shape[1]}x{color.shape[0]} differs from camera.json "
-                                      f"{intr.width}x{intr.height}")
-        if raw.shape != color.shape[:2]:
-            raise DataFormatError(df, f"size {raw.shape[1]}x{raw.shape[0]} differs from its colour image "
-                                      f"{color.shape[1]}x{color.shape[0]}")
-        labels = None
-        if has_labels:
-            lf = label_dir / f"{cf.stem}.png"
-            lab = read_png(lf)
-            if lab.ndim != 2 or lab.dtype not in (np.uint8, np.uint16):
-                raise DataFormatError(lf, f"labels must be single-channel 8/16-bit, got {lab.dtype} {lab.shape}")
-            if lab.shape != raw.shape:
-                raise DataFormatError(lf, f"size {lab.shape[1]}x{lab.shape[0]} differs from the view "
-                                          f"{raw.shape[1]}x{raw.shape[0]}")
-            labels = lab.astype(np.int32)
-        views.append(View(color, depth_to_metres(raw, intr.depth_scale), intr, poses.get(i), labels, cf.stem))
+    jobs = [(cf, df, label_dir / f"{cf.stem}.png" if has_labels else None) for cf, df in zip(color_files, depth_files)]
+    # OpenCV decodes without the GIL: a few threads read the views side by side; map keeps view order,
+    # so the first bad file in view order is the one reported
+    with ThreadPoolExecutor(min(READ_THREADS, len(jobs))) as pool:
+        images = list(pool.map(lambda job: _read_view_images(*job, intr), jobs))
+    views = [View(color, depth_to_metres(raw, intr.depth_scale), intr, poses.get(i), labels, cf.stem)
+             for i, ((color, raw, labels), cf) in enumerate(zip(images, color_files))]
     if ann is not None and ann.objects and has_labels:
         seen = np.unique(np.concatenate([np.unique(v.labels) for v in views]))
         unknown = sorted(set(seen.tolist()) - ann.ids - {0})
