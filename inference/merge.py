@@ -34,17 +34,17 @@ def pixel_channels(pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, color: 
     """Per-pixel inputs of ``pair_features`` that do not change while segments merge (computed once)."""
     okf = ok.ravel()
     lab = _lab(color)
-    ch = {"okf": okf.astype(np.float64)}
-    for i, c in enumerate("xyz"):  # float64 weights: bincount would convert them on every call
-        p = pts[..., i].ravel()
-        ch["p" + c] = (p * okf).astype(np.float64)
-        ch["q" + c] = ((p ** 2) * okf).astype(np.float64)
-        ch["n" + c] = normals[..., i].ravel().astype(np.float64)
-        ch["c" + c] = lab[..., i].ravel().astype(np.float64)
-    ch["lab"] = lab
     # contiguous flat planes x, y, z, n_x, n_y, n_z, L, a, b for the boundary gathers
-    ch["planes"] = [np.ascontiguousarray(a[..., i]).ravel() for a in (pts, normals, lab) for i in range(3)]
-    return ch
+    planes = [np.ascontiguousarray(a[..., i]).ravel() for a in (pts, normals, lab) for i in range(3)]
+    weights = np.empty((len(SUM_CHANNELS), okf.size))  # SUM_CHANNELS as rows, float64 as the sums need
+    weights[0] = okf
+    for i in range(3):
+        p = planes[i]
+        weights[1 + i] = p * okf
+        weights[4 + i] = (p ** 2) * okf
+        weights[7 + i] = planes[3 + i]
+        weights[10 + i] = planes[6 + i]
+    return {"okf": okf, "weights": weights, "lab": lab, "planes": planes}
 
 
 SUM_CHANNELS = ("okf", "px", "py", "pz", "qx", "qy", "qz", "nx", "ny", "nz", "cx", "cy", "cz")
@@ -52,10 +52,17 @@ SUM_CHANNELS = ("okf", "px", "py", "pz", "qx", "qy", "qz", "nx", "ny", "nz", "cx
 
 def region_sums(seg: np.ndarray, channels: dict) -> np.ndarray:
     """Per-segment pixel count and sums of the ``SUM_CHANNELS`` of ``pixel_channels`` (k x 14)."""
-    flat = seg.ravel().astype(np.intp)
-    k = int(seg.max()) + 1
-    return np.stack([np.bincount(flat, minlength=k).astype(np.float64)]
-                    + [np.bincount(flat, weights=channels[c], minlength=k) for c in SUM_CHANNELS], axis=1)
+    from scipy.sparse import csr_matrix
+
+    flat = seg.ravel()
+    k = int(flat.max()) + 1
+    counts = np.bincount(flat, minlength=k)
+    # segments x pixels indicator, each row's pixels in raster order: its product with the weights
+    # adds every segment's pixels in raster order, as bincount does
+    order = np.argsort(flat.astype(np.uint16) if k <= 65536 else flat, kind="stable")
+    indptr = np.concatenate([[0], np.cumsum(counts)])
+    member = csr_matrix((np.ones(flat.size), order, indptr), shape=(k, flat.size))
+    return np.stack([counts.astype(np.float64)] + [member @ row for row in channels["weights"]], axis=1)
 
 
 def merged_sums(sums: np.ndarray, roots: np.ndarray, k: int) -> np.ndarray:
@@ -63,22 +70,85 @@ def merged_sums(sums: np.ndarray, roots: np.ndarray, k: int) -> np.ndarray:
     return np.stack([np.bincount(roots, weights=sums[:, c], minlength=k)[:k] for c in range(sums.shape[1])], 1)
 
 
+def boundary_pixels(seg: np.ndarray, channels: dict, offset: int = 2) -> dict[str, np.ndarray]:
+    """Pixel pairs across the segment boundaries of ``seg`` and their label-free measurements.
+
+    Right-hand then downward neighbours in raster order, as ``pair_features`` visits them:
+    ``la``/``lb`` the labels of every differing neighbour pair (perimeters); for pairs of two
+    segments, ``sa``/``sb`` their labels, ``lp``/``lq`` the labels ``offset`` pixels deep on each
+    side, ``ok`` both deep pixels valid, and the depth jump, convexity, colour difference and depth.
+    ``merge_boundary`` carries it over a merge without a pixel pass.
+    """
+    h, w = seg.shape
+    flat = np.ascontiguousarray(seg).ravel()
+    planes = channels["planes"]
+    okf = channels["okf"]
+    out: dict[str, list] = {key: [] for key in ("la", "lb", "sa", "sb", "lp", "lq", "ok", "jump", "conc", "dcol",
+                                                "zb")}
+    for dv, du in ((0, 1), (1, 0)):
+        o = dv * w + du  # neighbours as flat contiguous slices (fast); right-hand ones wrap at row ends
+        a, b = flat[: flat.size - o], flat[o:]
+        diff = a != b
+        if du:
+            diff[w - 1::w] = False
+        pos = np.flatnonzero(diff)
+        la, lb = a[pos], b[pos]
+        out["la"].append(la)
+        out["lb"].append(lb)
+        both = (la > 0) & (lb > 0)
+        vv, uu = np.divmod(pos[both], w)
+        # straddling pixels offset deep on each side, clipped to the image
+        pv, pu = np.clip(vv - dv * (offset - 1), 0, h - 1), np.clip(uu - du * (offset - 1), 0, w - 1)
+        qv, qu = np.clip(vv + dv * offset, 0, h - 1), np.clip(uu + du * offset, 0, w - 1)
+        ip, iq = pv * w + pu, qv * w + qu  # flat indices into the channel planes (1-D gathers are cheaper)
+        out["sa"].append(la[both])
+        out["sb"].append(lb[both])
+        out["lp"].append(flat[ip])
+        out["lq"].append(flat[iq])
+        out["ok"].append(okf[ip] & okf[iq])
+        P, Q = [c[ip] for c in planes[:3]], [c[iq] for c in planes[:3]]
+        dx, dy, dz = Q[0] - P[0], Q[1] - P[1], Q[2] - P[2]
+        nq, np_ = [c[iq] for c in planes[3:6]], [c[ip] for c in planes[3:6]]
+        c = ((nq[0] - np_[0]) * dx + (nq[1] - np_[1]) * dy + (nq[2] - np_[2]) * dz) \
+            / np.maximum(np.sqrt(dx * dx + dy * dy + dz * dz), 1e-9)
+        zz = np.maximum(np.maximum(P[2], Q[2]), 1e-3)
+        out["jump"].append(np.minimum(np.abs(Q[2] - P[2]) / zz, 0.2))
+        out["conc"].append(c)
+        la_ = [c[ip] - c[iq] for c in planes[6:]]
+        out["dcol"].append(np.sqrt(la_[0] * la_[0] + la_[1] * la_[1] + la_[2] * la_[2]))
+        out["zb"].append(planes[2][vv * w + uu])
+    return {key: np.concatenate(v) for key, v in out.items()}
+
+
+def merge_boundary(boundary: dict[str, np.ndarray], roots: np.ndarray) -> dict[str, np.ndarray]:
+    """``boundary_pixels`` of the merged grid ``roots[seg]`` from those of ``seg`` (pairs inside a segment drop)."""
+    la, lb = roots[boundary["la"]], roots[boundary["lb"]]
+    sa, sb = roots[boundary["sa"]], roots[boundary["sb"]]
+    keep = sa != sb
+    out = {key: v[keep] for key, v in boundary.items() if key not in ("la", "lb")}
+    out["sa"], out["sb"] = sa[keep], sb[keep]
+    out["lp"], out["lq"] = roots[out["lp"]], roots[out["lq"]]
+    still = la != lb
+    out["la"], out["lb"] = la[still], lb[still]
+    return out
+
+
 def pair_features(seg: np.ndarray, pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, color: np.ndarray,
                   n_planes: int, offset: int = 2, channels: dict | None = None,
-                  sums: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  sums: np.ndarray | None = None,
+                  boundary: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Adjacent segment pairs (P x 2, a < b) and their boundary features (P x len(FEATURES)).
 
     Features pair pixels straddling the boundary ``offset`` pixels deep on each side:
     depth jump, convexity (n_q - n_p) . d / |d|, colour difference; plus region-level
     colour, normal, coplanarity and size terms. Segments 1..``n_planes`` are planes.
     ``channels``: ``pixel_channels`` of the same grid, to reuse over merge rounds; ``sums``: the
-    segments' ``region_sums`` (after a merge, ``merged_sums`` of the previous ones).
+    segments' ``region_sums`` (after a merge, ``merged_sums`` of the previous ones); ``boundary``:
+    ``boundary_pixels`` of ``seg`` (after a merge, ``merge_boundary`` of the previous ones).
     """
-    h, w = seg.shape
     k = int(seg.max()) + 1
     ch = pixel_channels(pts, normals, ok, color) if channels is None else channels
-    z = pts[..., 2]
-    flat = seg.ravel().astype(np.intp)
+    bd = boundary_pixels(seg, ch, offset) if boundary is None else boundary
 
     sums = region_sums(seg, ch) if sums is None else sums
     # region statistics from the per-segment sums (SUM_CHANNELS order, pixel count first)
@@ -89,52 +159,26 @@ def pair_features(seg: np.ndarray, pts: np.ndarray, normals: np.ndarray, ok: np.
     mc = sum_c / np.maximum(area, 1)[:, None]
     rad = np.sqrt(np.maximum(sum_q.sum(1) / np.maximum(cnt_n, 1) - (cen ** 2).sum(1), 0))
 
-    planes = ch["planes"]
-    okf = ch["okf"] > 0
-    keys, jump, conc, dcol, zb = [], [], [], [], []
-    perim = np.zeros(k)
-    for dv, du in ((0, 1), (1, 0)):
-        a = seg[: h - dv, : w - du]
-        b = seg[dv:, du:]
-        diff = a != b
-        perim += np.bincount(a[diff], minlength=k) + np.bincount(b[diff], minlength=k)
-        m = diff & (a > 0) & (b > 0)
-        vv, uu = np.nonzero(m)
-        # straddling pixels offset deep on each side, clipped to the image
-        pv, pu = np.clip(vv - dv * (offset - 1), 0, h - 1), np.clip(uu - du * (offset - 1), 0, w - 1)
-        qv, qu = np.clip(vv + dv * offset, 0, h - 1), np.clip(uu + du * offset, 0, w - 1)
-        sa, sb = a[vv, uu], b[vv, uu]
-        ip, iq = pv * w + pu, qv * w + qu  # flat indices into the channel planes (1-D gathers are cheaper)
-        good = (flat[ip] == sa) & (flat[iq] == sb) & okf[ip] & okf[iq]
-        P, Q = [c[ip] for c in planes[:3]], [c[iq] for c in planes[:3]]
-        dx, dy, dz = Q[0] - P[0], Q[1] - P[1], Q[2] - P[2]
-        nq, np_ = [c[iq] for c in planes[3:6]], [c[ip] for c in planes[3:6]]
-        c = ((nq[0] - np_[0]) * dx + (nq[1] - np_[1]) * dy + (nq[2] - np_[2]) * dz) \
-            / np.maximum(np.sqrt(dx * dx + dy * dy + dz * dz), 1e-9)
-        zz = np.maximum(np.maximum(P[2], Q[2]), 1e-3)
-        lo, hi = np.minimum(sa, sb), np.maximum(sa, sb)
-        keys.append(lo.astype(np.int64) * k + hi)
-        jump.append(np.where(good, np.minimum(np.abs(Q[2] - P[2]) / zz, 0.2), np.nan))
-        conc.append(np.where(good, c, np.nan))
-        la = [c[ip] - c[iq] for c in planes[6:]]
-        dcol.append(np.sqrt(la[0] * la[0] + la[1] * la[1] + la[2] * la[2]))
-        zb.append(z[vv, uu])
-    if not keys or sum(x.size for x in keys) == 0:
+    perim = np.bincount(bd["la"], minlength=k) + np.bincount(bd["lb"], minlength=k)
+    sa, sb = bd["sa"], bd["sb"]
+    if sa.size == 0:
         return np.zeros((0, 2), np.int64), np.zeros((0, len(FEATURES)))
-    keys = np.concatenate(keys)
-    jump, conc, dcol, zb = (np.concatenate(x) for x in (jump, conc, dcol, zb))
+    good = (bd["lp"] == sa) & (bd["lq"] == sb) & bd["ok"]
+    jump = np.where(good, bd["jump"], np.nan)
+    gj = ~np.isnan(jump)
+    keys = np.minimum(sa, sb).astype(np.int64) * k + np.maximum(sa, sb)
+    dcol, zb = bd["dcol"], bd["zb"]
     uk, inv = np.unique(keys, return_inverse=True)
     n = uk.size
     pairs = np.stack([uk // k, uk % k], axis=1)
     cnt = np.bincount(inv, minlength=n).astype(np.float64)
-    gj = ~np.isnan(jump)
     cnt_g = np.maximum(np.bincount(inv, weights=gj, minlength=n), 1)
 
     def gmean(x: np.ndarray) -> np.ndarray:
         return np.bincount(inv, weights=np.where(gj, x, 0.0), minlength=n) / cnt_g
 
     jz = np.nan_to_num(jump)
-    cz = np.nan_to_num(conc)
+    cz = np.nan_to_num(np.where(good, bd["conc"], np.nan))
     A, B = pairs[:, 0], pairs[:, 1]
     gap = np.linalg.norm(cen[A] - cen[B], axis=1) / np.maximum(rad[A] + rad[B], 1e-3)
     coplanar = 0.5 * (np.abs(np.sum(mn[A] * (cen[B] - cen[A]), 1)) + np.abs(np.sum(mn[B] * (cen[A] - cen[B]), 1)))
@@ -190,16 +234,20 @@ def gbt_probability(model: dict[str, np.ndarray], X: np.ndarray) -> np.ndarray:
     if X.shape[0] == 0:
         return np.zeros(0)
     feat, thr, left, right, val = (model[k] for k in ("feature", "threshold", "left", "right", "value"))
-    T = feat.shape[0]
-    node = np.zeros((T, X.shape[0]), np.int64)
-    rows = np.arange(T)[:, None]
+    T, m = feat.shape
+    # flat node indices over all trees; a leaf's children are itself, so walking on leaves in place
+    own = np.arange(T * m).reshape(T, m)
+    leaf = feat < 0
+    lo = np.where(leaf, own, left + own[:, :1]).ravel()
+    hi = np.where(leaf, own, right + own[:, :1]).ravel()
+    featf, thrf = np.maximum(feat, 0).ravel(), thr.ravel()
+    n, F = X.shape
+    Xf = np.ascontiguousarray(X).ravel()
+    col = np.arange(n) * F
+    node = np.repeat(own[:, :1], n, axis=1)
     for _ in range(int(model["depth"])):
-        f = feat[rows, node]
-        leaf = f < 0
-        go_left = X[np.arange(X.shape[0])[None, :], np.maximum(f, 0)] <= thr[rows, node]
-        nxt = np.where(go_left, left[rows, node], right[rows, node])
-        node = np.where(leaf, node, nxt)
-    raw = float(model["init"]) + float(model["learning_rate"]) * val[rows, node].sum(axis=0)
+        node = np.where(Xf[col + featf[node]] <= thrf[node], lo[node], hi[node])
+    raw = float(model["init"]) + float(model["learning_rate"]) * val.ravel()[node].sum(axis=0)
     return 1.0 / (1.0 + np.exp(-raw))
 
 
@@ -268,12 +316,16 @@ def merge_pairs(seg: np.ndarray, pairs: np.ndarray, prob: np.ndarray, threshold:
 
 def merge_roots(k: int, pairs: np.ndarray, prob: np.ndarray, threshold: float, cannot: float = 0.05) -> np.ndarray:
     """The union-find of ``merge_pairs`` over labels 0..k-1: each label's new label (its component's smallest)."""
-    parent = np.arange(k)
+    parent = list(range(k))  # a list: the loop below reads single entries
     sel = prob > threshold
     order = np.argsort(-prob[sel], kind="stable")
-    # for every current root, the roots it must never join (a forbidden pair links their components)
+    # for every current root, the roots it must never join (a forbidden pair links their components);
+    # a label in no candidate merge stays alone, so only forbidden pairs between candidates can matter
+    merging = np.zeros(k, bool)
+    merging[pairs[sel].ravel()] = True
+    forbidden = pairs[prob < cannot]
     banned: dict[int, set[int]] = {}
-    for x, y in pairs[prob < cannot].tolist():
+    for x, y in forbidden[merging[forbidden[:, 0]] & merging[forbidden[:, 1]]].tolist():
         banned.setdefault(x, set()).add(y)
         banned.setdefault(y, set()).add(x)
     for a, b in pairs[sel][order].tolist():  # loop over candidate merges (tens), not pixels
@@ -288,7 +340,7 @@ def merge_roots(k: int, pairs: np.ndarray, prob: np.ndarray, threshold: float, c
             banned[r].add(keep)
         if moved:
             banned.setdefault(keep, set()).update(moved)
-    return _roots(parent)
+    return _roots(np.array(parent, np.int64))
 
 
 def _roots(parent: np.ndarray) -> np.ndarray:
@@ -301,7 +353,7 @@ def _roots(parent: np.ndarray) -> np.ndarray:
         r = nxt
 
 
-def _root(parent: np.ndarray, i: int) -> int:
+def _root(parent: list[int], i: int) -> int:
     while parent[i] != i:
         parent[i] = parent[parent[i]]
         i = parent[i]

@@ -195,3 +195,68 @@ def test_merge_bookkeeping_matches_a_fresh_pixel_pass():
     carried = merged_sums(region_sums(seg, ch), roots, int(merged.max()) + 1)
     assert np.array_equal(carried[:, :2], fresh[:, :2])  # pixel and valid-pixel counts exactly
     assert np.allclose(carried, fresh, rtol=1e-12, atol=1e-9)
+
+
+def _scipy_fill(seg, valid):
+    """fill_nearest by scipy's exact feature transform (the reference the fast search must reproduce)."""
+    from scipy import ndimage
+
+    hole = seg == 0
+    if hole.any():
+        iv, iu = ndimage.distance_transform_edt(hole, return_distances=False, return_indices=True)
+        seg = seg[iv, iu]
+    return np.where(valid, seg, 0).astype(np.int32)
+
+
+def test_fill_nearest_reproduces_the_exact_feature_transform():
+    from supportmap.inference.segmentation import fill_nearest
+
+    rng = np.random.default_rng(7)
+    for trial in range(200):  # small label counts on a grid: many equally near pixels of different labels
+        h, w = rng.integers(2, 30, 2)
+        seg = rng.integers(1, 4, (h, w)).astype(np.int32)
+        seg[rng.random((h, w)) < rng.uniform(0.2, 0.99)] = 0
+        valid = rng.random((h, w)) < 0.8
+        if (seg == 0).all():
+            continue
+        assert np.array_equal(fill_nearest(seg, valid), _scipy_fill(seg, valid)), trial
+        assert np.array_equal(fill_nearest(seg, None), _scipy_fill(seg, np.ones((h, w), bool))), trial
+    seg = np.zeros((60, 80), np.int32)  # labels far from most holes: the full transform takes over
+    seg[3, 5], seg[50, 70] = 1, 2
+    assert np.array_equal(fill_nearest(seg, None), _scipy_fill(seg, np.ones(seg.shape, bool)))
+    before = seg.copy()
+    fill_nearest(seg, seg > 0)
+    assert np.array_equal(seg, before)  # the input is left alone
+
+
+def test_boundary_and_sums_carried_over_merges_match_a_fresh_pass():
+    from supportmap.inference.merge import (boundary_pixels, merge_boundary, merge_roots, pair_features,
+                                            pixel_channels, region_sums)
+
+    rng = np.random.default_rng(3)
+    h, w = 36, 48
+    seg = ((np.arange(h)[:, None] // 9) * 6 + np.arange(w)[None, :] // 8 + 1).astype(np.int32)  # 24 blocks
+    seg[rng.random((h, w)) < 0.03] = 0
+    pts = rng.normal(size=(h, w, 3)).astype(np.float32)
+    normals = rng.normal(size=(h, w, 3)).astype(np.float32)
+    ok = rng.random((h, w)) > 0.1
+    color = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+    ch = pixel_channels(pts, normals, ok, color)
+    flat = seg.ravel()
+    k = int(seg.max()) + 1
+    weights = [ok.ravel()] + [pts[..., i].ravel() * ok.ravel() for i in range(3)]
+    sums = region_sums(seg, ch)
+    assert np.array_equal(sums[:, 0], np.bincount(flat, minlength=k))
+    for j, wgt in enumerate(weights):  # summed in raster order, bit for bit as bincount sums
+        assert np.array_equal(sums[:, 1 + j], np.bincount(flat, weights=wgt.astype(np.float64), minlength=k))
+    bd = boundary_pixels(seg, ch)
+    pairs, X = pair_features(seg, pts, normals, ok, color, 2, channels=ch)
+    roots = merge_roots(k, pairs, np.linspace(0.0, 1.0, len(pairs)), 0.7)
+    merged = roots[seg]
+    assert merged.max() < seg.max()
+    carried, fresh = merge_boundary(bd, roots), boundary_pixels(merged, ch)
+    assert carried.keys() == fresh.keys()
+    assert all(np.array_equal(carried[key], fresh[key]) for key in fresh)
+    p1, X1 = pair_features(merged, pts, normals, ok, color, 2, channels=ch, boundary=carried)
+    p2, X2 = pair_features(merged, pts, normals, ok, color, 2)
+    assert np.array_equal(p1, p2) and np.array_equal(X1, X2)
