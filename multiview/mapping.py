@@ -45,6 +45,8 @@ class RegionCues:
     depth: np.ndarray | None = None  # the view's depth image (metres, 0 = none)
     intrinsics: object | None = None
     neighbours: set[tuple[int, int]] = field(default_factory=set)
+    half_points: np.ndarray | None = None  # points[::2], contiguous
+    half_index: np.ndarray | None = None  # 1-based position in ids of each half point's region
 
 
 @dataclass
@@ -89,8 +91,8 @@ def region_neighbours(labels: np.ndarray) -> set[tuple[int, int]]:
     for a, b in ((labels[:, :-1], labels[:, 1:]), (labels[:-1, :], labels[1:, :])):
         m = (a != b) & (a > 0) & (b > 0)
         pairs.append(np.stack([np.minimum(a[m], b[m]), np.maximum(a[m], b[m])], axis=1))
-    allp = np.unique(np.concatenate(pairs), axis=0) if pairs else np.zeros((0, 2), int)
-    return {(int(i), int(j)) for i, j in allp}
+    code = sorted_unique(np.concatenate(pairs).astype(np.int64) @ np.array([1 << 32, 1], dtype=np.int64))
+    return set(zip((code >> 32).tolist(), (code & 0xFFFFFFFF).tolist()))
 
 
 def region_cues(view: View, labels: np.ndarray, evidence: str = DEFAULT_EVIDENCE, voxel_size: float = 0.02,
@@ -120,6 +122,10 @@ def region_cues(view: View, labels: np.ndarray, evidence: str = DEFAULT_EVIDENCE
         cues.voxels = np.stack([packed >> _LABEL_BITS, packed & ((1 << _LABEL_BITS) - 1)], axis=1)
         keep = lab > 0
         cues.points, cues.point_labels = pts[keep], lab[keep]
+        cues.half_points = np.ascontiguousarray(cues.points[::2])  # every second point, as the co-visible pass takes
+        dense = np.zeros(max(int(cues.ids.max(initial=0)), int(lab.max(initial=0))) + 1, dtype=np.int64)
+        dense[cues.ids] = np.arange(1, len(cues.ids) + 1)
+        cues.half_index = dense[cues.point_labels[::2]]  # their region's position in ids, 1-based (0 = none)
         cues.depth, cues.intrinsics = view.depth, view.intrinsics
     return cues
 
@@ -160,12 +166,17 @@ def sift_counts(a: RegionCues, b: RegionCues, ratio: float = 0.75, inlier_thresh
 
 def project(points: np.ndarray, pose: np.ndarray, k) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pixel column, row (rounded) and depth of world ``points`` in a camera (pose camera-to-world)."""
-    cam = (points - pose[:3, 3]) @ pose[:3, :3]  # world -> camera frame
+    cam = (np.ascontiguousarray(points) - pose[:3, 3]) @ pose[:3, :3]  # world -> camera frame
     z = cam[:, 2]
-    zs = np.where(z > 1e-3, z, 1.0)
-    u = np.rint(cam[:, 0] * k.fx / zs + k.cx).astype(np.int64)
-    v = np.rint(cam[:, 1] * k.fy / zs + k.cy).astype(np.int64)
-    return u, v, np.where(z > 1e-3, z, -1.0)
+    front = z > 1e-3
+    zs = np.where(front, z, 1.0)
+    out = []
+    for axis, f, c in ((0, k.fx, k.cx), (1, k.fy, k.cy)):
+        t = cam[:, axis] * f  # in place from here: x * f / z + c, rounded, as one expression would
+        t /= zs
+        t += c
+        out.append(np.rint(t, out=t).astype(np.int64))
+    return out[0], out[1], np.where(front, z, -1.0)
 
 
 def image_shift(u: np.ndarray, v: np.ndarray, z: np.ndarray, depth: np.ndarray, tolerance: float,
@@ -179,35 +190,97 @@ def image_shift(u: np.ndarray, v: np.ndarray, z: np.ndarray, depth: np.ndarray, 
     that padded image, when the caller keeps it for several calls). A shift is taken only when it
     agrees on ``min_gain`` more points than none (5 %: measured on generated 12-view scenes).
     """
-    if search <= 0 or not len(z):
-        return 0, 0
-    h, w = depth.shape
-    keep = np.nonzero((z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h))[0]
-    if not len(keep):
-        return 0, 0
-    sub = keep[np.linspace(0, len(keep) - 1, min(n_sample, len(keep))).astype(np.int64)]
-    wp = w + 2 * search
-    flat = (np.pad(depth, search) if padded is None else padded).ravel()  # 0 = no reading, as outside
-    base = (v[sub] + search) * wp + (u[sub] + search)
-    z = z[sub]
-    slack = tolerance + 0.01 * z
+    return image_shifts([(u, v, z)], depth, tolerance, search, n_sample, padded, min_gain)[0]
 
-    def best_of(cands: np.ndarray) -> tuple[int, int, int]:
-        cands = cands[np.abs(cands).max(axis=1) <= search]
-        hits = (np.abs(flat[base[None, :] + (cands[:, 1] * wp + cands[:, 0])[:, None]] - z) < slack).sum(axis=1)
-        # most agreeing points; among equals the smallest shift
-        k = int(np.lexsort((np.abs(cands).sum(axis=1), -hits))[0])
-        return int(hits[k]), int(cands[k, 0]), int(cands[k, 1])
+
+def _agreement_bounds(z: np.ndarray, slack: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """float32 (lo, hi) with ``lo <= d <= hi`` exactly when ``abs(float64(d) - z) < slack``, for every float32 d.
+
+    The test is monotone on each side of z, so the depths that pass form one interval of float32
+    values; its ends are found from z -+ slack by stepping one float32 at a time. None when a bound
+    does not settle (the caller then tests in float64); rows with slack <= 0 pass nothing.
+    """
+    def ok(d: np.ndarray) -> np.ndarray:
+        return np.abs(d.astype(np.float64) - z) < slack
+
+    down, up = np.float32(-np.inf), np.float32(np.inf)
+    with np.errstate(over="ignore", invalid="ignore"):
+        lo, hi = (z - slack).astype(np.float32), (z + slack).astype(np.float32)
+        lo_out, hi_out = np.nextafter(lo, down), np.nextafter(hi, up)
+        lo = np.where(ok(lo_out), lo_out, np.where(ok(lo), lo, np.nextafter(lo, up)))  # one float32 either way
+        hi = np.where(ok(hi_out), hi_out, np.where(ok(hi), hi, np.nextafter(hi, down)))
+        live = slack > 0
+        exact = ok(lo) & ok(hi) & ~ok(np.nextafter(lo, down)) & ~ok(np.nextafter(hi, up))
+    if not exact[live].all():
+        return None
+    return np.where(live, lo, up), np.where(live, hi, down)
+
+
+_NONE = np.zeros(0, dtype=np.int64)
+_RING = np.array([(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)], dtype=np.int64)
+
+
+def image_shifts(projections: list[tuple[np.ndarray, np.ndarray, np.ndarray]], depth: np.ndarray,
+                 tolerance: float, search: int, n_sample: int = 1000, padded: np.ndarray | None = None,
+                 min_gain: float = 0.05) -> list[tuple[int, int]]:
+    """``image_shift`` of several projections (u, v, z) into one depth image, all candidates in one gather."""
+    out = [(0, 0)] * len(projections)
+    if search <= 0 or not projections:
+        return out
+    h, w = depth.shape
+    wp = w + 2 * search
+    rows, bases, zs = [], [], []
+    for r, (u, v, z) in enumerate(projections):
+        keep = np.nonzero((z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h))[0] if len(z) else _NONE
+        if not len(keep):
+            continue
+        sub = keep[np.linspace(0, len(keep) - 1, min(n_sample, len(keep))).astype(np.int64)]
+        rows.append(r)
+        bases.append((v[sub] + search) * wp + (u[sub] + search))
+        zs.append(z[sub])
+    if not rows:
+        return out
+    m = max(len(b) for b in bases)
+    base = np.zeros((len(rows), m), dtype=np.int64)  # padding: index 0 with slack -1 never agrees
+    z = np.zeros((len(rows), m))
+    slack = np.full((len(rows), m), -1.0)
+    for k, (b, zz) in enumerate(zip(bases, zs)):
+        base[k, :len(b)], z[k, :len(b)] = b, zz
+        slack[k, :len(b)] = tolerance + 0.01 * zz
+    flat = (np.pad(depth, search) if padded is None else padded).ravel()  # 0 = no reading, as outside
+    rank = 2 * search + 1  # hits first, then the smallest shift (|du| + |dv| <= 2 search), then the first
+    bounds = _agreement_bounds(z, slack) if flat.dtype == np.float32 else None
+
+    def hits_of(cands: np.ndarray) -> np.ndarray:
+        """Agreeing points of every row under its candidates (P x C x 2); -1 for candidates out of range."""
+        ok = np.abs(cands).max(axis=2) <= search
+        off = np.where(ok, cands[..., 1] * wp + cands[..., 0], 0)
+        d = np.take(flat, base[:, None, :] + off[:, :, None])
+        if bounds is not None:  # the same test, on the depth values as stored
+            hits = ((d >= bounds[0][:, None, :]) & (d <= bounds[1][:, None, :])).sum(axis=2)
+        else:
+            hits = (np.abs(d - z[:, None, :]) < slack[:, None, :]).sum(axis=2)
+        return np.where(ok, hits, -1)
+
+    def best(cands: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        hits = hits_of(cands)
+        k = np.argmax(hits * rank - np.abs(cands).sum(axis=2), axis=1)
+        return hits[np.arange(len(k)), k], cands[np.arange(len(k)), k]
 
     grid = np.arange(-search, search + 1, 4)
-    coarse = np.stack(np.meshgrid(grid, grid), axis=-1).reshape(-1, 2)
-    n, du, dv = best_of(np.concatenate([coarse, [[0, 0]]]))
-    ring = np.array([(a, b) for a in (-1, 0, 1) for b in (-1, 0, 1)])
+    coarse = np.concatenate([np.stack(np.meshgrid(grid, grid), axis=-1).reshape(-1, 2), [[0, 0]]])
+    zero = int(np.nonzero((coarse == 0).all(axis=1))[0][0])
+    hits = hits_of(np.broadcast_to(coarse, (len(rows),) + coarse.shape))
+    n0 = hits[:, zero]
+    k = np.argmax(hits * rank - np.abs(coarse).sum(axis=1), axis=1)
+    n, at = hits[np.arange(len(k)), k], coarse[k]
     for step in (2, 1):
-        n, du, dv = best_of(np.array([du, dv]) + step * ring)
-    n0 = best_of(np.zeros((1, 2), dtype=np.int64))[0]
+        n, at = best(at[:, None, :] + step * _RING)
     # the poses are kept unless a shift is clearly better: on a large plane many shifts agree almost equally
-    return (du, dv) if n > n0 * (1.0 + min_gain) else (0, 0)
+    for r, nn, n00, (du, dv) in zip(rows, n, n0, at):
+        if nn > n00 * (1.0 + min_gain):
+            out[r] = (int(du), int(dv))
+    return out
 
 
 def projective_counts(a: RegionCues, b: RegionCues, tolerance: float = 0.02, behind: float = 0.0,
@@ -235,8 +308,8 @@ def projective_counts(a: RegionCues, b: RegionCues, tolerance: float = 0.02, beh
     zb = b.depth.ravel()[pix]
     slack = tolerance + 0.01 * z
     seen = (zb > 0) & ((np.abs(zb - z) < slack) | ((z > zb) & (z - zb < behind + slack)))
-    np.add.at(counts, (_index(la[seen], a.ids), _index(b.labels.ravel()[pix[seen]], b.ids)), 1)
-    return counts
+    cell = _index(la[seen], a.ids) * counts.shape[1] + _index(b.labels.ravel()[pix[seen]], b.ids)
+    return np.bincount(cell, minlength=counts.size).reshape(counts.shape).astype(np.int64, copy=False)
 
 
 def _direction(mats: list[tuple[np.ndarray, int]], src_ids: np.ndarray, dst_ids: np.ndarray,

@@ -234,3 +234,83 @@ def test_table_tolerates_small_registration_error(seq, metres, degrees):
     local = [permute_labels(t, seed=80 + i)[0] for i, t in enumerate(truth)]
     scores = mapping_scores(build_region_table(views, local, circular=True), truth, local)
     assert scores["unique_rate"] >= 0.95 and scores["purity"] >= 0.98, scores
+
+
+def test_region_neighbours_of_a_small_image():
+    from supportmap.multiview.mapping import region_neighbours
+
+    labels = np.array([[1, 1, 2, 0], [3, 0, 2, 4], [3, 3, 0, 4]], dtype=np.int32)
+    assert region_neighbours(labels) == {(1, 2), (1, 3), (2, 4)}
+
+
+def test_image_shift_recovers_a_known_offset_and_batches_agree(seq):
+    from supportmap.multiview.mapping import image_shift, image_shifts, project
+
+    v = seq.views[0]
+    cues = region_cues(v, v.labels, "geometric")
+    u, r, z = project(cues.points, v.pose, v.intrinsics)
+    assert image_shift(u, r, z, v.depth, 0.02, 12) == (0, 0)
+    moved = np.roll(v.depth, (3, -7), axis=(0, 1))  # content moves 7 px left, 3 px down
+    assert image_shift(u, r, z, moved, 0.02, 12) == (-7, 3)
+    # float64 depth takes the direct test instead of the float32 bounds: same answer
+    assert image_shift(u, r, z, moved.astype(np.float64), 0.02, 12) == (-7, 3)
+    assert image_shift(u, r, z, np.roll(v.depth, (2, 6), axis=(0, 1)), 0.02, 12) == (6, 2)
+    half = (u[::2], r[::2], z[::2])
+    empty = (u[:0], r[:0], z[:0])
+    batch = image_shifts([(u, r, z), half, empty], moved, 0.02, 12)
+    assert batch == [(-7, 3), image_shift(*half, moved, 0.02, 12), (0, 0)]
+
+
+def test_float32_agreement_bounds_match_the_float64_test():
+    from supportmap.multiview.mapping import _agreement_bounds
+
+    rng = np.random.default_rng(3)
+    z = rng.uniform(0.3, 6.0, size=(4, 500))
+    slack = 0.02 + 0.01 * z
+    slack[0, :7] = -1.0  # padding rows pass nothing
+    lo, hi = _agreement_bounds(z, slack)
+    for edge in (lo, hi, (z - slack).astype(np.float32), (z + slack).astype(np.float32), z.astype(np.float32)):
+        for steps in range(-3, 4):
+            d = edge.astype(np.float32)
+            for _ in range(abs(steps)):
+                d = np.nextafter(d, np.float32(np.inf if steps > 0 else -np.inf))
+            direct = np.abs(d.astype(np.float64) - z) < slack
+            assert np.array_equal((d >= lo) & (d <= hi), direct)
+
+
+def test_percentile_rows_equal_numpy():
+    from supportmap.multiview.region_table import _FAR, _percentile_rows
+
+    rng = np.random.default_rng(4)
+    for n in (1, 2, 3, 10, 11, 12, 57, 300):
+        d = rng.random((3, n)) ** 3
+        d[:, ::5] = _FAR
+        assert np.array_equal(_percentile_rows(d.copy(), 10), np.percentile(d, 10, axis=1))
+        assert np.array_equal(_percentile_rows(d.copy(), 50), np.median(d, axis=1))
+
+
+def test_region_gaps_exact_within_reach():
+    from scipy.spatial.distance import cdist
+
+    from supportmap.multiview.region_table import _Clouds
+
+    rng = np.random.default_rng(5)
+    pts = rng.uniform(0, 0.5, size=(400, 3))
+    clouds = _Clouds([({1: pts}, {1: np.stack([pts.min(axis=0), pts.max(axis=0)])})])
+    q = rng.uniform(-0.2, 0.7, size=(200, 3))
+    truth = cdist(q, pts).min(axis=1)
+    got = clouds.gaps((0, 1), q, 0.05)
+    near = truth < 0.05
+    assert near.sum() > 20 and (~near).sum() > 20
+    assert np.array_equal(got[near], truth[near]) and np.isinf(got[~near]).all()
+    assert clouds.within(np.array([[0.6, 0.6, 0.6], [0.7, 0.7, 0.7]]), 0.05) == set()
+    assert clouds.within(np.array([[0.52, 0.1, 0.1], [0.6, 0.2, 0.2]]), 0.05) == {(0, 1)}
+
+
+def test_helper_thread_gives_the_same_table(seq):
+    truth = [v.labels for v in seq.views]
+    local = [permute_labels(t, seed=90 + i)[0] for i, t in enumerate(truth)]
+    one = build_region_table(seq.views, local, circular=True, workers=1)
+    two = build_region_table(seq.views, local, circular=True, workers=2)
+    assert one.n_global >= 8
+    assert np.array_equal(one.table, two.table) and one.aliases == two.aliases and one.log == two.log
