@@ -66,16 +66,19 @@ def boundary_distance(a: Region, b: Region, *, quantile: float = 0.25, k: int = 
     """
     if b.id not in a.boundary_length and a.id not in b.boundary_length:
         return None
-    d = []
-    for r, o in ((a, b), (b, a)):
-        key = ("side", o.id, quantile, k, max_points)  # one side's value serves a-b and b-a alike
-        if key not in r.extra:
-            border, band = r.border.get(o.id), o.band.get(r.id)
-            r.extra[key] = None if border is None or band is None or len(border) == 0 or len(band) < 3 else \
-                float(sorted_quantile(np.sort(_side_distance(border, band, k, max_points)), quantile))
-        if r.extra[key] is not None:
-            d.append(r.extra[key])
+    d = [x for x in (_side(a, b, quantile, k, max_points), _side(b, a, quantile, k, max_points)) if x is not None]
     return float(np.mean(d)) if d else None
+
+
+def _side(r: Region, o: Region, quantile: float, k: int, max_points: int) -> float | None:
+    """One side of d_perp: r's border points with o against the planes of o's band (cached: it serves
+    the pairs r-o and o-r alike); None when that side has no points."""
+    key = ("side", o.id, quantile, k, max_points)
+    if key not in r.extra:
+        border, band = r.border.get(o.id), o.band.get(r.id)
+        r.extra[key] = None if border is None or band is None or len(border) == 0 or len(band) < 3 else \
+            float(sorted_quantile(np.sort(_side_distance(border, band, k, max_points)), quantile))
+    return r.extra[key]
 
 
 def depth_boundary(a: Region, b: Region, *, beta1: float = -150.0, beta2: float = 4.5,
@@ -128,18 +131,35 @@ def _hull_box(r: Region) -> tuple[np.ndarray, np.ndarray] | None:
     return r.extra["hull_box"]
 
 
+def _containment_candidates(a: Region, b: Region, max_points: int) -> tuple[np.ndarray | None, int]:
+    """a's thinned points that may lie in b's 3D hull (those in the box of its hull points; None: no hull
+    possible) and the number of thinned points; cached."""
+    key = ("cnt_near", b.id, max_points)
+    if key not in a.extra:
+        near, n = None, 0
+        box = _hull_box(b)
+        if len(a.points) and box is not None and not _boxes_apart(a, b, 3):
+            # only a's points within the box of b's hull points can be inside the hull
+            pts = a.points[:: max(1, len(a.points) // max_points)]
+            near, n = pts[np.all((pts >= box[0]) & (pts <= box[1]), axis=1)], len(pts)
+        a.extra[key] = (near, n)
+    return a.extra[key]
+
+
+def containment_bound(a: Region, b: Region, *, max_points: int = 500) -> float:
+    """An upper bound of ``containment(a, b)`` that needs no hull: the share of a's points in its box."""
+    near, n = _containment_candidates(a, b, max_points)
+    return len(near) / n if near is not None and n else 0.0
+
+
 def containment(a: Region, b: Region, *, max_points: int = 500) -> float:
     """f_cnt (eq. 2.4): fraction of a's points inside the 3D convex hull of b (on <= max_points of a)."""
     key = ("cnt", b.id, max_points)
     if key not in a.extra:
         a.extra[key] = 0.0
-        box = _hull_box(b)
-        if len(a.points) and box is not None and not _boxes_apart(a, b, 3):
-            # only a's points within the box of b's hull points can be inside the hull: none, no hull needed
-            pts = a.points[:: max(1, len(a.points) // max_points)]
-            near = pts[np.all((pts >= box[0]) & (pts <= box[1]), axis=1)]
-            if len(near) and b.hull is not None:
-                a.extra[key] = float(np.count_nonzero(_inside_hull(b.hull.equations, near))) / len(pts)
+        near, n = _containment_candidates(a, b, max_points)
+        if near is not None and len(near) and b.hull is not None:  # none near: no hull needed
+            a.extra[key] = float(np.count_nonzero(_inside_hull(b.hull.equations, near))) / n
     return a.extra[key]
 
 
@@ -213,9 +233,46 @@ def horizontal_overlap(a: Region, b: Region, *, max_points: int = 500) -> float:
     return a.extra[key]
 
 
+def overlap_bound(a: Region, b: Region, *, max_points: int = 500) -> float:
+    """An upper bound of ``horizontal_overlap(a, b)`` that needs no hull: the share of the same points of a
+    in the horizontal bounding box of b's points (which holds b's footprint hull)."""
+    if _boxes_apart(a, b, 2):
+        return 0.0
+    box = _aabb(b)
+    pts = a.points[:: max(1, len(a.points) // max_points), :2]
+    inside = (pts[:, 0] >= box[0] - 1e-6) & (pts[:, 0] <= box[3] + 1e-6) & (pts[:, 1] >= box[1] - 1e-6) \
+        & (pts[:, 1] <= box[4] + 1e-6)
+    return float(np.count_nonzero(inside)) / len(pts) if len(pts) else 0.0
+
+
 def height_difference(a: Region, b: Region) -> float:
     """Centroid height of a minus that of b (metres)."""
     return float(a.centroid[2] - b.centroid[2])
+
+
+def _gap_candidates(a: Region, b: Region, reach: float, max_points: int) -> np.ndarray | None:
+    """b's thinned points within ``reach`` of a's box (a superset of those next to a point of a), or None
+    when b is nowhere near a horizontally; cached."""
+    key = ("gap_near", b.id, reach, max_points)
+    if key not in a.extra:
+        pts = None
+        if not _boxes_apart(a, b, 2, pad=reach):
+            pts = b.points[:: max(1, len(b.points) // max_points)]
+            box = _aabb(a)  # only b's points within reach of a's box can be within reach of a point of a
+            pts = pts[(pts[:, 0] >= box[0] - reach) & (pts[:, 0] <= box[3] + reach)
+                      & (pts[:, 1] >= box[1] - reach) & (pts[:, 1] <= box[4] + reach)]
+        a.extra[key] = pts
+    return a.extra[key]
+
+
+def vertical_gap_bounds(a: Region, b: Region, *, reach: float = 0.03, max_points: int = 600) -> tuple[float, float]:
+    """Lower and upper bound of ``vertical_gap(a, b)`` without the nearest-neighbour search."""
+    pts = _gap_candidates(a, b, reach, max_points)
+    if pts is None or len(pts) < 3:  # fewer than 3 near points: b's z_max
+        return a.z_min - b.z_max, a.z_min - b.z_max
+    z = pts[:, 2]  # the 95th percentile of some of these heights capped at the body top, or z_max
+    tops = (b.z_max, min(float(z.min()), b.body_top), min(float(z.max()), b.body_top))
+    return a.z_min - max(tops), a.z_min - min(tops)
 
 
 def vertical_gap(a: Region, b: Region, *, reach: float = 0.03, max_points: int = 600) -> float:
@@ -226,16 +283,13 @@ def vertical_gap(a: Region, b: Region, *, reach: float = 0.03, max_points: int =
     key = ("gap", b.id, reach)
     if key in a.extra:
         return a.extra[key]
-    if _boxes_apart(a, b, 2, pad=reach):
+    pts = _gap_candidates(a, b, reach, max_points)
+    if pts is None:
         top = b.z_max  # b nowhere near a horizontally
     else:
         tree = a.extra.get("kd_xy")
         if tree is None:
             tree = a.extra["kd_xy"] = cKDTree(a.points[:, :2], balanced_tree=False, compact_nodes=False)
-        pts = b.points[:: max(1, len(b.points) // max_points)]
-        box = _aabb(a)  # only b's points within reach of a's box can be within reach of a point of a
-        pts = pts[(pts[:, 0] >= box[0] - reach) & (pts[:, 0] <= box[3] + reach)
-                  & (pts[:, 1] >= box[1] - reach) & (pts[:, 1] <= box[4] + reach)]
         dist, _ = tree.query(pts[:, :2], k=1, distance_upper_bound=reach)
         near = pts[np.isfinite(dist), 2]
         top = min(float(sorted_percentile(np.sort(near), 95.0)), b.body_top) if len(near) >= 3 else b.z_max
@@ -278,3 +332,78 @@ def pair_features(regions: dict[int, Region], a: int, b: int, *, beta1: float = 
     f[9] = horizontal_overlap(ra, rb)
     f[10] = horizontal_overlap(rb, ra)
     return f
+
+
+# ---------------------------------------------------------------- cheap bounds of the pair features
+
+def _region_table(regions: dict[int, Region], ids: list[int]) -> dict[str, np.ndarray]:
+    """Per-region scalars the pair bounds need, one row per id of ``ids`` (FLOOR rows are unused)."""
+    rs = [regions.get(i) or next(iter(regions.values())) for i in ids]
+    box = np.array([_aabb(r) for r in rs])
+    return {"centroid": np.array([r.centroid for r in rs]), "radius": np.array([r.radius for r in rs]),
+            "z_min": np.array([r.z_min for r in rs]), "z_max": np.array([r.z_max for r in rs]),
+            "normal_z": np.array([abs(r.normal[2]) for r in rs]), "box": box,
+            "stable": np.array([i != FLOOR and is_stable(r) for i, r in zip(ids, rs)])}
+
+
+def pair_bounds(regions: dict[int, Region], pairs: list[tuple[int, int]], *, beta1: float = -150.0,
+                beta2: float = 4.5, reach: float = 0.03) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper bounds of ``pair_features`` for every (a, b) pair, from per-region scalars only.
+
+    Features that are cheap (proximity, heights, sizes, normals, boundary ratios, f_stab) are
+    exact, and so is every feature of a far pair (fp > FAR, not touching) and of the unseen
+    floor; the costly ones (f_depth, f_cnt, vertical gap, overlaps) get an interval that
+    ``pair_features`` provably falls in (0 exactly where bounding boxes do not meet).
+    beta1, beta2: f_depth's logistic (eq. 2.2): with beta1 <= 0, d_perp >= 0 caps f_depth at
+    1 / (1 + exp(-beta2)).
+    reach: vertical_gap's horizontal reach.
+    """
+    n = len(pairs)
+    lo, hi = np.zeros((n, len(PAIR_FEATURES))), np.zeros((n, len(PAIR_FEATURES)))
+    if n == 0:
+        return lo, hi
+    pa = np.array([p[0] for p in pairs])
+    pb = np.array([p[1] for p in pairs])
+    ids = sorted(set(pa.tolist()) | set(pb.tolist()))
+    t = _region_table(regions, ids)
+    ia, ib = np.searchsorted(ids, pa), np.searchsorted(ids, pb)
+    real = pb != FLOOR
+    ca, cb = t["centroid"][ia], t["centroid"][ib]
+    fp = np.linalg.norm(ca - cb, axis=1) / np.maximum(t["radius"][ia] + t["radius"][ib], 1e-9)
+    touching = np.array([b != FLOOR and (b in regions[a].boundary_length or a in regions[b].boundary_length)
+                         for a, b in pairs])
+    f = lo  # the exact features first, then copied into hi
+    f[:, 0] = np.minimum(fp, 10.0)
+    f[:, 2] = [boundary_ratio(regions[a], regions[b]) if tc else 0.0 for (a, b), tc in zip(pairs, touching)]
+    f[:, 3] = [boundary_ratio(regions[b], regions[a]) if tc else 0.0 for (a, b), tc in zip(pairs, touching)]
+    f[:, 7] = ca[:, 2] - cb[:, 2]
+    f[:, 11] = t["z_min"][ia] - t["z_min"][ib]
+    f[:, 12] = t["z_max"][ia] - t["z_max"][ib]
+    f[:, 13] = np.linalg.norm(ca[:, :2] - cb[:, :2], axis=1)
+    f[:, 15] = np.log(np.maximum(t["radius"][ib], 1e-3) / np.maximum(t["radius"][ia], 1e-3))
+    f[:, 16] = t["normal_z"][ib]
+    f[:, 17] = t["normal_z"][ia]
+    f[:, 18] = touching
+    gap = t["z_min"][ia] - t["z_max"][ib]  # exact where b is nowhere near a horizontally
+    f[:, 8] = gap
+    hi[:] = f
+    near = real & ((fp <= FAR) | touching)
+    box_a, box_b = t["box"][ia], t["box"][ib]
+
+    def meet(dims: int, pad: float = 0.0) -> np.ndarray:  # _boxes_apart, negated, for all pairs at once
+        return np.all((box_a[:, :dims] - pad <= box_b[:, 3:3 + dims]) & (box_b[:, :dims] - pad <= box_a[:, 3:3 + dims]),
+                      axis=1)
+
+    meet3, meet2, reach2 = meet(3) & near, meet(2) & near, meet(2, reach) & near
+    sa, sb = t["stable"][ia], t["stable"][ib]  # f_stab, as relative_stability
+    lo[:, 6] = hi[:, 6] = np.where(near, np.where(sa & ~sb, -1, np.where(sb & ~sa, 1, 0)), 0)
+    hi[:, 1] = np.where(touching & near, 1.0 / (1.0 + np.exp(-beta2)) if beta1 <= 0 else 1.0, 0.0)
+    hi[:, 4] = hi[:, 5] = meet3
+    hi[:, 9] = hi[:, 10] = meet2
+    # b's top next to a: a height of b's points (box corners z), or b's z_max
+    lo[:, 8] = np.where(reach2, t["z_min"][ia] - np.maximum(t["z_max"][ib], box_b[:, 5]), gap)
+    hi[:, 8] = np.where(reach2, t["z_min"][ia] - np.minimum(t["z_max"][ib], box_b[:, 2]), gap)
+    for k in np.flatnonzero(~real):
+        lo[k] = hi[k] = pair_features(regions, pairs[k][0], FLOOR)
+    return lo, hi
+

@@ -15,7 +15,9 @@ from collections import deque
 import numpy as np
 
 from supportmap.datasets.types import StructureClass, SupportRelation, SupportType
-from supportmap.inference.features import FLOOR, PAIR_FEATURES, pair_features
+from supportmap.inference.features import (FAR, FLOOR, PAIR_FEATURES, containment, containment_bound,
+                                           horizontal_overlap, overlap_bound, pair_bounds, pair_features,
+                                           vertical_gap, vertical_gap_bounds)
 from supportmap.inference.regions import Region
 
 log = logging.getLogger(__name__)
@@ -43,6 +45,119 @@ def pair_probabilities(regions: dict[int, Region], pairs: list[tuple[int, int]],
     kw = {"beta1": float(model["beta1"]), "beta2": float(model["beta2"])} if "beta1" in model else {}
     x = np.stack([pair_features(regions, a, b, **kw) for a, b in pairs])
     return mlp_probabilities(model, x)
+
+
+def mlp_margins(model: dict, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Least amount by which the not-related logit beats each other class's logit (rows x other classes)
+    over every feature vector between ``lo`` and ``hi``; -inf when the model has no not-related class.
+
+    Interval arithmetic through the one hidden layer: each logistic unit lies between its values
+    at the extreme pre-activations, and each logit difference is taken at its worst corner of
+    that box of hidden values.
+    """
+    classes = model["classes"].astype(int).tolist()
+    if NOT_RELATED not in classes:
+        return np.full((len(lo), 3), -np.inf)
+    c = ((lo + hi) / 2 - model["mean"]) / model["scale"]
+    r = (hi - lo) / 2 / model["scale"]
+    pre_c, pre_r = c @ model["w1"] + model["b1"], r @ np.abs(model["w1"])
+    h_lo, h_hi = 1.0 / (1.0 + np.exp(-(pre_c - pre_r))), 1.0 / (1.0 + np.exp(-(pre_c + pre_r)))
+    h_c, h_r = (h_lo + h_hi) / 2, (h_hi - h_lo) / 2
+    k0 = classes.index(NOT_RELATED)
+    d = model["w2"][:, [k0]] - np.delete(model["w2"], k0, axis=1)  # hidden x (other classes)
+    return h_c @ d - h_r @ np.abs(d) + (model["b2"][k0] - np.delete(model["b2"], k0))
+
+
+def mlp_surely_unrelated(model: dict, lo: np.ndarray, hi: np.ndarray, *, margin: float = 1e-6) -> np.ndarray:
+    """Rows whose MLP output is "not related" for every feature vector between ``lo`` and ``hi``.
+
+    margin: the not-related logit must win by far more than rounding.
+    """
+    return (mlp_margins(model, lo, hi) > margin).all(axis=1) if len(lo) else np.zeros(0, bool)
+
+
+def _exact_overlaps(regions: dict[int, Region], a: int, b: int, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Set the horizontal overlaps of a near pair's bounds to their values."""
+    ra, rb = regions[a], regions[b]
+    lo[9] = hi[9] = horizontal_overlap(ra, rb)
+    lo[10] = hi[10] = horizontal_overlap(rb, ra)
+
+
+def _exact_containment(regions: dict[int, Region], a: int, b: int, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Set f_cnt (both ways) of a near pair's bounds to its values."""
+    ra, rb = regions[a], regions[b]
+    lo[4] = hi[4] = containment(ra, rb)
+    lo[5] = hi[5] = containment(rb, ra)
+
+
+def _box_bounds(regions: dict[int, Region], a: int, b: int, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Narrow a near pair's f_cnt, vertical gap and overlap bounds by box tests on the points (no hull, no tree)."""
+    ra, rb = regions[a], regions[b]
+    hi[4] = min(hi[4], containment_bound(ra, rb))
+    hi[5] = min(hi[5], containment_bound(rb, ra))
+    lo[8], hi[8] = vertical_gap_bounds(ra, rb)
+    hi[9] = min(hi[9], overlap_bound(ra, rb))
+    hi[10] = min(hi[10], overlap_bound(rb, ra))
+
+
+def _exact_gap(regions: dict[int, Region], a: int, b: int, lo: np.ndarray, hi: np.ndarray) -> None:
+    """Set the vertical gap of a near pair's bounds to its value."""
+    lo[8] = hi[8] = vertical_gap(regions[a], regions[b])
+
+
+# the costly features in the order they are computed for the pairs not decided yet (cheapest, most
+# decisive first: measured on the 12-view benchmark scene; box tests over all pairs at once were slower)
+STEPS = (_box_bounds, _exact_overlaps, _exact_containment, _exact_gap)
+
+
+def related_probabilities(regions: dict[int, Region], pairs: list[tuple[int, int]],
+                          model: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """MLP probabilities of the pairs that may be related, which rows those are, and a lower bound of
+    every row's not-related probability (its value on exact rows).
+
+    A pair whose feature bounds (features.pair_bounds, then box tests and the costly features but
+    f_depth, one group at a time, STEPS) already make the classifier say "not related" whatever the
+    remaining features are gets the row [1, 0, 0, 0]: its argmax is the one ``pair_probabilities``
+    gives. Outputs are those of the classifier on every feature; only the work differs.
+    """
+    n = len(pairs)
+    prob, exact = np.zeros((n, 4)), np.zeros(n, bool)
+    prob[:, NOT_RELATED] = 1.0
+    if n == 0:
+        return prob, exact, np.ones(0)
+    kw = {"beta1": float(model["beta1"]), "beta2": float(model["beta2"])} if "beta1" in model else {}
+    lo, hi = pair_bounds(regions, pairs, **kw)
+    todo = np.flatnonzero(~mlp_surely_unrelated(model, lo, hi))
+    for step in STEPS:  # f_depth, the costliest, is left to pair_probabilities
+        for k in todo:
+            if pairs[k][1] != FLOOR and (lo[k, 0] <= FAR or lo[k, 18]):  # a near pair: costly features open
+                step(regions, pairs[k][0], pairs[k][1], lo[k], hi[k])
+        todo = todo[~mlp_surely_unrelated(model, lo[todo], hi[todo])]
+    margins = mlp_margins(model, lo, hi)
+    p0_low = 1.0 / (1.0 + np.exp(-margins).sum(axis=1))
+    if len(todo):
+        prob[todo] = pair_probabilities(regions, [pairs[k] for k in todo], model)
+        exact[todo] = True
+        p0_low[todo] = prob[todo, NOT_RELATED]
+    return prob, exact, p0_low
+
+
+def most_probable_relation(regions: dict[int, Region], pairs: list[tuple[int, int]], model: dict,
+                           prob: np.ndarray, exact: np.ndarray, p0_low: np.ndarray, *,
+                           margin: float = 1e-9) -> int:
+    """Row of the pair least likely to be unrelated, as ``argmax(1 - p_not_related)`` over all pairs.
+
+    Rows not computed yet (``exact`` False) are computed when their bound ``p0_low`` leaves them
+    a chance (within ``margin``) to win; ``prob`` and ``exact`` are filled in place.
+    """
+    best = (1.0 - prob[exact, NOT_RELATED]).max() if exact.any() else -np.inf
+    need = np.flatnonzero(~exact & (1.0 - p0_low >= best - margin))
+    if best <= margin:  # a near-zero winner could tie with rows left at p = 1: compute them all
+        need = np.flatnonzero(~exact)
+    if len(need):
+        prob[need] = pair_probabilities(regions, [pairs[k] for k in need], model)
+        exact[need] = True
+    return int((1.0 - prob[:, NOT_RELATED]).argmax())
 
 
 def train_support_mlp(x: np.ndarray, y: np.ndarray, *, seed: int = 0, hidden: int | None = None,
@@ -101,6 +216,7 @@ def hierarchical_support(regions: dict[int, Region], classes: dict[int, Structur
         others = [o for o in graspable if o != s and o not in banned]
         if not others:
             continue
+        # every feature, no bounds: few pairs per call and features cached across calls, so bounds cost more
         prob = pair_probabilities(regions, [(o, s) for o in others], model)
         calls += len(others)
         for o, p in zip(others, prob):
@@ -123,28 +239,33 @@ def pairwise_support(regions: dict[int, Region], classes: dict[int, StructureCla
     region is explained (as in Silberman et al.); structure and furniture stand on the floor.
     """
     floor = floor_region(classes, regions)
-    relations: list[SupportRelation] = []
-    calls = 0
+    props: list[tuple[int, list[int]]] = []  # (prop, its candidate supporters) in region order
     for i in sorted(regions):
         c = classes.get(i, StructureClass.PROP)
-        if c == StructureClass.FLOOR:
-            continue
-        if c != StructureClass.PROP:
-            relations.append(SupportRelation(i, floor, SupportType.BELOW))
-            continue
-        cands = [j for j in sorted(regions) if j != i]
-        if floor == FLOOR:
-            cands.append(FLOOR)
-        prob = pair_probabilities(regions, [(i, j) for j in cands], model)
-        calls += len(cands)
+        if c == StructureClass.PROP:
+            props.append((i, [j for j in sorted(regions) if j != i] + ([FLOOR] if floor == FLOOR else [])))
+    # every prop's candidates in one batch (rows are independent), then each prop's share
+    pairs_all = [(i, j) for i, cands in props for j in cands]
+    prob_all, exact_all, p0_all = related_probabilities(regions, pairs_all, model)
+    calls, start, done = len(pairs_all), 0, {}
+    for i, cands in props:
+        rows = slice(start, start + len(cands))
+        start += len(cands)
+        prob = prob_all[rows]
         found = [(j, int(p.argmax())) for j, p in zip(cands, prob) if p.argmax() != NOT_RELATED]
         if not found and cands:
-            k = int((1.0 - prob[:, NOT_RELATED]).argmax())
+            k = most_probable_relation(regions, pairs_all[rows], model, prob, exact_all[rows], p0_all[rows])
             found = [(cands[k], 1 + int(prob[k, 1:].argmax()))]
         # strongest first, so the first relation of a region is its most likely supporter
         score = {j: 1.0 - prob[cands.index(j), NOT_RELATED] for j, _ in found}
-        for j, t in sorted(found, key=lambda jt: -score[jt[0]]):
-            relations.append(SupportRelation(i, j, SupportType(t)))
+        done[i] = [SupportRelation(i, j, SupportType(t)) for j, t in sorted(found, key=lambda jt: -score[jt[0]])]
+    relations: list[SupportRelation] = []
+    for i in sorted(regions):  # region order; structure and furniture stand on the floor
+        c = classes.get(i, StructureClass.PROP)
+        if c == StructureClass.PROP:
+            relations += done[i]
+        elif c != StructureClass.FLOOR:
+            relations.append(SupportRelation(i, floor, SupportType.BELOW))
     return relations, calls
 
 

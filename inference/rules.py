@@ -69,10 +69,8 @@ def _support_from_below(regions: dict[int, Region], classes: dict[int, Structure
             continue
         if F.proximity(a, b) > F.FAR and j != floor:
             continue
-        # footprints overlap either way: one view may see only the front face of the lower region
-        overlap = max(F.horizontal_overlap(a, b), F.horizontal_overlap(b, a))
-        resting = overlap >= overlap_min and abs(F.vertical_gap(a, b)) <= gap_tol
-        if resting or F.containment(a, b) >= cnt_min:
+        if _resting(a, b, overlap_min, gap_tol) or (
+                F.containment_bound(a, b) >= cnt_min and F.containment(a, b) >= cnt_min):
             cands.append(j)
     if not cands:
         # nothing visible below: the floor if i is at floor height, else the closest lower region
@@ -89,6 +87,17 @@ def _support_from_below(regions: dict[int, Region], classes: dict[int, Structure
     if best <= 0:
         return [min(close, key=lambda j: F.proximity(a, regions[j]))]
     return sorted((j for j in close if br[j] >= br_keep * best), key=lambda j: -br[j])
+
+
+def _resting(a: Region, b: Region, overlap_min: float, gap_tol: float) -> bool:
+    """horzSupport: the footprints overlap (either way: one view may see only the front face of the lower
+    region) and a's bottom is within gap_tol of b's top; the cheap gap and overlap bounds decide first when
+    they can."""
+    g_lo, g_hi = F.vertical_gap_bounds(a, b)
+    if g_lo > gap_tol or g_hi < -gap_tol or max(F.overlap_bound(a, b), F.overlap_bound(b, a)) < overlap_min:
+        return False
+    overlap = max(F.horizontal_overlap(a, b), F.horizontal_overlap(b, a))
+    return overlap >= overlap_min and abs(F.vertical_gap(a, b)) <= gap_tol
 
 
 def _sunk(a: Region, b: Region, sink_min: float, sink_overlap: float) -> bool:
@@ -130,9 +139,9 @@ def _support_from_side(regions: dict[int, Region], classes: dict[int, StructureC
         if i in below_of.get(j, []):  # discardRegionsSupported: j rests on i
             continue
         b = regions[j]
-        if F.depth_boundary(a, b, beta1=beta1, beta2=beta2) < depth_min:
+        # chooseStableRegions (i unstable, j stable) or a lean, tested before the costlier f_depth contact
+        if not (F.relative_stability(a, b) == 1 or (classes.get(j) == StructureClass.PROP and _leans_on(a, b, *lean))):
             continue
-        if F.relative_stability(a, b) == 1 or (  # chooseStableRegions: i unstable, j stable
-                classes.get(j) == StructureClass.PROP and _leans_on(a, b, *lean)):
+        if F.depth_boundary(a, b, beta1=beta1, beta2=beta2) >= depth_min:
             out.append(j)
     return out

@@ -245,3 +245,50 @@ def test_boundary_distance_is_symmetric_and_lazy_points_match_pixels():
     for r in regions.values():
         r.extra.clear()
     assert F.boundary_distance(b, a) == d_ab  # one value per pair, whichever side asks
+
+
+# ---------------------------------------------------------------- cheap bounds of the pair features
+
+@pytest.fixture(scope="module")
+def scene_regions(circular_scene) -> dict:
+    """Regions of the first view of the generated circular scene (ground-truth labels)."""
+    from supportmap.datasets.native import read_sequence
+
+    view = read_sequence(circular_scene).views[0]
+    return compute_regions(view, view.labels)
+
+
+def test_pair_bounds_hold_the_features_of_every_pair(scene_regions):
+    regions = scene_regions
+    pairs = [(a, b) for a in sorted(regions) for b in sorted(regions) + [F.FLOOR] if a != b]
+    lo, hi = F.pair_bounds(regions, pairs, beta1=-100.0, beta2=4.0)
+    x = np.stack([F.pair_features(regions, a, b, beta1=-100.0, beta2=4.0) for a, b in pairs])
+    assert np.all(lo <= x) and np.all(x <= hi)
+    exact = np.flatnonzero((hi - lo).max(axis=1) == 0)
+    assert 0 < len(exact) < len(pairs)  # far pairs and the unseen floor are exact, near ones are not
+    assert np.array_equal(lo[exact], x[exact])
+    # the costly features of near pairs are open, the cheap ones (f_p, heights, f_br, f_stab) exact
+    cheap = [F.PAIR_FEATURES.index(n) for n in ("proximity", "boundary_ratio_ab", "relative_stability",
+                                               "height_difference", "touching")]
+    assert np.array_equal(lo[:, cheap], x[:, cheap]) and np.array_equal(hi[:, cheap], x[:, cheap])
+
+
+def test_box_bounds_of_containment_overlap_and_vertical_gap(scene_regions):
+    regions = scene_regions
+    closer = 0
+    for a in regions.values():
+        for b in regions.values():
+            if a.id == b.id:
+                continue
+            assert F.containment(a, b) <= F.containment_bound(a, b)
+            assert F.horizontal_overlap(a, b) <= F.overlap_bound(a, b)
+            g_lo, g_hi = F.vertical_gap_bounds(a, b)
+            assert g_lo <= F.vertical_gap(a, b) <= g_hi
+            closer += g_hi - g_lo < 0.05
+    assert closer > 0  # the bounds are tight for some pairs, or they would save nothing
+    # a box resting on another: contained nowhere, gap within the bounds around zero
+    view = render_boxes([FLOOR_BOX, (4, (0.0, 0.3, 0.1), (0.1, 0.1, 0.1)), (3, (0.0, 0.3, 0.25), (0.06, 0.06, 0.05))])
+    r = compute_regions(view, view.labels)
+    assert F.containment_bound(r[3], r[4]) < 0.2
+    g_lo, g_hi = F.vertical_gap_bounds(r[3], r[4])
+    assert g_lo <= 0.015 and g_hi >= -0.015

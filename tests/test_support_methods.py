@@ -179,3 +179,78 @@ def test_rules_leaning_slab_detected_only_toward_what_it_leans_on():
     upright = _slab_region(4, _face(0.0))
     flat = _slab_region(5, _face(np.pi / 2 - 0.05))  # a plate lying (almost) flat: support from below
     assert not _leans_on(upright, box, *lean) and not _leans_on(flat, box, *lean)
+
+
+# ---------------------------------------------------------------- pruning pairs by feature bounds
+
+def _tiny_model() -> dict:
+    """A 1-input, 1-hidden-unit MLP: the hidden unit is sigmoid(x), logit(below) - logit(none) = 4 h - 2."""
+    from supportmap.inference.features import PAIR_FEATURES
+
+    n = len(PAIR_FEATURES)
+    w1 = np.zeros((n, 1))
+    w1[0, 0] = 1.0
+    return {"w1": w1, "b1": np.zeros(1), "w2": np.array([[0.0, 4.0, 0.0, 0.0]]), "b2": np.array([0.0, -2.0, -9, -9]),
+            "mean": np.zeros(n), "scale": np.ones(n), "classes": np.arange(4)}
+
+
+def test_mlp_interval_bound_on_a_tiny_model():
+    from supportmap.inference.hierarchical import mlp_margins, mlp_probabilities, mlp_surely_unrelated
+
+    m = _tiny_model()
+    n = m["w1"].shape[0]
+    lo, hi = np.zeros((3, n)), np.zeros((3, n))
+    lo[:, 0], hi[:, 0] = [-3.0, -3.0, 1.0], [-1.0, 1.0, 2.0]  # h < 1/2 on the first row only
+    assert mlp_surely_unrelated(m, lo, hi).tolist() == [True, False, False]
+    # the margin is exact at the worst corner: 2 - 4 sigmoid(-1)
+    assert mlp_margins(m, lo, hi)[0, 0] == pytest.approx(2 - 4 / (1 + np.exp(1.0)))
+    # sampled feature vectors inside a proven box all come out "not related"
+    x = np.zeros((50, n))
+    x[:, 0] = np.linspace(-3.0, -1.0, 50)
+    assert (mlp_probabilities(m, x).argmax(axis=1) == 0).all()
+
+
+def _pairwise_reference(regions, classes, model):
+    """The classifier over all pairs with every feature computed (no pruning)."""
+    from supportmap.inference.features import FLOOR
+    from supportmap.inference.hierarchical import floor_region, pair_probabilities
+
+    floor = floor_region(classes, regions)
+    out = []
+    for i in sorted(regions):
+        c = classes.get(i, StructureClass.PROP)
+        if c == StructureClass.FLOOR:
+            continue
+        if c != StructureClass.PROP:
+            out.append(SupportRelation(i, floor, SupportType.BELOW))
+            continue
+        cands = [j for j in sorted(regions) if j != i] + ([FLOOR] if floor == FLOOR else [])
+        prob = pair_probabilities(regions, [(i, j) for j in cands], model)
+        found = [(j, int(p.argmax())) for j, p in zip(cands, prob) if p.argmax() != 0]
+        if not found:
+            k = int((1.0 - prob[:, 0]).argmax())
+            found = [(cands[k], 1 + int(prob[k, 1:].argmax()))]
+        score = {j: 1.0 - prob[cands.index(j), 0] for j, _ in found}
+        out += [SupportRelation(i, j, SupportType(t)) for j, t in sorted(found, key=lambda jt: -score[jt[0]])]
+    return out
+
+
+def test_pruned_pairs_are_unrelated_and_results_unchanged(circular_scene):
+    from supportmap.inference.hierarchical import pair_probabilities, pairwise_support, related_probabilities
+    from supportmap.inference.structure import classify_structure
+
+    model = load_model("support_mlp")
+    seq = read_sequence(circular_scene)
+    pruned = 0
+    for view in seq.views[:2]:
+        regions = compute_regions(view, view.labels)
+        classes = classify_structure(regions)
+        pairs = [(a, b) for a in sorted(regions) for b in sorted(regions) if a != b]
+        prob, exact, p0_low = related_probabilities(regions, pairs, model)
+        full = pair_probabilities(regions, pairs, model)
+        assert np.array_equal(prob.argmax(axis=1), full.argmax(axis=1))
+        assert np.allclose(prob[exact], full[exact], atol=1e-12)
+        assert np.all(p0_low <= full[:, 0] + 1e-12)
+        pruned += int((~exact).sum())
+        assert pairwise_support(regions, classes, model)[0] == _pairwise_reference(regions, classes, model)
+    assert pruned > 0

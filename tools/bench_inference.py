@@ -2,6 +2,8 @@
 
     .venv/bin/python tools/bench_inference.py --data DIR [--models inference/models]
         [--methods rules,hierarchical,map] [--limit N] [--out FILE.json] [--seg-cache DIR] [--calls]
+    .venv/bin/python tools/bench_inference.py --speed /tmp/bench_pipeline/scene_v12_s7 \
+        [--methods hierarchical,rules] [--regions segment|labels] [--repeat 3]
 
 Accuracy in the Silberman sense on both region sets (supportmap.evaluation.metrics): ground-truth
 triplets are mapped to the regions (identity on ground-truth regions, IoU > 0.25 on segmented
@@ -9,6 +11,11 @@ ones), floor regions become supporter 0 with a ``[floor, 0, 0]`` row, and each r
 (most likely) predicted relation is scored: right (type-agnostic) when its supporter is one of
 the region's true supporters, right (type-aware) when the type matches too. The trivial
 baseline puts every prop on the largest predicted furniture region and the rest on the floor.
+--speed SCENE times ``infer_view_support`` (regions, structure classes, support) over every view of
+one scene as the pipeline calls it (gravity from the scene's poses; segmented labels computed once
+with the default settings and not timed, or the ground-truth labels renumbered per view): CPU
+seconds (time.process_time, single thread) and wall seconds of the fastest of --repeat runs.
+
 Per-view time is CPU time (time.process_time) of segmentation + region features + structure classes +
 inference on the segmented view; the stage medians split it (segmentation, regions = compute_regions,
 classes = classify_structure, inference per method).
@@ -68,9 +75,44 @@ def view_scores(regions, classes, relations, gt: np.ndarray) -> M.SupportCounts:
     return M.evaluate_support_predictions(gt, pred)
 
 
+def speed(scene: Path, methods: list[str], regions: str, repeat: int) -> dict:
+    """CPU and wall seconds of infer_view_support over all views of ``scene`` (fastest of ``repeat`` runs)."""
+    import dataclasses
+
+    from supportmap.config import Config
+    from supportmap.inference.support import infer_view_support
+    from supportmap.pipeline import local_labels
+
+    seg = Config().segmentation
+    seq = read_sequence(scene)
+    items = []
+    for k, view in enumerate(seq.views):
+        up = None if view.pose is None else view.pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+        bare = dataclasses.replace(view, labels=None)
+        labels = local_labels(view.labels, 0, k, seg.min_region_pixels) if regions == "labels" else \
+            segment_view(bare, up=up, **{**seg.segment_kwargs(), "seed": 0})
+        items.append((bare, labels, up))
+    out = {"scene": str(scene), "views": len(items), "regions": regions}
+    for m in methods:
+        infer_view_support(*items[0][:2], method=m, up=items[0][2])  # models loaded outside the timing
+        runs = []
+        for _ in range(repeat):
+            c, w = time.process_time(), time.perf_counter()
+            n = sum(len(infer_view_support(v, lab, method=m, up=up).relations) for v, lab, up in items)
+            runs.append((time.process_time() - c, time.perf_counter() - w))
+        out[m] = {"cpu_s": min(r[0] for r in runs), "wall_s": min(r[1] for r in runs), "relations": n}
+        print(f"{m}: {len(items)} views ({regions} regions), CPU {out[m]['cpu_s']:.3f} s, "
+              f"wall {out[m]['wall_s']:.3f} s (fastest of {repeat}); {n} relations")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--data", type=Path, default=None)
+    ap.add_argument("--speed", type=Path, default=None, metavar="SCENE",
+                    help="time infer_view_support over the views of this scene instead (see above)")
+    ap.add_argument("--regions", choices=("segment", "labels"), default="segment", help="with --speed")
+    ap.add_argument("--repeat", type=int, default=3, help="with --speed")
     ap.add_argument("--models", type=Path, default=None, help="folder with structure.npz and support_mlp.npz")
     ap.add_argument("--methods", default="rules,hierarchical,map")
     ap.add_argument("--limit", type=int, default=None)
@@ -79,6 +121,13 @@ def main() -> None:
     ap.add_argument("--calls", action="store_true",
                     help="also count hierarchical classifier calls from every prop as target (GT regions)")
     args = ap.parse_args()
+    if args.speed is not None:
+        res = speed(args.speed, args.methods.split(","), args.regions, args.repeat)
+        if args.out:
+            args.out.write_text(json.dumps(res, indent=1) + "\n")
+        return
+    if args.data is None:
+        ap.error("--data DIR (or --speed SCENE) is required")
     smodel = load_model("structure", args.models / "structure.npz" if args.models else None)
     mmodel = load_model("support_mlp", args.models / "support_mlp.npz" if args.models else None)
     methods = args.methods.split(",")
