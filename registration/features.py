@@ -78,14 +78,24 @@ def match_features(a: ViewFeatures, b: ViewFeatures, ratio: float = 0.75) -> np.
     """Mx2 index pairs (into a, into b) passing Lowe's ratio test, one match per keypoint of b."""
     if len(a.descriptors) < 2 or len(b.descriptors) < 2:
         return np.zeros((0, 2), dtype=int)
-    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=2)
-    pairs = np.array([(m.queryIdx, m.trainIdx, m.distance, n.distance) for m, n in (mn for mn in knn if len(mn) == 2)], dtype=np.float64)
+    # brute-force L2 nearest two (as OpenCV's BFMatcher) by one matrix product: |x - y|^2 = |x|^2 + |y|^2 - 2 x.y,
+    # where |x|^2 is the same along a row and is added only to the two chosen entries
+    da, db = a.descriptors, b.descriptors
+    s = np.einsum("ij,ij->i", db, db)[None, :] - 2.0 * (da @ db.T)
+    rows = np.arange(len(da))
+    first = s.argmin(axis=1)
+    best = s[rows, first]
+    s[rows, first] = np.inf
+    second = s.argmin(axis=1)
+    norm_a = np.einsum("ij,ij->i", da, da)
+    dist1 = np.sqrt(np.maximum(best + norm_a, 0.0))
+    dist2 = np.sqrt(np.maximum(s[rows, second] + norm_a, 0.0))
+    keep = dist1 < ratio * dist2
+    pairs = np.column_stack([rows[keep], first[keep], dist1[keep]])
     if len(pairs) == 0:
         return np.zeros((0, 2), dtype=int)
-    keep = pairs[:, 2] < ratio * pairs[:, 3]
-    pairs = pairs[keep]
     # keep the best match per target keypoint (many-to-one matches are ambiguous)
     order = np.argsort(pairs[:, 2])
-    _, first = np.unique(pairs[order, 1], return_index=True)
-    pairs = pairs[order[first]]
+    _, first_of = np.unique(pairs[order, 1], return_index=True)
+    pairs = pairs[order[first_of]]
     return pairs[:, :2].astype(int)

@@ -130,11 +130,12 @@ def overlap_fraction(view: View, points: np.ndarray, margin: float = 0.03) -> fl
 def register_pair_from_poses(i: int, j: int, ci: o3d.geometry.PointCloud, cj: o3d.geometry.PointCloud,
                              init: np.ndarray, view_i: View | None = None, voxel_size: float = 0.01,
                              min_fitness: float = 0.2, colored_icp: bool = False, max_violation: float = 0.15,
-                             icp_stages: tuple[float, ...] = (1.5,), icp_backend: str = "open3d") -> PairReport:
+                             icp_stages: tuple[float, ...] = (1.5,), icp_backend: str = "open3d",
+                             icp_iterations: int = 30) -> PairReport:
     """An extra pose-graph edge between overlapping views: ICP started from the current pose estimate."""
     report = PairReport(i, j, method="overlap-icp")
     return _finish(report, ci, cj, init, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages, view_i,
-                   max_violation)
+                   max_violation, icp_iterations)
 
 
 def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
@@ -144,7 +145,8 @@ def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
     result = None
     t = init
     # 4 voxels then 1.5 voxels: the SIFT start is within a few centimetres (Kinect noise ~1 cm);
-    # 30 iterations per stage: 15 raised the 40-frame 7-Scenes ATE from 3.5 to 4.1 cm
+    # 30 iterations per stage: 15 raised the 40-frame 7-Scenes ATE from 3.5 to 4.1 cm, 10 in the coarse
+    # stage alone to 6.1 cm; running the coarse stage on a 1500-point source raised it from 3.0 to 3.3 cm
     for dist in np.asarray(stages) * voxel_size:
         crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations)
         if colored:
@@ -157,11 +159,27 @@ def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
     return result
 
 
+def information_from_correspondences(target: o3d.geometry.PointCloud, correspondences: np.ndarray) -> np.ndarray:
+    """6x6 information matrix of an aligned pair from its (source, target) correspondences.
+
+    The same matrix as Open3D's ``get_information_matrix_from_point_clouds`` at the ICP's final
+    correspondence distance (sum of G^T G, G = [-[p]x | I] at each target point p), without its
+    second nearest-neighbour search.
+    """
+    p = np.asarray(target.points)[correspondences[:, 1]] if len(correspondences) else np.zeros((0, 3))
+    x, y, z = p.T
+    o, one = np.zeros(len(p)), np.ones(len(p))
+    g = np.concatenate([np.column_stack([o, z, -y, one, o, o]), np.column_stack([-z, o, x, o, one, o]),
+                        np.column_stack([y, -x, o, o, o, one])])
+    return g.T @ g
+
+
 def _finish(report: PairReport, ci: o3d.geometry.PointCloud, cj: o3d.geometry.PointCloud, init: np.ndarray,
             voxel_size: float, colored: bool, min_fitness: float, icp_backend: str,
             icp_stages: tuple[float, ...] = (4.0, 1.5), view_i: View | None = None,
-            max_violation: float = 0.15) -> PairReport:
+            max_violation: float = 0.15, icp_iterations: int = 30) -> PairReport:
     """ICP-refine ``init`` (view j into view i), fill fitness, RMSE and information, decide failure."""
+    info = None
     if icp_backend == "kiss-icp":
         from supportmap.registration.kiss import kiss_refine
 
@@ -169,12 +187,15 @@ def _finish(report: PairReport, ci: o3d.geometry.PointCloud, cj: o3d.geometry.Po
         ev = reg.evaluate_registration(cj, ci, 1.5 * voxel_size, t)
         fitness, rmse = ev.fitness, ev.inlier_rmse
     else:
-        res = refine_icp(cj, ci, init, voxel_size, colored, stages=icp_stages)
+        res = refine_icp(cj, ci, init, voxel_size, colored, icp_iterations, icp_stages)
         t, fitness, rmse = np.asarray(res.transformation), res.fitness, res.inlier_rmse
+        if np.isclose(icp_stages[-1], 1.5):  # the last stage's correspondences are those of the information
+            info = information_from_correspondences(ci, np.asarray(res.correspondence_set))
     report.transform = t
     report.fitness = float(fitness)
     report.rmse = float(rmse)
-    report.information = reg.get_information_matrix_from_point_clouds(cj, ci, 1.5 * voxel_size, t)
+    report.information = (reg.get_information_matrix_from_point_clouds(cj, ci, 1.5 * voxel_size, t)
+                          if info is None else info)
     violation = 0.0
     if view_i is not None:
         pts = np.asarray(cj.points) @ t[:3, :3].T + t[:3, 3]
@@ -204,7 +225,8 @@ def register_pair(i: int, j: int, fi: ViewFeatures, fj: ViewFeatures, ci: o3d.ge
                   ransac_iterations: int = 1000, ransac_threshold: float = 0.02, min_inliers: int = 10,
                   min_fitness: float = 0.2, colored_icp: bool = False, seed: int = 0,
                   icp_backend: str = "open3d", icp_stages: tuple[float, ...] = (4.0, 1.5),
-                  view_i: View | None = None, max_violation: float = 0.15, ransac_models: int = 3) -> PairReport:
+                  view_i: View | None = None, max_violation: float = 0.15, ransac_models: int = 3,
+                  icp_iterations: int = 30) -> PairReport:
     """SIFT matches lifted to 3D, RANSAC over Kabsch fits, then ICP: view j registered into view i.
 
     Up to ``ransac_models`` consensus sets are found by sequential RANSAC (a repeated texture
@@ -231,7 +253,7 @@ def register_pair(i: int, j: int, fi: ViewFeatures, fj: ViewFeatures, ci: o3d.ge
     t0, mask = models[0]
     report.inliers = int(mask.sum())
     return _finish(report, ci, cj, t0, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages, view_i,
-                   max_violation)
+                   max_violation, icp_iterations)
 
 
 def fpfh(cloud: o3d.geometry.PointCloud, voxel_size: float) -> reg.Feature:

@@ -55,6 +55,12 @@ def _map(fn, items: list, workers: int) -> list:
         return list(pool.map(fn, items))
 
 
+def _timed(fn, *args):
+    """``(fn(*args), seconds it took)``."""
+    t = time.perf_counter()
+    return fn(*args), time.perf_counter() - t
+
+
 def candidate_pairs(n: int, circular: bool, extra_edges: int = 1) -> list[tuple[int, int]]:
     """Adjacent pairs, pairs up to ``extra_edges`` further apart, and the loop closure last -> first."""
     pairs = [(i, i + 1) for i in range(n - 1)]
@@ -123,7 +129,8 @@ def bridge_candidates(feats: list[ViewFeatures], comps: list[set[int]], ratio_te
 
 def _pose_graph(views: list[View], pairs: list[PairReport], clouds: list, sources: list, *, voxel_size: float,
                 min_fitness: float, colored_icp: bool, max_violation: float, icp_stages: tuple[float, ...],
-                icp_backend: str, overlap_edges: int, min_overlap: float, workers: int) -> list[np.ndarray | None]:
+                icp_backend: str, overlap_edges: int, min_overlap: float, workers: int,
+                overlap_iterations: int = 20) -> list[np.ndarray | None]:
     """Raw poses of the largest connected set of views (others None), with extra overlap edges added to ``pairs``."""
     n = len(views)
     main = connected_views(n, pairs)[0]
@@ -139,7 +146,8 @@ def _pose_graph(views: list[View], pairs: list[PairReport], clouds: list, source
         extra = _map(lambda ab: register_pair_from_poses(
             ab[0], ab[1], clouds[ab[0]], sources[ab[1]], np.linalg.inv(opt[ab[0]]) @ opt[ab[1]],
             view_i=views[ab[0]], voxel_size=voxel_size, min_fitness=min_fitness, colored_icp=colored_icp,
-            max_violation=max_violation, icp_stages=icp_stages[-1:], icp_backend=icp_backend), todo, workers)
+            max_violation=max_violation, icp_stages=icp_stages[-1:], icp_backend=icp_backend,
+            icp_iterations=overlap_iterations), todo, workers)
         extra = [p for p in extra if not p.failed]
         if extra:
             pairs += extra
@@ -150,7 +158,7 @@ def _pose_graph(views: list[View], pairs: list[PairReport], clouds: list, source
 
 
 def _colour_check(views: list[View], pairs: list[PairReport], factor: float, known: dict | None = None,
-                  prior_median: float | None = None) -> dict[tuple[int, int], float | None]:
+                  prior_median: float | None = None, workers: int = 1) -> dict[tuple[int, int], float | None]:
     """Colour agreement of the successful ``pairs``; outliers against the median (with ``known``) fail in place.
 
     ``prior_median``, when given, is the level judged against instead of the median of the scores
@@ -158,7 +166,9 @@ def _colour_check(views: list[View], pairs: list[PairReport], factor: float, kno
     """
     if factor <= 0:
         return {}
-    scores = {(p.i, p.j): pair_colour_agreement(views[p.i], views[p.j], p.transform) for p in pairs if not p.failed}
+    good = [p for p in pairs if not p.failed]
+    scores = {(p.i, p.j): sc for p, sc in zip(good, _map(
+        lambda p: pair_colour_agreement(views[p.i], views[p.j], p.transform), good, workers))}
     pool = [v for v in {**(known or {}), **scores}.values() if v is not None]
     if len(pool) < 3 and prior_median is None:
         return scores
@@ -202,13 +212,16 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                       gravity_voxel_size: float = 0.04, overlap_bridges: bool = True,
                       colour_factor: float = 4.0, check_intrinsics: bool = True, workers: int = 2,
                       ransac_models: int = 3, photometric: bool = False, wide_angle_deg: float = 60.0,
-                      seed: int = 0) -> RegistrationResult:
+                      icp_iterations: int = 30, overlap_iterations: int = 20, seed: int = 0) -> RegistrationResult:
     """Register ``views`` into one frame: poses from view 0 (or the first registered view), then +z up.
 
     Defaults follow RegistrationConfig (supportmap/config.py), where each threshold's source is noted.
     Checks against faulty input: ``overlap_bridges`` links views apart by SIFT overlap whatever their
     file order; ``colour_factor`` fails pairs whose aligned colours disagree (a wrong alignment or a
     view of another scene; 0 = off); ``check_intrinsics`` warns when another fx or fy fits better.
+    ``icp_iterations``: per ICP stage of a pair; ``overlap_iterations``: of the one fine stage of an extra
+    overlap edge, which starts from the optimised poses (7-Scenes ATE, 40 frames: 2.97 cm at 30, 2.96 at 20,
+    3.05 at 15, 3.11 at 10 iterations).
     """
     if backend not in BACKENDS:
         raise ConfigError(f"unknown registration backend {backend!r} (choose one of {', '.join(BACKENDS)})")
@@ -241,7 +254,7 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
         kw = dict(voxel_size=voxel_size, ratio_test=ratio_test, ransac_iterations=ransac_iterations,
                   ransac_threshold=ransac_threshold, min_inliers=min_inliers, min_fitness=min_fitness,
                   colored_icp=colored_icp, seed=seed, icp_backend=icp_backend, icp_stages=icp_stages,
-                  max_violation=max_violation, ransac_models=ransac_models)
+                  max_violation=max_violation, ransac_models=ransac_models, icp_iterations=icp_iterations)
 
         def pair(i: int, j: int, **over) -> PairReport:
             return register_pair(i, j, feats[i], feats[j], clouds[i], sources[j], view_i=views[i], **{**kw, **over})
@@ -265,7 +278,7 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                 pairs.append(pair(p.i, k))
                 done.add((p.i, k))
         # a pair whose aligned colours disagree (a wrong alignment, or a view of another scene) is failed
-        scores = _colour_check(views, pairs, colour_factor)
+        scores = _colour_check(views, pairs, colour_factor, workers=workers)
         # views still apart (not in capture order, a gap): pairs chosen by overlap instead of file order
         for _ in range(3 if overlap_bridges else 0):
             comps = connected_views(n, pairs)
@@ -304,12 +317,19 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                     p.transform, p.method = tr, p.method + "-photometric"
             seconds["photometric"] = time.perf_counter() - t
 
-        # 4. pose graph on the largest connected set of views
+        # 4. pose graph on the largest connected set of views; meanwhile, on a thread of its own, the
+        # intrinsics check (it reads only the SIFT matches of the pairs registered so far)
+        intrinsics = None
+        if check_intrinsics:
+            background = ThreadPoolExecutor(1)
+            intrinsics = background.submit(_timed, _intrinsics_warnings, feats, list(pairs), ratio_test,
+                                           ransac_threshold, seed)
+            background.shutdown(wait=False)
         t = time.perf_counter()
         raw = _pose_graph(views, pairs, clouds, sources, voxel_size=voxel_size, min_fitness=min_fitness,
                           colored_icp=colored_icp, max_violation=max_violation, icp_stages=icp_stages,
                           icp_backend=icp_backend, overlap_edges=overlap_edges, min_overlap=min_overlap,
-                          workers=workers)
+                          workers=workers, overlap_iterations=overlap_iterations)
         adjacent = [p for p in pairs if p.j == p.i + 1 or (circular and (p.i, p.j) == (n - 1, 0))]
         lost_adjacent = sum(p.failed for p in adjacent)
         sparse = lost_adjacent * 2 >= len(adjacent) >= 3
@@ -333,10 +353,9 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                 warnings.append(f"view {views[k].name or k} does not match the views it aligns to (their colours "
                                 "disagree): a view of another scene? It is left out")
         seconds["pose_graph"] = time.perf_counter() - t
-        if check_intrinsics:
-            t = time.perf_counter()
-            warnings += _intrinsics_warnings(feats, pairs, ratio_test, ransac_threshold, seed)
-            seconds["intrinsics"] = time.perf_counter() - t
+        if intrinsics is not None:
+            found, seconds["intrinsics"] = intrinsics.result()
+            warnings += found
         if colmap_fallback and any(p is None for p in raw):
             from supportmap.registration.colmap import colmap_fill
 

@@ -239,3 +239,61 @@ def test_metrics_known_answers():
     assert np.isclose(rpe(shifted, gt, statistic="mean")[1], 2 * 0.08 / 7, rtol=0.05)
     assert ate_rmse([None] + est[1:], gt) < 1e-9  # lost views are skipped
 
+
+
+# ---------------------------------------------------------------- checks
+
+def _bent_features(scale_x: float, seed: int = 5):
+    """Two views' matched SIFT points related by a rigid motion, x of both lifted with fx off by 1 / ``scale_x``."""
+    from supportmap.registration.features import ViewFeatures
+    from supportmap.registration.pairwise import PairReport
+
+    rng = np.random.default_rng(seed)
+    pts = np.column_stack([rng.uniform(-0.8, 0.8, 300), rng.uniform(-0.6, 0.6, 300), rng.uniform(1.0, 2.5, 300)])
+    T = rigid([0.25, 0.3, -0.2], [0.25, 0.02, 0.05])
+    other = (pts - T[:3, 3]) @ T[:3, :3]  # the same points in the second camera
+    desc = rng.normal(size=(300, 128)).astype(np.float32)
+    feats = [ViewFeatures(np.zeros((300, 2)), p * [scale_x, 1.0, 1.0], desc) for p in (pts, other)]
+    return feats, [PairReport(0, 1, matches=300, failed=False)]
+
+
+def test_focal_scale_fit_finds_a_wrong_fx_and_skips_the_scan_when_intrinsics_fit(monkeypatch):
+    import supportmap.registration.consistency as consistency
+
+    calls = []
+    real = consistency.ransac_rigid
+    monkeypatch.setattr(consistency, "ransac_rigid", lambda *a, **k: calls.append(1) or real(*a, **k))
+    feats, pairs = _bent_features(1 / 1.3)  # camera.json's fx 1.3 times the true one
+    fit = consistency.focal_scale_fit(feats, pairs, ransac_threshold=0.01, max_pairs=2)
+    assert fit["fx"][0] == 0.77 and fit["fx"][1] > 1.25 * fit["fx"][2], fit
+    scanned = len(calls)
+    calls.clear()
+    feats, pairs = _bent_features(1.0)
+    fit = consistency.focal_scale_fit(feats, pairs, ransac_threshold=0.01, max_pairs=2)
+    assert fit["fx"][0] == 1.0 and fit["fy"][0] == 1.0
+    # correct intrinsics: only s = 1 and its two neighbours are tried, for fx and for fy
+    assert len(calls) == 6 and scanned == 9 + 3, (len(calls), scanned)
+
+
+def test_twelve_kitchen_frames_with_overlap_edges_within_2cm_ate(kitchen):
+    res = register_sequence(kitchen.views, False, check_intrinsics=False)
+    gt = [v.pose for v in kitchen.views]
+    assert res.failed_views == []
+    extra = [p for p in res.pairs if p.method == "overlap-icp"]
+    assert len(extra) >= 10 and not any(p.failed for p in extra)  # measured 16 edges
+    assert all(abs(p.j - p.i) >= 2 for p in extra)
+    assert ate_rmse(res.poses, gt) < 0.021  # measured 1.89 cm (20 overlap ICP iterations; 1.88 at 30)
+
+
+def test_information_from_icp_correspondences_equals_open3d(kitchen):
+    import open3d as o3d
+
+    from supportmap.registration.pairwise import icp_source, information_from_correspondences, refine_icp
+
+    a, b = kitchen.views[0], kitchen.views[1]
+    ca, cb = view_cloud(a, 0.01, 4, 2.5), icp_source(view_cloud(b, 0.01, 4, 2.5), 5000)
+    res = refine_icp(cb, ca, np.linalg.inv(a.pose) @ b.pose, 0.01)
+    ref = o3d.pipelines.registration.get_information_matrix_from_point_clouds(cb, ca, 0.015, res.transformation)
+    mine = information_from_correspondences(ca, np.asarray(res.correspondence_set))
+    assert ref[5, 5] > 1000  # correspondences counted on the diagonal
+    np.testing.assert_allclose(mine, ref, rtol=1e-9, atol=1e-6)

@@ -6,6 +6,7 @@ Runs on the first 12 and all 40 7-Scenes kitchen frames, the TUM fr1/xyz pair,
 (all threads) are given beside them, as wall time is inflated on a shared machine.
 
     .venv/bin/python tools/bench_registration.py [--frames 12,40] [--colmap] [--synthetic 5] [--scenes /tmp/D20]
+    .venv/bin/python tools/bench_registration.py --frames 12 --quick     # supportmap's default only, 3 runs
 """
 
 from __future__ import annotations
@@ -99,7 +100,7 @@ def timed(fn, *a, **kw):
     return out, (time.perf_counter() - t, time.process_time() - c)
 
 
-def bench_kitchen(n: int, colmap: bool) -> None:
+def bench_kitchen(n: int, colmap: bool, quick: bool = False) -> None:
     from supportmap.datasets.loaders.sevenscenes import load_sevenscenes
 
     views = load_sevenscenes(DATA / "sevenscenes-kitchen", max_views=n).views
@@ -109,6 +110,12 @@ def bench_kitchen(n: int, colmap: bool) -> None:
     print("| method | ATE cm | RPE deg / cm | seconds | CPU seconds | lost views |\n|---|---|---|---|---|---|")
     ours, s_ours = timed(register_sequence, views, False)
     print(row("supportmap sift-icp (default)", ours.poses, gt, s_ours))
+    if quick:
+        for _ in range(2):
+            again, s = timed(register_sequence, views, False)
+            print(row("supportmap sift-icp (default), again", again.poses, gt, s))
+        print("\nsift-icp stages (wall s): " + ", ".join(f"{k} {v:.2f}" for k, v in ours.seconds.items()))
+        return
     photo, s = timed(register_sequence, views, False, photometric=True)
     print(row("supportmap sift-icp + photometric", photo.poses, gt, s))
     kiss, s = timed(register_sequence, views, False, "kiss-icp")
@@ -195,11 +202,13 @@ def main() -> None:
     ap.add_argument("--colmap", action="store_true", help="also run the pycolmap backend (slow)")
     ap.add_argument("--synthetic", type=int, default=0, help="number of generated 10-view scenes")
     ap.add_argument("--scenes", type=Path, default=None, help="a folder of native scenes: per-scene ATE")
+    ap.add_argument("--quick", action="store_true", help="7-Scenes: supportmap's default only (3 runs), no TUM")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     for n in (int(x) for x in args.frames.split(",") if x):
-        bench_kitchen(n, args.colmap)
-    bench_tum()
+        bench_kitchen(n, args.colmap, args.quick)
+    if not args.quick:
+        bench_tum()
     if args.synthetic:
         bench_synthetic(args.synthetic)
     if args.scenes is not None:
