@@ -279,7 +279,7 @@ def test_float32_agreement_bounds_match_the_float64_test():
 
 
 def test_percentile_rows_equal_numpy():
-    from supportmap.multiview.region_table import _FAR, _percentile_rows
+    from supportmap.multiview.reappear import _FAR, _percentile_rows
 
     rng = np.random.default_rng(4)
     for n in (1, 2, 3, 10, 11, 12, 57, 300):
@@ -292,7 +292,7 @@ def test_percentile_rows_equal_numpy():
 def test_region_gaps_exact_within_reach():
     from scipy.spatial.distance import cdist
 
-    from supportmap.multiview.region_table import _Clouds
+    from supportmap.multiview.reappear import _Clouds
 
     rng = np.random.default_rng(5)
     pts = rng.uniform(0, 0.5, size=(400, 3))

@@ -145,7 +145,7 @@ def test_train_merge_model_is_deterministic(stack3):
 
 
 def test_relabel_sequential_first_appearance():
-    from supportmap.inference.segmentation import relabel_sequential
+    from supportmap.inference.fill import relabel_sequential
 
     seg = np.array([[0, 5, 5], [3, 0, 7], [5, 3, 9]], np.int32)
     assert relabel_sequential(seg).tolist() == [[0, 1, 1], [2, 0, 3], [1, 2, 4]]
@@ -154,7 +154,8 @@ def test_relabel_sequential_first_appearance():
 
 
 def test_grid_edges_and_normals_on_a_depth_step():
-    from supportmap.inference.segmentation import color_edges, crease_edges, grid_normals
+    from supportmap.inference.oversegment import color_edges, crease_edges
+    from supportmap.inference.pixel_grid import grid_normals
 
     h, w, f = 40, 60, 100.0
     depth = np.where(np.arange(w) < 30, 1.0, 1.4).astype(np.float32)[None].repeat(h, 0)  # step at column 30
@@ -209,7 +210,7 @@ def _scipy_fill(seg, valid):
 
 
 def test_fill_nearest_reproduces_the_exact_feature_transform():
-    from supportmap.inference.segmentation import fill_nearest
+    from supportmap.inference.fill import fill_nearest
 
     rng = np.random.default_rng(7)
     for trial in range(200):  # small label counts on a grid: many equally near pixels of different labels
