@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from supportmap.inference.regions import Region, sorted_percentile, sorted_quantile
+from supportmap.inference.regions import Region, prefetch_pair_points, sorted_percentile, sorted_quantile
 
 FLOOR = 0
 
@@ -35,24 +35,107 @@ def boundary_ratio(a: Region, b: Region) -> float:
 
 def _side_distance(border: np.ndarray, band: np.ndarray, k: int, max_points: int) -> np.ndarray:
     """Distance of each border point of one region to the plane fitted to the other region's band
-    points nearest to it (one local plane per border point, batched SVD)."""
-    if len(border) > max_points:
-        border = border[np.linspace(0, len(border) - 1, max_points).astype(np.int64)]
+    points nearest to it (one local plane per border point, batched eigen decomposition)."""
+    border = _thin(border, max_points)
     k = min(k, len(band))
     _, idx = cKDTree(band, balanced_tree=False, compact_nodes=False).query(border, k=k)  # faster build
-    nb = band[idx.reshape(len(border), k)]
+    return _local_plane_distance(border, band[idx.reshape(len(border), k)])
+
+
+def _thin(border: np.ndarray, max_points: int) -> np.ndarray:
+    """At most ``max_points`` of the border points, evenly spaced."""
+    if len(border) > max_points:
+        border = border[np.linspace(0, len(border) - 1, max_points).astype(np.int64)]
+    return border
+
+
+def _local_plane_distance(border: np.ndarray, nb: np.ndarray) -> np.ndarray:
+    """Distance of each border point to the plane of its neighbours ``nb`` (n x k x 3), or to their centre
+    when they lie on a line. Rows are independent: stacking the points of many sides gives the same values."""
     centre = nb.mean(axis=1, keepdims=True)
     # plane of the neighbours: the scatter's eigenvector of the smallest eigenvalue (= the SVD's last
-    # right singular vector, singular values = sqrt(eigenvalues)); batched 3x3 eigh is the cheaper route
+    # right singular vector, singular values = sqrt(eigenvalues)), in closed form for all rows at once
     q = nb - centre
-    ev, vec = np.linalg.eigh(q.transpose(0, 2, 1) @ q)
-    normal = vec[:, :, 0]
+    ev, normal = _plane_eigen(q.transpose(0, 2, 1) @ q)
     s = np.sqrt(np.maximum(ev[:, ::-1], 0.0))
     dist = np.abs(((border - centre[:, 0]) * normal).sum(axis=1))
     # a line of neighbours fixes no plane: fall back to the point distance
     line = s[:, 1] < 0.05 * np.maximum(s[:, 0], 1e-12)
     dist[line] = np.linalg.norm(border[line] - centre[line, 0], axis=1)
     return dist
+
+
+def _plane_eigen(a: np.ndarray, *, min_gap: float = 1e-2) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (ascending) and the unit eigenvector of the smallest one of stacked symmetric 3x3
+    matrices ``a`` (n x 3 x 3), in closed form (trigonometric solution of the characteristic cubic,
+    eigenvector as the longest cross product of two rows of a - lambda_0 I).
+
+    min_gap: rows whose two smallest eigenvalues are closer than this share of the largest (an
+    ill-defined normal), or non-finite ones, go to np.linalg.eigh.
+    """
+    a00, a11, a22, a01, a02, a12 = a[:, 0, 0], a[:, 1, 1], a[:, 2, 2], a[:, 0, 1], a[:, 0, 2], a[:, 1, 2]
+    m = (a00 + a11 + a22) / 3
+    b00, b11, b22 = a00 - m, a11 - m, a22 - m
+    p = (b00 ** 2 + b11 ** 2 + b22 ** 2 + 2 * (a01 ** 2 + a02 ** 2 + a12 ** 2)) / 6
+    det = b00 * (b11 * b22 - a12 ** 2) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02)
+    sp = np.sqrt(p)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        phi = np.arccos(np.clip(det / 2 / sp ** 3, -1.0, 1.0)) / 3
+    e2 = m + 2 * sp * np.cos(phi)
+    e0 = m + 2 * sp * np.cos(phi + 2 * np.pi / 3)
+    ev = np.stack([e0, 3 * m - e2 - e0, e2], axis=1)
+    rows = a - e0[:, None, None] * np.eye(3)
+    c = np.stack([np.cross(rows[:, 0], rows[:, 1]), np.cross(rows[:, 0], rows[:, 2]),
+                  np.cross(rows[:, 1], rows[:, 2])], axis=1)
+    nrm = (c ** 2).sum(axis=2)
+    pick = nrm.argmax(axis=1)
+    at = np.arange(len(a))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        vec = c[at, pick] / np.sqrt(nrm[at, pick])[:, None]
+        bad = ~((ev[:, 1] - ev[:, 0]) >= min_gap * np.abs(ev[:, 2])) | ~np.isfinite(vec).all(axis=1)
+    if bad.any():
+        ev_b, vec_b = np.linalg.eigh(a[bad])
+        ev[bad], vec[bad] = ev_b, vec_b[:, :, 0]
+    return ev, vec
+
+
+def prepare_sides(pairs: list[tuple[Region, Region]], *, quantile: float = 0.25, k: int = 12,
+                  max_points: int = 200) -> None:
+    """Compute and cache both sides of d_perp (eq. 2.2) for many region pairs at once.
+
+    The nearest band points of every side come from one k-d tree over all bands, each side's
+    points lifted by its own offset along a fourth axis (0 within a side, so distances and
+    neighbours are those of the side's own tree); then one batched plane fit. Sides whose band
+    has fewer than k points go the one-side route. Same values as ``_side``, less overhead.
+    """
+    prefetch_pair_points([(m, j) for a, b in pairs for m, j in ((a.border, b.id), (b.border, a.id), (a.band, b.id),
+                                                                  (b.band, a.id))])
+    todo, seen = [], set()
+    for a, b in pairs:
+        for r, o in ((a, b), (b, a)):
+            key = ("side", o.id, quantile, k, max_points)
+            if key in r.extra or (id(r), o.id) in seen:
+                continue
+            seen.add((id(r), o.id))
+            border, band = r.border.get(o.id), o.band.get(r.id)
+            if border is None or band is None or len(border) == 0 or len(band) < 3:
+                r.extra[key] = None
+            elif len(band) < k:
+                _side(r, o, quantile, k, max_points)
+            else:
+                todo.append((r, key, _thin(border, max_points), band))
+    if not todo:
+        return
+    lift = 1e4  # metres along the fourth axis between sides: far beyond any scene
+    borders = np.concatenate([x[2] for x in todo])
+    bands = np.concatenate([x[3] for x in todo])
+    nb_side = np.repeat(np.arange(len(todo)) * lift, [len(x[2]) for x in todo])
+    nd_side = np.repeat(np.arange(len(todo)) * lift, [len(x[3]) for x in todo])
+    tree = cKDTree(np.column_stack([bands, nd_side]), balanced_tree=False, compact_nodes=False)
+    _, idx = tree.query(np.column_stack([borders, nb_side]), k=k)
+    dist = _local_plane_distance(borders, bands[idx])
+    for (r, key, border, _), d in zip(todo, np.split(dist, np.cumsum([len(x[2]) for x in todo])[:-1])):
+        r.extra[key] = float(sorted_quantile(np.sort(d), quantile))
 
 
 def boundary_distance(a: Region, b: Region, *, quantile: float = 0.25, k: int = 12,

@@ -16,7 +16,7 @@ import numpy as np
 
 from supportmap.datasets.types import StructureClass, SupportRelation, SupportType
 from supportmap.inference.features import (FAR, FLOOR, PAIR_FEATURES, containment, containment_bound,
-                                           horizontal_overlap, overlap_bound, pair_bounds, pair_features,
+                                           horizontal_overlap, overlap_bound, pair_bounds, pair_features, prepare_sides,
                                            vertical_gap, vertical_gap_bounds)
 from supportmap.inference.regions import Region
 
@@ -43,8 +43,14 @@ def pair_probabilities(regions: dict[int, Region], pairs: list[tuple[int, int]],
     if not pairs:
         return np.zeros((0, 4))
     kw = {"beta1": float(model["beta1"]), "beta2": float(model["beta2"])} if "beta1" in model else {}
+    prepare_sides([(regions[a], regions[b]) for a, b in pairs if b != FLOOR and _touching(regions, a, b)])
     x = np.stack([pair_features(regions, a, b, **kw) for a, b in pairs])
     return mlp_probabilities(model, x)
+
+
+def _touching(regions: dict[int, Region], a: int, b: int) -> bool:
+    """True when regions a and b share a boundary: the pairs whose f_depth needs d_perp."""
+    return b in regions[a].boundary_length or a in regions[b].boundary_length
 
 
 def mlp_margins(model: dict, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

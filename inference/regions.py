@@ -200,12 +200,12 @@ def compute_regions(view: View, labels: np.ndarray, up: np.ndarray | None = None
     row_mean = np.add.reduceat(rows_s, starts) / counts
     col_mean = np.add.reduceat(cols_s, starts) / counts
     # valid pixels of each region, evenly thinned to max_points, back-projected in one call
-    vsorted = valid[order]
-    nvalid = np.add.reduceat(vsorted.astype(np.int64), starts)
+    nvalid_all = np.bincount(flat_lab[valid & (flat_lab > 0)], minlength=int(ids[-1]) + 1 if len(ids) else 0)
+    nvalid = nvalid_all[ids]
     keep = np.flatnonzero(nvalid >= max(min_pixels, 1))
-    vpos = np.cumsum(vsorted) - 1  # rank of each valid sorted pixel among the valid ones
-    order_v = order[vsorted]
-    vstart = vpos[starts] + ~vsorted[starts]  # first valid rank of each region
+    order_v = order[valid[order]]
+    # first valid rank of each region: the valid pixels of the labels before it (label 0 and negatives first)
+    vstart = int(np.count_nonzero(valid & (flat_lab <= 0))) + np.concatenate([[0], np.cumsum(nvalid)[:-1]])
     sels = [order_v[vstart[k] + (np.arange(nvalid[k]) if nvalid[k] <= max_points else
                                  np.linspace(0, nvalid[k] - 1, max_points).astype(np.int64))] for k in keep]
     all_pts = world(np.concatenate(sels)) if sels else np.empty((0, 3))
@@ -323,12 +323,12 @@ class PairPoints(Mapping):
     """3D points of one region per neighbour (its border with it, or the band beside that border),
     back-projected on first access: single-view rules look at a few of the pairs only."""
 
-    def __init__(self, pixels: dict[int, np.ndarray], make):
-        self._pixels, self._make, self._points = pixels, make, {}
+    def __init__(self, pixels: dict[int, np.ndarray], select, world):
+        self._pixels, self._select, self._world, self._points = pixels, select, world, {}
 
     def __getitem__(self, j: int) -> np.ndarray:
         if j not in self._points:
-            self._points[j] = self._make(self._pixels[j])
+            self._points[j] = self._world(self._select(self._pixels[j]))
         return self._points[j]
 
     def __iter__(self):
@@ -336,6 +336,19 @@ class PairPoints(Mapping):
 
     def __len__(self) -> int:
         return len(self._pixels)
+
+
+def prefetch_pair_points(items: list[tuple[Mapping, int]]) -> None:
+    """Back-project the points of many (PairPoints, neighbour) entries in one call (same values as
+    on access, less overhead); other mappings and entries already at hand are left alone."""
+    todo = {(id(m), j): (m, j) for m, j in items if isinstance(m, PairPoints) and j in m._pixels and j not in m._points}
+    by_world: dict[int, list] = {}
+    for m, j in todo.values():
+        by_world.setdefault(id(m._world), []).append((m, j, m._select(m._pixels[j])))
+    for group in by_world.values():
+        pts = group[0][0]._world(np.concatenate([g[2] for g in group]))
+        for (m, j, _), p in zip(group, np.split(pts, np.cumsum([len(g[2]) for g in group])[:-1])):
+            m._points[j] = p
 
 
 def _contacts(labels: np.ndarray, world, valid: np.ndarray, boundary_px: int,
@@ -386,19 +399,20 @@ def _contacts(labels: np.ndarray, world, valid: np.ndarray, boundary_px: int,
         code = np.unique(code)
     pix_all, nbr = cand[code // base], code % base
     owner = own[code // base]
-    order = np.argsort(owner * base + nbr, kind="stable")
-    pix_all, nbr, owner = pix_all[order], nbr[order], owner[order]
     key = owner * base + nbr
+    top = base * base
+    order = np.argsort(key.astype(np.uint16) if top <= 65536 else key, kind="stable")  # 16-bit keys: radix sort
+    pix_all, nbr, owner, key = pix_all[order], nbr[order], owner[order], key[order]
     starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
     ends = np.append(starts[1:], len(key))
     kern_band = np.ones((2 * band_px + 1, 2 * band_px + 1), np.uint8)
     valid2d = valid.reshape(h, w)
 
-    def border_points(pix: np.ndarray) -> np.ndarray:
-        return world(pix[valid[pix]])
+    def border_pixels(pix: np.ndarray) -> np.ndarray:
+        return pix[valid[pix]]
 
-    def band_points(i: int, pix: np.ndarray) -> np.ndarray:
-        """Points of i within band_px of its border pixels ``pix`` with a neighbour (cropped dilation)."""
+    def band_pixels(i: int, pix: np.ndarray) -> np.ndarray:
+        """Valid pixels of i within band_px of its border pixels ``pix`` with a neighbour (cropped dilation)."""
         pr, pc = pix // w, pix % w
         r0, r1 = max(pr.min() - band_px, 0), min(pr.max() + band_px + 1, h)
         c0, c1 = max(pc.min() - band_px, 0), min(pc.max() + band_px + 1, w)
@@ -406,7 +420,7 @@ def _contacts(labels: np.ndarray, world, valid: np.ndarray, boundary_px: int,
         m[pr - r0, pc - c0] = 1
         m = cv2.dilate(m, kern_band).astype(bool) & (labels[r0:r1, c0:c1] == i) & valid2d[r0:r1, c0:c1]
         br, bc = np.nonzero(m)
-        return world((br + r0) * w + (bc + c0))
+        return (br + r0) * w + (bc + c0)
 
     per_region: dict[int, dict[int, np.ndarray]] = {}
     for s, e in zip(starts.tolist(), ends.tolist()):
@@ -414,8 +428,8 @@ def _contacts(labels: np.ndarray, world, valid: np.ndarray, boundary_px: int,
     for i, pixels in per_region.items():
         entry = out.setdefault(i, {"perimeter": 0})
         entry["length"] = {j: int(len(p)) for j, p in pixels.items()}
-        entry["border"] = PairPoints(pixels, border_points)
-        entry["band"] = PairPoints(pixels, partial(band_points, i))
+        entry["border"] = PairPoints(pixels, border_pixels, world)
+        entry["band"] = PairPoints(pixels, partial(band_pixels, i), world)
     return out
 
 

@@ -292,3 +292,73 @@ def test_box_bounds_of_containment_overlap_and_vertical_gap(scene_regions):
     assert F.containment_bound(r[3], r[4]) < 0.2
     g_lo, g_hi = F.vertical_gap_bounds(r[3], r[4])
     assert g_lo <= 0.015 and g_hi >= -0.015
+
+
+# ---------------------------------------------------------------- batched d_perp and closed-form plane fits
+
+def test_plane_eigen_matches_eigh_on_planes_lines_and_blobs():
+    rng = np.random.default_rng(5)
+    pts = rng.normal(size=(300, 12, 3))
+    pts[:100, :, 2] *= 1e-3  # near-planar patches: a well-defined normal
+    pts[100:200, :, 1:] *= 1e-4  # near-lines: two small eigenvalues close together (the eigh fallback)
+    q = pts - pts.mean(axis=1, keepdims=True)
+    scatter = q.transpose(0, 2, 1) @ q
+    ev, normal = F._plane_eigen(scatter)
+    ev_ref, vec_ref = np.linalg.eigh(scatter)
+    assert np.allclose(ev, ev_ref, rtol=0, atol=1e-10 * ev_ref[:, 2:].max())
+    assert np.all(np.diff(ev, axis=1) >= -1e-12)
+    assert np.allclose(np.linalg.norm(normal, axis=1), 1.0)
+    # the normal of a near-planar patch is its z axis, as eigh finds it
+    assert np.allclose(np.abs((normal[:100] * vec_ref[:100, :, 0]).sum(axis=1)), 1.0, atol=1e-12)
+    assert np.all(np.abs(normal[:100, 2]) > 0.99)
+    # an exactly degenerate (isotropic) scatter falls back to eigh and still gives a unit vector
+    ev_i, n_i = F._plane_eigen(np.eye(3)[None] * 2.0)
+    assert np.allclose(ev_i, 2.0) and np.isclose(np.linalg.norm(n_i), 1.0)
+
+
+def test_prepare_sides_gives_the_one_side_values(circular_scene):
+    from supportmap.datasets.native import read_sequence
+
+    view = read_sequence(circular_scene).views[0]
+    one, many = compute_regions(view, view.labels), compute_regions(view, view.labels)
+    pairs = sorted({(min(i, j), max(i, j)) for i in one for j in one[i].boundary_length if j in one})
+    assert len(pairs) > 3
+    F.prepare_sides([(many[i], many[j]) for i, j in pairs])
+    computed = 0
+    for i, j in pairs:
+        for r, o in ((i, j), (j, i)):
+            key = ("side", o, 0.25, 12, 200)
+            assert key in many[r].extra  # cached by the batch: boundary_distance does no further work
+            # border and band points fetched in one batch are those of the lazy access, bit for bit
+            assert np.array_equal(many[r].border[o], one[r].border[o])
+            assert np.array_equal(many[o].band[r], one[o].band[r])
+            want, got = F._side(one[r], one[o], 0.25, 12, 200), many[r].extra[key]
+            assert (want is None) == (got is None)
+            if want is not None:
+                computed += 1
+                assert got == pytest.approx(want, abs=1e-12)
+        assert F.boundary_distance(many[i], many[j]) == pytest.approx(F.boundary_distance(one[i], one[j]), abs=1e-12)
+    assert computed > 3
+
+
+def test_compute_regions_counts_valid_points_with_holes_and_negative_labels():
+    view = render_boxes([FLOOR_BOX, (4, (0.0, 0.3, 0.1), (0.1, 0.1, 0.1)), (3, (0.0, 0.3, 0.25), (0.06, 0.06, 0.05))])
+    labels = view.labels.astype(np.int32).copy()
+    depth = view.depth.copy()
+    depth[::3, ::2] = 0.0  # holes in every region
+    labels[-5:] = -1  # negative labels count as none (on floor pixels with depth)
+    view.depth[:] = depth
+    assert np.count_nonzero((labels < 0) & (depth > 0)) > 100
+    regions = compute_regions(view, labels, max_points=10**6)
+    for rid, r in regions.items():
+        mask = (labels == rid) & (depth > 0)
+        assert len(r.points) == int(mask.sum())
+        assert r.n_pixels == int((labels == rid).sum())
+        assert np.array_equal(r.pixels, np.flatnonzero(labels == rid))  # raster order within the region
+        # the points are exactly those valid pixels, back-projected through the pose
+        row, col = np.nonzero(mask)
+        z = depth[row, col].astype(float)
+        cam = np.stack([(col - view.intrinsics.cx) * z / view.intrinsics.fx,
+                        (row - view.intrinsics.cy) * z / view.intrinsics.fy, z], axis=1)
+        assert np.allclose(r.points, cam @ view.pose[:3, :3].T + view.pose[:3, 3], atol=1e-9)
+    assert set(regions) == {int(i) for i in np.unique(labels) if i > 0}
