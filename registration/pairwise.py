@@ -10,6 +10,7 @@ import open3d as o3d
 
 from supportmap.datasets.types import View
 from supportmap.registration.features import ViewFeatures, match_features
+from supportmap.registration.icp import IcpTarget, point_to_plane_icp
 from supportmap.registration.metrics import rotation_angle_deg
 from supportmap.registration.ransac import ransac_rigid_models
 
@@ -131,25 +132,36 @@ def register_pair_from_poses(i: int, j: int, ci: o3d.geometry.PointCloud, cj: o3
                              init: np.ndarray, view_i: View | None = None, voxel_size: float = 0.01,
                              min_fitness: float = 0.2, colored_icp: bool = False, max_violation: float = 0.15,
                              icp_stages: tuple[float, ...] = (1.5,), icp_backend: str = "open3d",
-                             icp_iterations: int = 30) -> PairReport:
+                             icp_iterations: int = 30, target_icp: IcpTarget | None = None,
+                             icp_tolerance: tuple[float, float] = (1e-6, 1e-6)) -> PairReport:
     """An extra pose-graph edge between overlapping views: ICP started from the current pose estimate."""
     report = PairReport(i, j, method="overlap-icp")
     return _finish(report, ci, cj, init, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages, view_i,
-                   max_violation, icp_iterations)
+                   max_violation, icp_iterations, target_icp, icp_tolerance)
 
 
 def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
                voxel_size: float = 0.01, colored: bool = False, iterations: int = 30,
-               stages: tuple[float, ...] = (4.0, 1.5)) -> reg.RegistrationResult:
-    """Coarse-to-fine point-to-plane (or coloured) ICP of source onto target from ``init``."""
+               stages: tuple[float, ...] = (4.0, 1.5), relative_fitness: float = 1e-6,
+               relative_rmse: float = 1e-6, target_icp: IcpTarget | None = None):
+    """Coarse-to-fine point-to-plane (or coloured) ICP of source onto target from ``init``.
+
+    With ``target_icp`` (the target's cached KD-tree, ``icp.icp_target``) point-to-plane ICP runs in
+    ``icp.point_to_plane_icp`` (same steps as Open3D's, no KD-tree rebuilt per call, stops when it stops
+    moving); otherwise Open3D's. ``relative_fitness`` / ``relative_rmse``: Open3D's stopping test.
+    """
     result = None
     t = init
     # 4 voxels then 1.5 voxels: the SIFT start is within a few centimetres (Kinect noise ~1 cm);
     # 30 iterations per stage: 15 raised the 40-frame 7-Scenes ATE from 3.5 to 4.1 cm, 10 in the coarse
     # stage alone to 6.1 cm; running the coarse stage on a 1500-point source raised it from 3.0 to 3.3 cm
     for dist in np.asarray(stages) * voxel_size:
-        crit = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iterations)
-        if colored:
+        crit = reg.ICPConvergenceCriteria(relative_fitness=relative_fitness, relative_rmse=relative_rmse,
+                                          max_iteration=iterations)
+        if target_icp is not None and not colored:
+            result = point_to_plane_icp(np.asarray(source.points), target_icp, dist, t, iterations,
+                                        relative_fitness=relative_fitness, relative_rmse=relative_rmse)
+        elif colored:
             result = reg.registration_colored_icp(source, target, dist, t,
                                                   reg.TransformationEstimationForColoredICP(), crit)
         else:
@@ -177,8 +189,13 @@ def information_from_correspondences(target: o3d.geometry.PointCloud, correspond
 def _finish(report: PairReport, ci: o3d.geometry.PointCloud, cj: o3d.geometry.PointCloud, init: np.ndarray,
             voxel_size: float, colored: bool, min_fitness: float, icp_backend: str,
             icp_stages: tuple[float, ...] = (4.0, 1.5), view_i: View | None = None,
-            max_violation: float = 0.15, icp_iterations: int = 30) -> PairReport:
-    """ICP-refine ``init`` (view j into view i), fill fitness, RMSE and information, decide failure."""
+            max_violation: float = 0.15, icp_iterations: int = 30, target_icp: IcpTarget | None = None,
+            icp_tolerance: tuple[float, float] = (1e-6, 1e-6)) -> PairReport:
+    """ICP-refine ``init`` (view j into view i), fill fitness, RMSE and information, decide failure.
+
+    ``target_icp``: view i's cached ICP target (``icp.icp_target``); ``icp_tolerance``: ICP's
+    (relative_fitness, relative_rmse) stopping test.
+    """
     info = None
     if icp_backend == "kiss-icp":
         from supportmap.registration.kiss import kiss_refine
@@ -187,7 +204,8 @@ def _finish(report: PairReport, ci: o3d.geometry.PointCloud, cj: o3d.geometry.Po
         ev = reg.evaluate_registration(cj, ci, 1.5 * voxel_size, t)
         fitness, rmse = ev.fitness, ev.inlier_rmse
     else:
-        res = refine_icp(cj, ci, init, voxel_size, colored, icp_iterations, icp_stages)
+        res = refine_icp(cj, ci, init, voxel_size, colored, icp_iterations, icp_stages, *icp_tolerance,
+                         target_icp=target_icp)
         t, fitness, rmse = np.asarray(res.transformation), res.fitness, res.inlier_rmse
         if np.isclose(icp_stages[-1], 1.5):  # the last stage's correspondences are those of the information
             info = information_from_correspondences(ci, np.asarray(res.correspondence_set))
@@ -226,7 +244,8 @@ def register_pair(i: int, j: int, fi: ViewFeatures, fj: ViewFeatures, ci: o3d.ge
                   min_fitness: float = 0.2, colored_icp: bool = False, seed: int = 0,
                   icp_backend: str = "open3d", icp_stages: tuple[float, ...] = (4.0, 1.5),
                   view_i: View | None = None, max_violation: float = 0.15, ransac_models: int = 3,
-                  icp_iterations: int = 30) -> PairReport:
+                  icp_iterations: int = 30, target_icp: IcpTarget | None = None,
+                  icp_tolerance: tuple[float, float] = (1e-6, 1e-6)) -> PairReport:
     """SIFT matches lifted to 3D, RANSAC over Kabsch fits, then ICP: view j registered into view i.
 
     Up to ``ransac_models`` consensus sets are found by sequential RANSAC (a repeated texture
@@ -253,7 +272,7 @@ def register_pair(i: int, j: int, fi: ViewFeatures, fj: ViewFeatures, ci: o3d.ge
     t0, mask = models[0]
     report.inliers = int(mask.sum())
     return _finish(report, ci, cj, t0, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages, view_i,
-                   max_violation, icp_iterations)
+                   max_violation, icp_iterations, target_icp, icp_tolerance)
 
 
 def fpfh(cloud: o3d.geometry.PointCloud, voxel_size: float) -> reg.Feature:

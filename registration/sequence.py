@@ -15,6 +15,7 @@ from supportmap.registration.consistency import colour_outliers, focal_scale_fit
 from supportmap.registration.features import ViewFeatures, extract_all, match_features
 from supportmap.registration.fusion import fuse_map
 from supportmap.registration.gravity import estimate_gravity
+from supportmap.registration.icp import icp_target
 from supportmap.registration.metrics import rotation_angle_deg
 from supportmap.registration.pairwise import (PairReport, icp_source, overlap_fraction, register_pair,
                                               photometric_refine, register_pair_from_poses, register_pair_global,
@@ -130,7 +131,8 @@ def bridge_candidates(feats: list[ViewFeatures], comps: list[set[int]], ratio_te
 def _pose_graph(views: list[View], pairs: list[PairReport], clouds: list, sources: list, *, voxel_size: float,
                 min_fitness: float, colored_icp: bool, max_violation: float, icp_stages: tuple[float, ...],
                 icp_backend: str, overlap_edges: int, min_overlap: float, workers: int,
-                overlap_iterations: int = 20) -> list[np.ndarray | None]:
+                overlap_iterations: int = 20, targets: list | None = None,
+                icp_tolerance: tuple[float, float] = (1e-6, 1e-6)) -> list[np.ndarray | None]:
     """Raw poses of the largest connected set of views (others None), with extra overlap edges added to ``pairs``."""
     n = len(views)
     main = connected_views(n, pairs)[0]
@@ -147,7 +149,8 @@ def _pose_graph(views: list[View], pairs: list[PairReport], clouds: list, source
             ab[0], ab[1], clouds[ab[0]], sources[ab[1]], np.linalg.inv(opt[ab[0]]) @ opt[ab[1]],
             view_i=views[ab[0]], voxel_size=voxel_size, min_fitness=min_fitness, colored_icp=colored_icp,
             max_violation=max_violation, icp_stages=icp_stages[-1:], icp_backend=icp_backend,
-            icp_iterations=overlap_iterations), todo, workers)
+            icp_iterations=overlap_iterations, target_icp=None if targets is None else targets[ab[0]],
+            icp_tolerance=icp_tolerance), todo, workers)
         extra = [p for p in extra if not p.failed]
         if extra:
             pairs += extra
@@ -212,7 +215,8 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                       gravity_voxel_size: float = 0.04, overlap_bridges: bool = True,
                       colour_factor: float = 4.0, check_intrinsics: bool = True, workers: int = 2,
                       ransac_models: int = 3, photometric: bool = False, wide_angle_deg: float = 60.0,
-                      icp_iterations: int = 30, overlap_iterations: int = 20, seed: int = 0) -> RegistrationResult:
+                      icp_iterations: int = 30, overlap_iterations: int = 20, icp_solver: str = "scipy",
+                      icp_tolerance: tuple[float, float] = (1e-4, 1e-5), seed: int = 0) -> RegistrationResult:
     """Register ``views`` into one frame: poses from view 0 (or the first registered view), then +z up.
 
     Defaults follow RegistrationConfig (supportmap/config.py), where each threshold's source is noted.
@@ -221,10 +225,19 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
     view of another scene; 0 = off); ``check_intrinsics`` warns when another fx or fy fits better.
     ``icp_iterations``: per ICP stage of a pair; ``overlap_iterations``: of the one fine stage of an extra
     overlap edge, which starts from the optimised poses (7-Scenes ATE, 40 frames: 2.97 cm at 30, 2.96 at 20,
-    3.05 at 15, 3.11 at 10 iterations).
+    3.05 at 15, 3.11 at 10 iterations). ``icp_solver``: "scipy" runs point-to-plane ICP on one KD-tree
+    per view, built once (``icp.point_to_plane_icp``, the transforms of Open3D's within 0.01 mm), "open3d"
+    calls Open3D's ICP (a KD-tree per call); ``icp_tolerance``: (relative_fitness, relative_rmse), ICP's
+    stopping test on the change of fitness and inlier RMSE between iterations: 1e-4 (the inlier count
+    unchanged, sources have at most 5000 points) and 10 micrometres stop ICP once it has settled (7-Scenes,
+    single thread: ICP CPU -30 %, ATE 12 frames 1.89 -> 1.85 cm, 40 frames 2.96 -> 2.96 cm; 20 generated
+    scenes: median ATE 2.2 -> 2.8 mm; Open3D's 1e-6 almost never stops early and reproduces Open3D's ICP;
+    3e-4 gave 3.04 cm at 40 frames, 1e-3 in the coarse stage 6.0 cm).
     """
     if backend not in BACKENDS:
         raise ConfigError(f"unknown registration backend {backend!r} (choose one of {', '.join(BACKENDS)})")
+    if icp_solver not in ("scipy", "open3d"):
+        raise ConfigError(f"unknown ICP solver {icp_solver!r} (choose scipy or open3d)")
     if not views:
         raise RegistrationError("no views to register")
     n = len(views)
@@ -246,6 +259,9 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
         t = time.perf_counter()
         clouds = _map(lambda v: view_cloud(v, voxel_size, cloud_stride, max_depth), views, workers)
         sources = [icp_source(c, icp_points) for c in clouds]
+        targets = None
+        if icp_solver == "scipy" and backend == "sift-icp" and not colored_icp:
+            targets = _map(icp_target, clouds, workers)
         seconds["clouds"] = time.perf_counter() - t
 
         # 2. pairwise registration (adjacent, next-but-one, loop closure)
@@ -254,10 +270,12 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
         kw = dict(voxel_size=voxel_size, ratio_test=ratio_test, ransac_iterations=ransac_iterations,
                   ransac_threshold=ransac_threshold, min_inliers=min_inliers, min_fitness=min_fitness,
                   colored_icp=colored_icp, seed=seed, icp_backend=icp_backend, icp_stages=icp_stages,
-                  max_violation=max_violation, ransac_models=ransac_models, icp_iterations=icp_iterations)
+                  max_violation=max_violation, ransac_models=ransac_models, icp_iterations=icp_iterations,
+                  icp_tolerance=icp_tolerance)
 
         def pair(i: int, j: int, **over) -> PairReport:
-            return register_pair(i, j, feats[i], feats[j], clouds[i], sources[j], view_i=views[i], **{**kw, **over})
+            return register_pair(i, j, feats[i], feats[j], clouds[i], sources[j], view_i=views[i],
+                                 target_icp=None if targets is None else targets[i], **{**kw, **over})
 
         todo = candidate_pairs(n, circular, extra_edges)
         pairs = _map(lambda ij: pair(*ij), todo, workers)
@@ -329,7 +347,8 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
         raw = _pose_graph(views, pairs, clouds, sources, voxel_size=voxel_size, min_fitness=min_fitness,
                           colored_icp=colored_icp, max_violation=max_violation, icp_stages=icp_stages,
                           icp_backend=icp_backend, overlap_edges=overlap_edges, min_overlap=min_overlap,
-                          workers=workers, overlap_iterations=overlap_iterations)
+                          workers=workers, overlap_iterations=overlap_iterations, targets=targets,
+                          icp_tolerance=icp_tolerance)
         adjacent = [p for p in pairs if p.j == p.i + 1 or (circular and (p.i, p.j) == (n - 1, 0))]
         lost_adjacent = sum(p.failed for p in adjacent)
         sparse = lost_adjacent * 2 >= len(adjacent) >= 3
