@@ -4,7 +4,9 @@ Input relations are already in global region ids. Each view counts a relation
 once; f_o is the number of views that infer it. With registered views the number
 of views that show both regions is known too (co-visibility): a pair inferred in
 fewer than ``min_share`` of the views that show both is dropped first (a relation
-one view in ten hallucinates is noise; the thesis keeps every f_o >= 1, i.e. 0).
+one view in ten hallucinates is noise; the thesis keeps every f_o >= 1, i.e. 0), and so is a pair
+that fewer than ``min_views`` views show together (with segmented regions, nearly all of them are a
+fragment that one view cut off an object, related to whatever it touches in that view).
 Conflicts, in the thesis' order:
 
 1. one pair with different types -> the type of highest f_o; ties side > below > containment;
@@ -195,9 +197,26 @@ def _drop_rare(freq: Counter, visible: list[set[int]], min_share: float, side_fa
     return entries
 
 
+def _drop_unseen(freq: Counter, visible: list[set[int]], min_views: int) -> list[dict]:
+    """Remove pairs (any type) that fewer than ``min_views`` views show together."""
+    by_pair: dict[tuple[int, int], list[SupportRelation]] = {}
+    for r in freq:
+        by_pair.setdefault((r.supported, r.supporter), []).append(r)
+    entries = []
+    for (a, b), (f, n) in sorted(_pair_counts(freq, visible).items()):
+        if n < min_views:
+            rels = by_pair[(a, b)]
+            for r in rels:
+                del freq[r]
+            entries.append(_entry("few_views", [], rels, f"region {a} on {b}: only {n} view(s) show both "
+                                  f"(< {min_views})"))
+    return entries
+
+
 def fuse_support(per_view: list[list[SupportRelation]], margin: float = 0.2,
                  known_ids: set[int] | None = None, visible: list[set[int]] | None = None,
-                 min_share: float = 0.0, keep_share: float = 0.35, side_factor: float = 0.5) -> FusedSupport:
+                 min_share: float = 0.0, keep_share: float = 0.35, side_factor: float = 0.5,
+                 min_views: int = 1) -> FusedSupport:
     """Merge per-view relations (global ids) into one acyclic global support graph (thesis 4.4.2).
 
     ``visible``: per view, the global ids it shows (same order as ``per_view``); with it,
@@ -208,6 +227,8 @@ def fuse_support(per_view: list[list[SupportRelation]], margin: float = 0.2,
     object and its supporter shows in profile only), so pairs inferred as side support need only
     ``side_factor`` times ``min_share`` when two or more views infer them (0.5: two views in twenty at
     the default 0.2; a pair one view alone infers is noise as often as not with segmented regions).
+    With ``visible``, a pair that fewer than ``min_views`` views show together is dropped too (never
+    more than the number of views, so one view alone keeps its relations; 1 = thesis: keep all).
     """
     if not 0.0 <= margin < 1.0:
         raise ConfigError(f"partial-support margin must be in [0, 1), got {margin}")
@@ -217,9 +238,13 @@ def fuse_support(per_view: list[list[SupportRelation]], margin: float = 0.2,
         raise ConfigError(f"side-support share factor must be in [0, 1], got {side_factor}")
     if not 0.0 <= keep_share <= 1.0:
         raise ConfigError(f"rival keep share must be in [0, 1], got {keep_share}")
+    if min_views < 1:
+        raise ConfigError(f"co-visible views of a fused pair must be >= 1, got {min_views}")
     if visible is not None and len(visible) != len(per_view):
         raise ConfigError(f"{len(per_view)} views of relations but {len(visible)} visibility sets")
     freq, entries = count_frequencies(per_view, known_ids)
+    if visible is not None and min(min_views, len(per_view)) > 1:
+        entries += _drop_unseen(freq, [set(v) for v in visible], min(min_views, len(per_view)))
     if visible is not None and min_share > 0:
         entries += _drop_rare(freq, [set(v) for v in visible], min_share, side_factor)
     shares = pair_shares(freq, [set(v) for v in visible]) if visible is not None else None

@@ -163,6 +163,17 @@ class FusionConfig(_Section):
     side_share_factor: float = Field(0.5, ge=0.0, le=1.0, description="side support is seen only from the "
                                      "views that look along the contact: a side pair two or more views infer "
                                      "needs this times min_covisible_share (0.5; recovers leaning objects)")
+    min_covisible_views: int = Field(2, ge=1, description="a pair that fewer views than this show together "
+                                     "is dropped (1 = thesis: any f_o; 2 measured on 20 generated 10-view scenes, "
+                                     "segmented regions: relation precision 53 -> 66 %, recall unchanged)")
+    split_mixed_min_views: int = Field(2, ge=0, description="a global region that this many views show as "
+                                       "local regions of different structure classes is split by class before "
+                                       "fusion (0 = never; 2 measured on 20 generated 10-view scenes, segmented "
+                                       "regions: the table joined to the floor; multiview/unmerge.py)")
+    split_stacked_min_views: int = Field(2, ge=0, description="a global region whose local regions this many "
+                                         "views infer resting on one another is split in two (0 = never; 2 measured "
+                                         "on 20 generated 10-view scenes, segmented regions: stacked boxes joined "
+                                         "through a view that merged them; orders 60 -> 94 of 102)")
 
 
 class PipelineConfig(_Section):

@@ -143,3 +143,22 @@ def test_rare_counts_views_showing_both_not_all_views():
     assert fuse_support(views, visible=shown, min_share=0.5).support == [R(4, 1, B)]
     with pytest.raises(ConfigError):
         fuse_support(views, visible=shown[:3], min_share=0.5)
+
+
+def test_pair_shown_together_by_one_view_only_dropped_with_min_views():
+    # a fragment (9) that one view of ten cut off the box (2) and saw on the table (1)
+    views = [[R(2, 1, B)] + ([R(9, 1, B)] if v == 0 else []) for v in range(10)]
+    shown = [{1, 2, 9} if v == 0 else {1, 2} for v in range(10)]
+    kept = fuse_support(views, visible=shown, min_share=0.2)
+    assert kept.support == [R(2, 1, B), R(9, 1, B)]  # 1 of the 1 views showing both: not rare
+    fused = fuse_support(views, visible=shown, min_share=0.2, min_views=2)
+    assert fused.support == [R(2, 1, B)]
+    (e,) = rules(fused, "few_views")
+    assert e["dropped"] == [[9, 1, 1]] and "only 1 view(s)" in e["reason"]
+    # two views showing both are enough
+    shown2 = [{1, 2, 9} if v < 2 else {1, 2} for v in range(10)]
+    assert R(9, 1, B) in fuse_support(views, visible=shown2, min_share=0.2, min_views=2).support
+    # a single view keeps its own relations (the requirement never exceeds the number of views)
+    assert fuse_support(views[:1], visible=shown[:1], min_views=2).support == [R(2, 1, B), R(9, 1, B)]
+    with pytest.raises(ConfigError, match="co-visible views"):
+        fuse_support(views, visible=shown, min_views=0)
