@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -30,6 +31,17 @@ class ViewSupport:
 def _support_model(model: dict | None) -> dict:
     """The given support model, or the shipped models/support_mlp.npz."""
     return load_model("support_mlp") if model is None else model
+
+
+def load_models(folder: str | Path | None) -> tuple[dict | None, dict | None]:
+    """The support and structure models of a ``supportmap train`` output folder (None, None = the shipped ones)."""
+    if folder is None:
+        return None, None
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise ConfigError(f"{folder}: inference.models is not a folder (it should hold support_mlp.npz and "
+                          "structure.npz from `supportmap train`)")
+    return load_model("support_mlp", folder / "support_mlp.npz"), load_model("structure", folder / "structure.npz")
 
 
 def rules_params(model: dict | None) -> dict:
@@ -77,9 +89,12 @@ def infer_support(regions: dict[int, Region], classes: dict[int, StructureClass]
 
 def infer_view_support(view: View, labels: np.ndarray, method: str = "rules", up: np.ndarray | None = None,
                        target: int | None = None, model: dict | None = None,
-                       structure_model: dict | None = None) -> ViewSupport:
-    """Regions, structure classes and support relations of one view from its label image."""
-    regions = compute_regions(view, labels, up=up)
+                       structure_model: dict | None = None, max_points: int = 2000) -> ViewSupport:
+    """Regions, structure classes and support relations of one view from its label image.
+
+    model / structure_model: None = the shipped models; max_points: 3D points kept per region.
+    """
+    regions = compute_regions(view, labels, up=up, max_points=max_points)
     classes = classify_structure(regions, structure_model)
     relations, calls = infer_support_calls(regions, classes, method, target, model, structure_model)
     return ViewSupport(regions, classes, relations, calls)

@@ -256,7 +256,9 @@ def compute_view(view: View, index: int, config: Config) -> tuple[np.ndarray, di
         labels = np.asarray(segment_view(dataclasses.replace(view, labels=None), up=up, model=model, **_kwargs_for(
             segment_view, {**seg.segment_kwargs(), "seed": config.seed})), dtype=np.int32)
     infer_view_support = _stage("supportmap.inference.support", "infer_view_support")
-    vs = infer_view_support(dataclasses.replace(view, labels=None), labels, method=config.inference.method, up=up)
+    model, structure_model = _stage("supportmap.inference.support", "load_models")(config.inference.models)
+    vs = infer_view_support(dataclasses.replace(view, labels=None), labels, method=config.inference.method, up=up,
+                            model=model, structure_model=structure_model, max_points=config.inference.max_points)
     classes = {int(k): StructureClass(c).value for k, c in vs.classes.items()}
     return labels, classes, sorted(set(vs.relations))
 
@@ -483,6 +485,13 @@ def _after_per_view(seq: Sequence, config: Config, targets: list[Target] | None,
         rt = build_region_table(stage_views, labels, **_kwargs_for(build_region_table, {
             **config.mapping.model_dump(), "poses": [v.pose for v in vws], "circular": circular,
             "seed": config.seed}))
+        # global regions that join different objects are split: by structure class, then stacks
+        unmerge = importlib.import_module("supportmap.multiview.unmerge")
+        if config.fusion.split_mixed_min_views:
+            rt = unmerge.split_mixed_regions(rt, classes, min_views=config.fusion.split_mixed_min_views)
+        if config.fusion.split_stacked_min_views:
+            rt = unmerge.split_stacked_regions(rt, local_rels, unmerge.region_centroids(stage_views, labels),
+                                               min_views=config.fusion.split_stacked_min_views)
         table, region_ids = _table_arrays(rt)
         # global-id images (split regions included); 16 bits as in regions/*.png, half the memory of int32
         regions = [rt.relabel(v, lab).astype(np.uint16) for v, lab in enumerate(labels)]
@@ -495,7 +504,8 @@ def _after_per_view(seq: Sequence, config: Config, targets: list[Target] | None,
         shown = [{g for c, g in enumerate(region_ids) if table[v, c] > 0} for v in range(len(vws))]
         fused = fuse_support(per_view, margin=config.fusion.partial_support_margin, known_ids=set(region_ids),
                              visible=shown, min_share=config.fusion.min_covisible_share,
-                             keep_share=config.fusion.rival_keep_share, side_factor=config.fusion.side_share_factor)
+                             keep_share=config.fusion.rival_keep_share, side_factor=config.fusion.side_share_factor,
+                             min_views=config.fusion.min_covisible_views)
         gclass = _global_classes(table, region_ids, classes)
     tick("fusion")
 

@@ -254,3 +254,21 @@ def test_pruned_pairs_are_unrelated_and_results_unchanged(circular_scene):
         pruned += int((~exact).sum())
         assert pairwise_support(regions, classes, model)[0] == _pairwise_reference(regions, classes, model)
     assert pruned > 0
+
+
+def test_load_models_reads_a_trained_folder_and_rejects_a_missing_one(tmp_path):
+    from supportmap.datasets.errors import NotBuiltError
+    from supportmap.inference.structure import MODELS
+    from supportmap.inference.support import load_models
+
+    assert load_models(None) == (None, None)
+    with pytest.raises(ConfigError, match="not a folder"):
+        load_models(tmp_path / "absent")
+    with pytest.raises(NotBuiltError, match="support_mlp.npz"):
+        load_models(tmp_path)
+    for name in ("support_mlp", "structure"):
+        (tmp_path / f"{name}.npz").write_bytes((MODELS / f"{name}.npz").read_bytes())
+    support, structure = load_models(tmp_path)
+    shipped = load_model("support_mlp")
+    assert set(support) == set(shipped) and all(np.array_equal(support[k], shipped[k]) for k in shipped)
+    assert "coef" in structure
