@@ -10,7 +10,6 @@ import numpy as np
 from supportmap.datasets.errors import ConfigError, NotBuiltError
 from supportmap.datasets.types import StructureClass, SupportRelation, View
 from supportmap.inference.hierarchical import hierarchical_support, pairwise_support
-from supportmap.inference.map_lp import map_support
 from supportmap.inference.regions import Region, compute_regions
 from supportmap.inference.rules import rules_support
 from supportmap.inference.structure import classify_structure, load_model, structure_probabilities
@@ -65,6 +64,8 @@ def infer_support_calls(regions: dict[int, Region], classes: dict[int, Structure
             return hierarchical_support(regions, classes, target, m)
         return pairwise_support(regions, classes, m)
     if method == "map":
+        from supportmap.inference.map_lp import map_support  # scipy's MILP solver: imported only when used
+
         m = _support_model(model)
         try:
             ids, prob = structure_probabilities(regions, structure_model)
