@@ -102,8 +102,9 @@ def focal_scale_fit(feats: list[ViewFeatures], pairs: list[PairReport], ratio_te
 
     one = scales.index(1.0)
     out = {}
+    at_one = count(0, 1.0)    # s = 1 changes neither axis: one count serves fx and fy
     for axis, name in ((0, "fx"), (1, "fy")):
-        counts = {one: count(axis, 1.0)}
+        counts = {one: at_one}
         near = [k for k in (one - 1, one + 1) if 0 <= k < len(scales)]
         counts.update({k: count(axis, scales[k]) for k in near})
         if any(counts[k] >= probe_gain * max(counts[one], 1) for k in near):

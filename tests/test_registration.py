@@ -271,8 +271,8 @@ def test_focal_scale_fit_finds_a_wrong_fx_and_skips_the_scan_when_intrinsics_fit
     feats, pairs = _bent_features(1.0)
     fit = consistency.focal_scale_fit(feats, pairs, ransac_threshold=0.01, max_pairs=2)
     assert fit["fx"][0] == 1.0 and fit["fy"][0] == 1.0
-    # correct intrinsics: only s = 1 and its two neighbours are tried, for fx and for fy
-    assert len(calls) == 6 and scanned == 9 + 3, (len(calls), scanned)
+    # correct intrinsics: s = 1 once (it serves both axes), then its two neighbours for fx and for fy
+    assert len(calls) == 5 and scanned == 9 + 2, (len(calls), scanned)
 
 
 def test_twelve_kitchen_frames_with_overlap_edges_within_2cm_ate(kitchen):

@@ -80,7 +80,7 @@ def _cpu_timer(pipeline) -> None:
     pipeline.LAST_CPU = {}
 
 
-def run_once(path: Path, regions: str, per_view: str | None) -> dict:
+def run_once(path: Path, regions: str, per_view: str | None, method: str | None = None) -> dict:
     """Load, run and write once; wall and CPU seconds per stage."""
     from supportmap import pipeline
     from supportmap.config import load_config
@@ -100,6 +100,8 @@ def run_once(path: Path, regions: str, per_view: str | None) -> dict:
     overrides: dict = {"segmentation": {"regions": regions}}
     if per_view is not None:
         overrides["pipeline"] = {"per_view_workers": per_view}
+    if method is not None:
+        overrides["inference"] = {"method": method}
     config = load_config(**overrides)
     with tempfile.TemporaryDirectory(prefix="bench_pipeline_") as tmp:
         t0, c0, k0, m0 = time.perf_counter(), time.process_time(), children_cpu(), main_thread_running()
@@ -139,11 +141,12 @@ def cli_startup() -> dict:
     return {"help_wall": wall, "top": [(name, round(s, 3)) for s, _, name in top], "heavy_imported": heavy}
 
 
-def cli_run(path: Path) -> dict:
+def cli_run(path: Path, method: str | None = None) -> dict:
     """One ``supportmap -q run`` of the scene in a subprocess: wall seconds and the child's CPU seconds."""
+    extra = [] if method is None else ["--method", method]
     with tempfile.TemporaryDirectory(prefix="bench_pipeline_cli_") as tmp:
         k, t = children_cpu(), time.perf_counter()
-        r = subprocess.run([PY, "-m", "supportmap.cli", "-q", "run", str(path), "--out", str(Path(tmp) / "out")],
+        r = subprocess.run([PY, "-m", "supportmap.cli", "-q", "run", str(path), "--out", str(Path(tmp) / "out"), *extra],
                            capture_output=True, text=True, cwd=tmp)
         wall = time.perf_counter() - t
     if r.returncode != 0:
@@ -170,6 +173,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--regions", default="segment", choices=["segment", "labels"])
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--method", default=None, choices=["rules", "hierarchical", "map"],
+                    help="inference.method (default: the config's)")
     ap.add_argument("--per-view", default=None, help="pipeline.per_view_workers (serial | threads | processes)")
     ap.add_argument("--no-startup", action="store_true", help="skip the CLI start-up measurement")
     ap.add_argument("--no-cli", action="store_true", help="skip the `supportmap run` subprocess")
@@ -177,10 +182,10 @@ def main() -> None:
     args = ap.parse_args()
 
     path = scene(args.root, args.views, args.seed)
-    runs = [run_once(path, args.regions, args.per_view) for _ in range(args.repeat)]
+    runs = [run_once(path, args.regions, args.per_view, args.method) for _ in range(args.repeat)]
     out: dict = {"scene": str(path), "regions": args.regions, "per_view": args.per_view, "runs": runs}
     print(f"scene {path} ({runs[0]['n_views']} views, {runs[0]['n_regions']} global regions), "
-          f"regions={args.regions}, per-view={args.per_view or 'default'}, median of {len(runs)}; "
+          f"regions={args.regions}, method={args.method or 'default'}, per-view={args.per_view or 'default'}, median of {len(runs)}; "
           f"load average {runs[-1]['load_average']:.1f}")
     print(table(runs))
     print("end to end per run, wall / CPU (all threads and worker processes) / main thread running (s): "
@@ -192,7 +197,7 @@ def main() -> None:
         print(f"CLI start-up (--help): {st['help_wall']:.2f} s wall; slowest imports (cumulative s): {st['top']}")
         print(f"heavy modules imported by --help: {st['heavy_imported'] or 'none'}")
     if not args.no_cli:
-        out["cli_run"] = cli_run(path)
+        out["cli_run"] = cli_run(path, args.method)
         print(f"supportmap -q run (subprocess): {out['cli_run']['wall']:.2f} s wall, "
               f"{out['cli_run']['cpu']:.2f} s CPU")
     if args.json:
