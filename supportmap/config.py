@@ -118,8 +118,8 @@ class InferenceConfig(_Section):
     method: Literal["rules", "hierarchical", "map"] = Field(
         "hierarchical", description="rules = Procedure 2 (3.1.2); hierarchical = MLP, breadth-first from the "
         "target (3.1.3); map = MAP/LP baseline after Silberman et al. (3.1.1). Measured on 20 generated "
-        "10-view scenes: hierarchical 84.3% type-aware multi-view on segmented regions (rules 70.6%, below "
-        "the all-on-the-table baseline 74.0%), 96.0% on ground-truth regions (rules 96.3%)")
+        "10-view scenes: hierarchical 88.5% type-aware multi-view on segmented regions (rules 73.4%, below "
+        "the all-on-the-table baseline 75.5%), 96.6% on ground-truth regions (rules 96.9%)")
     models: str | None = Field(None, description="folder with structure.npz and support_mlp.npz; None = the "
                                "models shipped in supportmap/inference/models")
     max_points: int = Field(2000, description="3D points kept per region (speed; hulls use a quarter of them)")
