@@ -10,21 +10,27 @@ from supportmap.registration.pairwise import PairReport
 from supportmap.registration.ransac import ransac_rigid
 
 
+def grid_surface(view: View, stride: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points (Nx3) and int16 colours (Nx3) of the depth readings on a ``stride`` pixel grid."""
+    k = view.intrinsics
+    z = view.depth[::stride, ::stride].astype(np.float64)
+    vv, uu = np.mgrid[0:z.shape[0], 0:z.shape[1]] * stride
+    ok = z > 0
+    pts = np.stack([(uu - k.cx) * z / k.fx, (vv - k.cy) * z / k.fy, z], axis=-1)[ok]
+    return pts, view.color[::stride, ::stride][ok].astype(np.int16)
+
+
 def pair_agreement(view_a: View, view_b: View, pose_a: np.ndarray, pose_b: np.ndarray, stride: int = 4,
-                   margin: float = 0.03, colour_tolerance: int = 40) -> tuple[float, int]:
+                   margin: float = 0.03, colour_tolerance: int = 40,
+                   surface_b: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[float, int]:
     """Share of b's surface points landing on a's surface (within ``margin``) whose colours also agree.
 
     Returns (colour agreement among the geometrically agreeing points, how many agree geometrically);
     colours are compared after a per-channel gain (auto exposure), within ``colour_tolerance`` of 255.
     A view of another scene can align its floor and walls with the sequence (FPFH finds that), but the
-    colours of what it shows then disagree.
+    colours of what it shows then disagree. ``surface_b``: ``grid_surface(view_b, stride)``, when known.
     """
-    k = view_b.intrinsics
-    z = view_b.depth[::stride, ::stride].astype(np.float64)
-    vv, uu = np.mgrid[0:z.shape[0], 0:z.shape[1]] * stride
-    ok = z > 0
-    pts = np.stack([(uu - k.cx) * z / k.fx, (vv - k.cy) * z / k.fy, z], axis=-1)[ok]
-    col = view_b.color[::stride, ::stride][ok].astype(np.int16)
+    pts, col = grid_surface(view_b, stride) if surface_b is None else surface_b
     rel = np.linalg.inv(pose_a) @ pose_b
     p = pts @ rel[:3, :3].T + rel[:3, 3]
     ka = view_a.intrinsics
@@ -46,14 +52,17 @@ def pair_agreement(view_a: View, view_b: View, pose_a: np.ndarray, pose_b: np.nd
     return float(np.mean(diff < colour_tolerance)), n
 
 
-def pair_colour_agreement(view_i: View, view_j: View, transform: np.ndarray, min_points: int = 200) -> float | None:
+def pair_colour_agreement(view_i: View, view_j: View, transform: np.ndarray, min_points: int = 200,
+                          surfaces: tuple | None = None) -> float | None:
     """Colour agreement of a registered pair (``transform`` = pose of j in i's frame), the lower of both ways.
 
     None when the views share fewer than ``min_points`` surface points under the transform.
+    ``surfaces``: ``(grid_surface(view_i), grid_surface(view_j))``, when known (each view is in several pairs).
     """
     eye = np.eye(4)
-    a, na = pair_agreement(view_i, view_j, eye, transform)
-    b, nb = pair_agreement(view_j, view_i, transform, eye)
+    si, sj = (None, None) if surfaces is None else surfaces
+    a, na = pair_agreement(view_i, view_j, eye, transform, surface_b=sj)
+    b, nb = pair_agreement(view_j, view_i, transform, eye, surface_b=si)
     if min(na, nb) < min_points:
         return None
     return min(a, b)
@@ -85,9 +94,12 @@ def focal_scale_fit(feats: list[ViewFeatures], pairs: list[PairReport], ratio_te
     Returns {"fx": (best scale, inliers at best, inliers at 1), "fy": ...}.
     """
     chosen = sorted(((p.matches, p.i, p.j) for p in pairs if p.matches >= 20), reverse=True)[:max_pairs]
+    # the matches a pair kept from its own registration, when made with the same ratio test
+    kept = {(p.i, p.j): p.match_index for p in pairs
+            if getattr(p, "match_index", None) is not None and p.match_ratio == ratio_test}
     matched = []
     for _, i, j in chosen:
-        m = match_features(feats[j], feats[i], ratio_test)
+        m = kept[i, j] if (i, j) in kept else match_features(feats[j], feats[i], ratio_test)
         if len(m) >= 20:
             matched.append((feats[j].points[m[:, 0]], feats[i].points[m[:, 1]]))
 

@@ -89,7 +89,11 @@ def point_to_plane_icp(source: np.ndarray, target: IcpTarget, max_dist: float, i
         s, q, nq = p[si], target.points[ti], target.normals[ti]
         r = np.einsum("ij,ij->i", s - q, nq)
         w = np.where(np.abs(r) <= k, (1.0 - (r / k) ** 2) ** 2, 0.0)
-        jac = np.hstack([np.cross(s, nq), nq])
+        jac = np.empty((len(si), 6))  # [s x n | n], the cross product written out (as np.cross computes it)
+        jac[:, 0] = s[:, 1] * nq[:, 2] - s[:, 2] * nq[:, 1]
+        jac[:, 1] = s[:, 2] * nq[:, 0] - s[:, 0] * nq[:, 2]
+        jac[:, 2] = s[:, 0] * nq[:, 1] - s[:, 1] * nq[:, 0]
+        jac[:, 3:] = nq
         jw = jac * w[:, None]
         try:
             x = np.linalg.solve(jw.T @ jac, -(jw.T @ r))

@@ -33,6 +33,9 @@ class PairReport:
     matches: int = 0
     violation: float = 0.0  # fraction of co-visible points in the other view's free space
     reason: str = ""
+    # the SIFT matches (into j, into i) and the ratio test they passed, kept for later checks (not in as_json)
+    match_index: np.ndarray | None = field(default=None, repr=False, compare=False)
+    match_ratio: float = 0.0
 
     def as_json(self) -> dict:
         """The pair as a JSON-ready dict (registration.json)."""
@@ -255,6 +258,7 @@ def register_pair(i: int, j: int, fi: ViewFeatures, fj: ViewFeatures, ci: o3d.ge
     report = PairReport(i, j, method="sift-icp" if icp_backend == "open3d" else "sift-kiss-icp")
     m = match_features(fj, fi, ratio_test)
     report.matches = len(m)
+    report.match_index, report.match_ratio = m, ratio_test
     if len(m) < 3:
         report.reason = f"only {len(m)} SIFT matches"
         return report

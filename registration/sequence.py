@@ -11,8 +11,9 @@ import numpy as np
 
 from supportmap.datasets.errors import ConfigError, RegistrationError
 from supportmap.datasets.types import View
-from supportmap.registration.consistency import colour_outliers, focal_scale_fit, pair_colour_agreement
-from supportmap.registration.features import ViewFeatures, extract_all, match_features
+from supportmap.registration.consistency import (colour_outliers, focal_scale_fit, grid_surface,
+                                                 pair_colour_agreement)
+from supportmap.registration.features import ViewFeatures, extract_features, match_features
 from supportmap.registration.fusion import fuse_map
 from supportmap.registration.gravity import estimate_gravity
 from supportmap.registration.icp import icp_target
@@ -160,18 +161,30 @@ def _pose_graph(views: list[View], pairs: list[PairReport], clouds: list, source
     return raw
 
 
+def _pair_colour(views: list[View], p: PairReport, surfaces: list | None = None,
+                 cache: dict | None = None) -> float | None:
+    """``pair_colour_agreement`` of a pair, or its score in ``cache`` (id -> (pair, transform, score)) when current."""
+    hit = None if cache is None else cache.get(id(p))
+    if hit is not None and hit[0] is p and hit[1] is p.transform:
+        return hit[2]
+    surf = None if surfaces is None else (surfaces[p.i], surfaces[p.j])
+    return pair_colour_agreement(views[p.i], views[p.j], p.transform, surfaces=surf)
+
+
 def _colour_check(views: list[View], pairs: list[PairReport], factor: float, known: dict | None = None,
-                  prior_median: float | None = None, workers: int = 1) -> dict[tuple[int, int], float | None]:
+                  prior_median: float | None = None, workers: int = 1, surfaces: list | None = None,
+                  cache: dict | None = None) -> dict[tuple[int, int], float | None]:
     """Colour agreement of the successful ``pairs``; outliers against the median (with ``known``) fail in place.
 
     ``prior_median``, when given, is the level judged against instead of the median of the scores
-    (which needs at least 3 of them).
+    (which needs at least 3 of them); ``surfaces``: each view's ``grid_surface``, computed once;
+    ``cache``: scores computed as the pairs were registered (``_pair_colour``).
     """
     if factor <= 0:
         return {}
     good = [p for p in pairs if not p.failed]
     scores = {(p.i, p.j): sc for p, sc in zip(good, _map(
-        lambda p: pair_colour_agreement(views[p.i], views[p.j], p.transform), good, workers))}
+        lambda p: _pair_colour(views, p, surfaces, cache), good, workers))}
     pool = [v for v in {**(known or {}), **scores}.values() if v is not None]
     if len(pool) < 3 and prior_median is None:
         return scores
@@ -253,16 +266,30 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
         seconds["colmap"] = time.perf_counter() - t_start
     else:
         # 1. features and clouds, once per view
+        # (each view's cloud work runs beside the SIFT of others, OpenCV releases the GIL; seconds: "features"
+        # until the last SIFT is done, "clouds" the cloud work left after it)
         t = time.perf_counter()
-        feats = extract_all(views, workers=workers, n_features=sift_features, scale=sift_scale)
-        seconds["features"] = time.perf_counter() - t
-        t = time.perf_counter()
-        clouds = _map(lambda v: view_cloud(v, voxel_size, cloud_stride, max_depth), views, workers)
-        sources = [icp_source(c, icp_points) for c in clouds]
-        targets = None
-        if icp_solver == "scipy" and backend == "sift-icp" and not colored_icp:
-            targets = _map(icp_target, clouds, workers)
-        seconds["clouds"] = time.perf_counter() - t
+        use_targets = icp_solver == "scipy" and backend == "sift-icp" and not colored_icp
+
+        def view_data(v: View) -> tuple:
+            cloud = view_cloud(v, voxel_size, cloud_stride, max_depth)
+            return (cloud, icp_source(cloud, icp_points), icp_target(cloud) if use_targets else None,
+                    grid_surface(v) if colour_factor > 0 else None)
+
+        sift = dict(n_features=sift_features, scale=sift_scale)
+        if workers <= 1 or n <= 1:
+            feats = [extract_features(v, **sift) for v in views]
+            seconds["features"] = time.perf_counter() - t
+            per_view = [view_data(v) for v in views]
+        else:
+            with ThreadPoolExecutor(workers) as pool:
+                jobs = [(pool.submit(extract_features, v, **sift), pool.submit(view_data, v)) for v in views]
+                feats = [f.result() for f, _ in jobs]
+                seconds["features"] = time.perf_counter() - t
+                per_view = [c.result() for _, c in jobs]
+        clouds, sources, targets, surfaces = (list(x) for x in zip(*per_view))
+        targets = targets if use_targets else None
+        seconds["clouds"] = time.perf_counter() - t - seconds["features"]
 
         # 2. pairwise registration (adjacent, next-but-one, loop closure)
         t = time.perf_counter()
@@ -277,8 +304,17 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
             return register_pair(i, j, feats[i], feats[j], clouds[i], sources[j], view_i=views[i],
                                  target_icp=None if targets is None else targets[i], **{**kw, **over})
 
+        # a registered pair's colour agreement is scored on its thread at once (no idle thread at the end)
+        colour_cache: dict = {}
+
+        def pair_scored(ij: tuple[int, int]) -> PairReport:
+            p = pair(*ij)
+            if colour_factor > 0 and not p.failed:
+                colour_cache[id(p)] = (p, p.transform, _pair_colour(views, p, surfaces))
+            return p
+
         todo = candidate_pairs(n, circular, extra_edges)
-        pairs = _map(lambda ij: pair(*ij), todo, workers)
+        pairs = _map(pair_scored, todo, workers)
         seconds["pairs"] = time.perf_counter() - t
 
         # 3. fallbacks for failed adjacent pairs: looser matching, next-but-one, then FPFH global registration
@@ -296,7 +332,8 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                 pairs.append(pair(p.i, k))
                 done.add((p.i, k))
         # a pair whose aligned colours disagree (a wrong alignment, or a view of another scene) is failed
-        scores = _colour_check(views, pairs, colour_factor, workers=workers)
+        scores = _colour_check(views, pairs, colour_factor, workers=workers, surfaces=surfaces,
+                               cache=colour_cache)
         # views still apart (not in capture order, a gap): pairs chosen by overlap instead of file order
         for _ in range(3 if overlap_bridges else 0):
             comps = connected_views(n, pairs)
@@ -309,7 +346,7 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
             for q in found:
                 q.method += "-overlap"
             pairs += found
-            scores.update(_colour_check(views, found, colour_factor, scores))
+            scores.update(_colour_check(views, found, colour_factor, scores, surfaces=surfaces))
             if not any(not q.failed for q in found):
                 break
         if global_fallback:
@@ -321,7 +358,8 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                     # geometry alone can align floors and walls of views far apart, and the other pairs of a
                     # sparse capture are poor company: its colours must agree as on clean data (generated
                     # views 0.94-0.98; wrong FPFH alignments of 90-108-degree views measured 0.63-0.78)
-                    scores.update(_colour_check(views, [g], colour_factor, scores, prior_median=0.95))
+                    scores.update(_colour_check(views, [g], colour_factor, scores, prior_median=0.95,
+                                                surfaces=surfaces))
                     if not g.failed or g.reason.startswith("colours disagree"):   # keep the reason reported
                         pairs[idx] = g
         seconds["fallbacks"] = time.perf_counter() - t
