@@ -136,21 +136,35 @@ def bench_kitchen(n: int, colmap: bool, quick: bool = False) -> None:
 def bench_tum() -> None:
     from supportmap.datasets.loaders.tum import load_tum
 
-    seq = load_tum(DATA / "tum-fr1-xyz-pair")
+    from supportmap.datasets.loaders.tum import interpolate_poses, read_groundtruth
+
+    root = DATA / "tum-fr1-xyz-pair"
+    seq = load_tum(root)
     truth = np.linalg.inv(seq.views[0].pose) @ seq.views[1].pose
+    # the loader puts the ground truth at the colour times; the depth images were taken 12-15 ms earlier
+    at_depth = interpolate_poses(*read_groundtruth(root / "freiburg1_xyz-groundtruth.txt"),
+                                 seq.meta["depth_timestamps"])
+    truth_depth = np.linalg.inv(at_depth[0]) @ at_depth[1]
+    gap = np.linalg.inv(truth) @ truth_depth
     print("\n### TUM fr1/xyz pair: relative motion vs motion capture\n")
-    print("| method | translation error mm | rotation error deg | seconds | CPU seconds |\n|---|---|---|---|---|")
+    print(f"(ground truth at the colour times; at the depth times it differs by {rotation_angle_deg(gap[:3, :3]):.2f} "
+          f"deg / {1000 * np.linalg.norm(gap[:3, 3]):.1f} mm: the last column)\n")
+    print("| method | translation error mm | rotation error deg | seconds | CPU seconds | error at depth times mm / deg |"
+          "\n|---|---|---|---|---|---|")
     for label, name, kw in (("sift-icp (default)", "sift-icp", {}), ("sift-icp + photometric", "sift-icp",
                                                                       {"photometric": True}),
                             ("kiss-icp", "kiss-icp", {})):
         res, s = timed(register_sequence, seq.views, False, name, gravity=False, **kw)
-        e = np.linalg.inv(truth) @ (np.linalg.inv(res.poses[0]) @ res.poses[1])
+        est = np.linalg.inv(res.poses[0]) @ res.poses[1]
+        e, ed = np.linalg.inv(truth) @ est, np.linalg.inv(truth_depth) @ est
         print(f"| supportmap {label} | {1000 * np.linalg.norm(e[:3, 3]):.1f} | "
-              f"{rotation_angle_deg(e[:3, :3]):.2f} | {s[0]:.2f} | {s[1]:.2f} |")
+              f"{rotation_angle_deg(e[:3, :3]):.2f} | {s[0]:.2f} | {s[1]:.2f} | "
+              f"{1000 * np.linalg.norm(ed[:3, 3]):.1f} / {rotation_angle_deg(ed[:3, :3]):.2f} |")
     odo, s = timed(open3d_odometry, seq.views)
-    e = np.linalg.inv(truth) @ odo[1]
+    e, ed = np.linalg.inv(truth) @ odo[1], np.linalg.inv(truth_depth) @ odo[1]
     print(f"| Open3D RGB-D odometry (hybrid) | {1000 * np.linalg.norm(e[:3, 3]):.1f} | "
-          f"{rotation_angle_deg(e[:3, :3]):.2f} | {s[0]:.2f} | {s[1]:.2f} |")
+          f"{rotation_angle_deg(e[:3, :3]):.2f} | {s[0]:.2f} | {s[1]:.2f} | "
+          f"{1000 * np.linalg.norm(ed[:3, 3]):.1f} / {rotation_angle_deg(ed[:3, :3]):.2f} |")
 
 
 def bench_synthetic(n_scenes: int, n_views: int = 10) -> None:
