@@ -19,7 +19,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -249,17 +249,23 @@ def _build(views: list[View], labels: list[np.ndarray], circular: bool, evidence
     return _table_from(comps, nodes, n, notes)
 
 
+def place_regions(grid: np.ndarray, aliases: dict[tuple[int, int], int],
+                  cells: Iterable[tuple[tuple[int, int], int]]) -> None:
+    """Enter each ((view, local id), global id) of ``cells`` into T_R's ``grid`` in place: the first local
+    region of a global region in a view fills its cell, later ones (give them in local-id order) become aliases."""
+    for (v, loc), g in cells:
+        if grid[v, g - 1] == 0:
+            grid[v, g - 1] = loc
+        else:
+            aliases[(v, loc)] = g
+
+
 def _table_from(comps: _Components, nodes: list[tuple[int, int]], n_views: int, notes: list[str]) -> RegionTable:
     """Columns in order of first appearance (view, local id); smallest local id of a split in the cell."""
     roots = sorted({comps.find(x) for x in nodes}, key=lambda r: min(comps.members[r]))
     table = np.zeros((n_views, len(roots)), dtype=np.int32)
     aliases: dict[tuple[int, int], int] = {}
-    for g, r in enumerate(roots, start=1):
-        for v, loc in sorted(comps.members[r]):
-            if table[v, g - 1] == 0:
-                table[v, g - 1] = loc
-            else:
-                aliases[(v, loc)] = g
+    place_regions(table, aliases, ((m, g) for g, r in enumerate(roots, start=1) for m in sorted(comps.members[r])))
     for note in notes:
         log.debug("region table: %s", note)
     return RegionTable(table=table, aliases=aliases, log=notes)

@@ -22,7 +22,8 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from supportmap.datasets.errors import ConfigError
-from supportmap.multiview.region_table import RegionTable
+from supportmap.multiview.region_table import RegionTable, place_regions
+from supportmap.registration.fusion import grid_world_points
 
 log = logging.getLogger(__name__)
 
@@ -92,11 +93,7 @@ def _reassign(table: RegionTable, owner: Mapping[tuple[int, int], int], n_cols: 
     moved = {g for g in owner.values()} | {table.global_of(v, loc) for v, loc in owner}
     grid[:, [g - 1 for g in moved if g <= table.n_global]] = 0
     aliases = {k: g for k, g in table.aliases.items() if k not in owner and g not in moved}
-    for (v, local), gid in sorted(owner.items()):
-        if grid[v, gid - 1] == 0:
-            grid[v, gid - 1] = local
-        else:
-            aliases[(v, local)] = gid
+    place_regions(grid, aliases, sorted(owner.items()))
     for note in notes:
         log.debug("%s", note)
     return RegionTable(table=grid, aliases=aliases, log=list(table.log) + notes)
@@ -110,13 +107,9 @@ def region_centroids(views: Sequence, labels: Sequence[np.ndarray], stride: int 
     out = []
     for view, lab in zip(views, labels):
         lab = np.asarray(lab)[::stride, ::stride].astype(np.int64)
-        z = np.asarray(view.depth, dtype=np.float64)[::stride, ::stride]
-        k = view.intrinsics
-        vv, uu = np.mgrid[0:lab.shape[0], 0:lab.shape[1]] * stride
-        ok = (lab > 0) & (z > 0)
-        cam = np.stack([(uu[ok] - k.cx) * z[ok] / k.fx, (vv[ok] - k.cy) * z[ok] / k.fy, z[ok]], axis=1)
-        pose = np.eye(4) if view.pose is None else np.asarray(view.pose, dtype=np.float64)
-        world = cam @ pose[:3, :3].T + pose[:3, 3]
+        ok = (lab > 0) & (view.depth[::stride, ::stride] > 0)
+        pose = None if view.pose is None else np.asarray(view.pose, dtype=np.float64)
+        world = grid_world_points(view, pose, ok, stride)
         ids = lab[ok]
         n = np.bincount(ids)
         sums = np.stack([np.bincount(ids, weights=world[:, d], minlength=n.size) for d in range(3)], axis=1)

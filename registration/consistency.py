@@ -6,18 +6,15 @@ import numpy as np
 
 from supportmap.datasets.types import View
 from supportmap.registration.features import ViewFeatures, match_features
+from supportmap.registration.fusion import grid_world_points
 from supportmap.registration.pairwise import PairReport
 from supportmap.registration.ransac import ransac_rigid
 
 
 def grid_surface(view: View, stride: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Camera-frame points (Nx3) and int16 colours (Nx3) of the depth readings on a ``stride`` pixel grid."""
-    k = view.intrinsics
-    z = view.depth[::stride, ::stride].astype(np.float64)
-    vv, uu = np.mgrid[0:z.shape[0], 0:z.shape[1]] * stride
-    ok = z > 0
-    pts = np.stack([(uu - k.cx) * z / k.fx, (vv - k.cy) * z / k.fy, z], axis=-1)[ok]
-    return pts, view.color[::stride, ::stride][ok].astype(np.int16)
+    ok = view.depth[::stride, ::stride] > 0
+    return grid_world_points(view, None, ok, stride), view.color[::stride, ::stride][ok].astype(np.int16)
 
 
 def pair_agreement(view_a: View, view_b: View, pose_a: np.ndarray, pose_b: np.ndarray, stride: int = 4,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -64,14 +63,6 @@ def extract_features(view: View, n_features: int = 1500, scale: float = 0.5,
     uv = (np.array([kp.pt for kp in kps], dtype=np.float64) + 0.5) / scale - 0.5
     pts, ok = lift_pixels(view, uv)
     return ViewFeatures(uv[ok], pts[ok], np.ascontiguousarray(desc[ok], dtype=np.float32))
-
-
-def extract_all(views: list[View], workers: int = 2, **params) -> list[ViewFeatures]:
-    """Features of every view, computed once, on ``workers`` threads (OpenCV releases the GIL)."""
-    if workers <= 1 or len(views) <= 1:
-        return [extract_features(v, **params) for v in views]
-    with ThreadPoolExecutor(workers) as pool:
-        return list(pool.map(lambda v: extract_features(v, **params), views))
 
 
 def match_features(a: ViewFeatures, b: ViewFeatures, ratio: float = 0.75) -> np.ndarray:

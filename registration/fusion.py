@@ -13,13 +13,14 @@ import open3d as o3d
 from supportmap.datasets.types import View
 
 
-def _world_points(view: View, pose: np.ndarray, sel: np.ndarray, stride: int) -> np.ndarray:
-    """World-frame points of the selected pixels of ``view`` (every ``stride``-th pixel)."""
+def grid_world_points(view: View, pose: np.ndarray | None, sel: np.ndarray, stride: int) -> np.ndarray:
+    """World-frame points (row-major) of the pixels ``sel`` selects on ``view``'s ``stride`` pixel grid
+    (``sel`` has the grid's shape); camera-frame points when ``pose`` is None."""
     v, u = np.nonzero(sel)
     z = view.depth[::stride, ::stride][v, u].astype(np.float64)
     k = view.intrinsics
     p = np.stack([(u * stride - k.cx) * z / k.fx, (v * stride - k.cy) * z / k.fy, z], axis=1)
-    return p @ pose[:3, :3].T + pose[:3, 3]
+    return p if pose is None else p @ pose[:3, :3].T + pose[:3, 3]
 
 
 def fuse_map(views: list[View], poses: list[np.ndarray | None], voxel_size: float = 0.005,
@@ -65,7 +66,7 @@ def _stream_voxels(used: list, sels: list[np.ndarray], stride: int, voxel_size: 
     hi = np.full(3, -np.inf)
     for (view, pose), sel in zip(used, sels):
         if sel.any():
-            p = _world_points(view, pose, sel, stride)
+            p = grid_world_points(view, pose, sel, stride)
             lo, hi = np.minimum(lo, p.min(0)), np.maximum(hi, p.max(0))
     origin = lo - voxel_size * 0.5
     dims = np.floor((hi - origin) / voxel_size).astype(np.int64) + 1
@@ -90,7 +91,7 @@ def _stream_voxels(used: list, sels: list[np.ndarray], stride: int, voxel_size: 
     for (view, pose), sel in zip(used, sels):
         if not sel.any():
             continue
-        p = _world_points(view, pose, sel, stride)
+        p = grid_world_points(view, pose, sel, stride)
         idx = np.floor((p - origin) / voxel_size).astype(np.int64)
         batch_keys.append((idx[:, 0] * dims[1] + idx[:, 1]) * dims[2] + idx[:, 2])
         batch.append(np.concatenate([p, view.color[::stride, ::stride][sel] / 255.0, np.ones((len(p), 1))], axis=1))
