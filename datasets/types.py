@@ -71,7 +71,13 @@ class SupportRelation:
 
 @dataclass(frozen=True)
 class CameraIntrinsics:
-    """Pinhole intrinsics plus the depth PNG scale (metres = value / depth_scale)."""
+    """Pinhole intrinsics plus the depth PNG scale (metres = value / depth_scale).
+
+    ``depth_registered``: the depth image is registered to the colour image (one pixel grid, these
+    intrinsics for both), as FORMAT.md's native sequences and most RGB-D drivers deliver them; False
+    where the data set says its colour and depth cameras were not registered (7-Scenes). Stages that
+    compare colour with depth pixel by pixel (photometric refinement) run only when it is True.
+    """
 
     width: int
     height: int
@@ -80,6 +86,7 @@ class CameraIntrinsics:
     cx: float
     cy: float
     depth_scale: float = 1000.0
+    depth_registered: bool = True
 
     @property
     def matrix(self) -> np.ndarray:

@@ -325,8 +325,9 @@ def photometric_refine(view_i: View, view_j: View, init: np.ndarray, max_depth: 
     Kept only when it stays within ``max_shift`` metres and ``max_turn_deg`` of ``init`` (photometric
     alignment converges only from close; a larger move is a divergence); ``scale``: images resized
     (0.5 = a quarter of the pixels). Returns (transform, kept).
-    Helps where colour and depth are registered (TUM fr1 pair: rotation error 0.99 -> 0.26 degrees); no
-    gain where they are not (7-Scenes), hence off by default.
+    The reference for ``photometric.photometric_refine_sparse`` (``photometric_solver="open3d"``): TUM fr1
+    pair rotation error 0.99 -> 0.29 degrees (sparse 0.42), generated scenes median ATE 2.8 -> 1.3 mm
+    (sparse 0.9) at about 4 times the sparse one's CPU time.
     """
     k = view_i.intrinsics
     w, h = int(round(k.width * scale)), int(round(k.height * scale))

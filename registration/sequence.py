@@ -22,6 +22,7 @@ from supportmap.registration.pairwise import (PairReport, icp_source, overlap_fr
                                               photometric_refine, register_pair_from_poses, register_pair_global,
                                               view_cloud)
 from supportmap.registration.posegraph import connected_views, optimise_pose_graph
+from supportmap.registration.photometric import photometric_refine_sparse, prepare_source
 
 log = logging.getLogger(__name__)
 
@@ -227,7 +228,8 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                       global_fallback: bool = True, colmap_fallback: bool = False, gravity: bool = True,
                       gravity_voxel_size: float = 0.04, overlap_bridges: bool = True,
                       colour_factor: float = 4.0, check_intrinsics: bool = True, workers: int = 2,
-                      ransac_models: int = 3, photometric: bool = False, wide_angle_deg: float = 60.0,
+                      ransac_models: int = 3, photometric: bool | str = "auto", photometric_solver: str = "sparse",
+                      wide_angle_deg: float = 60.0,
                       icp_iterations: int = 30, overlap_iterations: int = 20, icp_solver: str = "scipy",
                       icp_tolerance: tuple[float, float] = (1e-4, 1e-5), seed: int = 0) -> RegistrationResult:
     """Register ``views`` into one frame: poses from view 0 (or the first registered view), then +z up.
@@ -246,11 +248,21 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
     single thread: ICP CPU -30 %, ATE 12 frames 1.89 -> 1.85 cm, 40 frames 2.96 -> 2.96 cm; 20 generated
     scenes: median ATE 2.2 -> 2.8 mm; Open3D's 1e-6 almost never stops early and reproduces Open3D's ICP;
     3e-4 gave 3.04 cm at 40 frames, 1e-3 in the coarse stage 6.0 cm).
+    ``photometric``: refine the neighbouring pairs' ICP transforms by direct photometric alignment
+    (``photometric.photometric_refine_sparse``, or Open3D's dense RGB-D odometry with
+    ``photometric_solver="open3d"``); "auto" runs it when every view's colour and depth are registered
+    (``CameraIntrinsics.depth_registered``), as the refinement compares colour at depth's pixels.
     """
     if backend not in BACKENDS:
         raise ConfigError(f"unknown registration backend {backend!r} (choose one of {', '.join(BACKENDS)})")
     if icp_solver not in ("scipy", "open3d"):
         raise ConfigError(f"unknown ICP solver {icp_solver!r} (choose scipy or open3d)")
+    if photometric_solver not in ("sparse", "open3d"):
+        raise ConfigError(f"unknown photometric solver {photometric_solver!r} (choose sparse or open3d)")
+    if photometric == "auto":
+        photometric = all(v.intrinsics.depth_registered for v in views)
+    elif not isinstance(photometric, bool):
+        raise ConfigError(f"photometric must be true, false or 'auto', not {photometric!r}")
     if not views:
         raise RegistrationError("no views to register")
     n = len(views)
@@ -271,10 +283,13 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
         t = time.perf_counter()
         use_targets = icp_solver == "scipy" and backend == "sift-icp" and not colored_icp
 
+        sparse_photometric = photometric and photometric_solver == "sparse"
+
         def view_data(v: View) -> tuple:
             cloud = view_cloud(v, voxel_size, cloud_stride, max_depth)
             return (cloud, icp_source(cloud, icp_points), icp_target(cloud) if use_targets else None,
-                    grid_surface(v) if colour_factor > 0 else None)
+                    grid_surface(v) if colour_factor > 0 else None,
+                    prepare_source(v) if sparse_photometric else None)
 
         sift = dict(n_features=sift_features, scale=sift_scale)
         if workers <= 1 or n <= 1:
@@ -287,7 +302,7 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                 feats = [f.result() for f, _ in jobs]
                 seconds["features"] = time.perf_counter() - t
                 per_view = [c.result() for _, c in jobs]
-        clouds, sources, targets, surfaces = (list(x) for x in zip(*per_view))
+        clouds, sources, targets, surfaces, photo_sources = (list(x) for x in zip(*per_view))
         targets = targets if use_targets else None
         seconds["clouds"] = time.perf_counter() - t - seconds["features"]
 
@@ -367,10 +382,18 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
             t = time.perf_counter()
             near = [p for p in pairs if not p.failed and (p.j == p.i + 1 or (p.i, p.j) == (n - 1, 0))]
             # all readings up to the sensor's 4 m: the colour term is not hurt by depth noise as ICP is
-            for p, (tr, kept) in zip(near, _map(lambda p: photometric_refine(views[p.i], views[p.j], p.transform),
-                                                near, workers)):
+            def refine(p: PairReport) -> tuple[np.ndarray, bool, str]:
+                if photometric_solver == "sparse":
+                    r = photometric_refine_sparse(views[p.i], views[p.j], p.transform, source=photo_sources[p.j])
+                    return r.transform, r.kept, r.reason
+                tr, kept = photometric_refine(views[p.i], views[p.j], p.transform)
+                return tr, kept, "" if kept else "Open3D's odometry moved too far or failed"
+
+            for p, (tr, kept, why) in zip(near, _map(refine, near, workers)):
                 if kept:
                     p.transform, p.method = tr, p.method + "-photometric"
+                else:
+                    log.debug("pair %d-%d keeps its ICP transform: %s", p.i, p.j, why)
             seconds["photometric"] = time.perf_counter() - t
 
         # 4. pose graph on the largest connected set of views; meanwhile, on a thread of its own, the

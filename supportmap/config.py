@@ -52,9 +52,14 @@ class RegistrationConfig(_Section):
     ransac_models: int = Field(3, description="consensus sets found per pair by sequential RANSAC; the one whose "
                                "cloud lands best on the other view's depth is refined (a tiled floor gave 2 of 20 "
                                "generated scenes a wrong consensus with 3x the true one's inliers)")
-    photometric: bool = Field(False, description="refine neighbouring pairs by dense photometric RGB-D odometry at "
-                              "half resolution (TUM pair rotation 0.99 -> 0.26 deg; no gain on 7-Scenes, whose "
-                              "colour and depth are not registered; +0.08 s CPU per pair)")
+    photometric: Literal["auto"] | bool = Field(
+        "auto", description="refine neighbouring pairs by direct photometric alignment after ICP; auto = "
+        "when colour and depth are registered (CameraIntrinsics.depth_registered: not 7-Scenes). Generated "
+        "scenes: median ATE 2.8 -> 0.9 mm; TUM pair rotation 0.99 -> 0.42 deg; 7-Scenes, whose colour and "
+        "depth are not registered, 12 frames 1.8 -> 2.0 cm when forced on")
+    photometric_solver: Literal["sparse", "open3d"] = Field(
+        "sparse", description="sparse = registration/photometric.py (3000 high-gradient pixels, 0.04 s CPU "
+        "per pair); open3d = Open3D's dense colour-term RGB-D odometry at half resolution (0.15 s)")
     extra_edges: int = Field(0, description="also register views 2..1+extra_edges apart (extra pose-graph edges); "
                                             "0 measured best on 7-Scenes")
     global_fallback: bool = Field(True, description="FPFH + RANSAC global registration for failed adjacent pairs")

@@ -143,12 +143,16 @@ def test_tum_pair_relative_motion_matches_motion_capture(shared_data):
     est = np.linalg.inv(res.poses[0]) @ res.poses[1]
     truth = np.linalg.inv(seq.views[0].pose) @ seq.views[1].pose
     rot, trans = transform_error(est, truth)
-    # measured 0.99 deg / 3.3 mm by ICP alone; the target (0.3 deg) needs the photometric refinement
-    assert rot < 1.5 and trans < 0.01, (rot, trans)
-    res = register_sequence(seq.views, False, gravity=False, photometric=True)
+    # the default refines ICP photometrically here (colour and depth registered): measured 0.42 deg / 1.7 mm;
+    # ICP alone 0.99 deg / 3.3 mm, Open3D's dense photometric odometry 0.29 deg / 2.2 mm
     assert res.pairs[0].method.endswith("photometric")
+    assert rot < 0.6 and trans < 0.005, (rot, trans)
+    icp = register_sequence(seq.views, False, gravity=False, photometric=False)
+    rot_icp, _ = transform_error(np.linalg.inv(icp.poses[0]) @ icp.poses[1], truth)
+    assert rot < rot_icp - 0.3 and rot_icp < 1.5, (rot, rot_icp)
+    res = register_sequence(seq.views, False, gravity=False, photometric_solver="open3d")
     rot, trans = transform_error(np.linalg.inv(res.poses[0]) @ res.poses[1], truth)
-    assert rot < 0.45 and trans < 0.005, (rot, trans)  # measured 0.26 deg, 2.5 mm
+    assert rot < 0.45 and trans < 0.005, (rot, trans)
 
 
 def test_pair_without_overlap_is_failed_and_view_reported(kitchen, shared_data):

@@ -116,8 +116,10 @@ def bench_kitchen(n: int, colmap: bool, quick: bool = False) -> None:
             print(row("supportmap sift-icp (default), again", again.poses, gt, s))
         print("\nsift-icp stages (wall s): " + ", ".join(f"{k} {v:.2f}" for k, v in ours.seconds.items()))
         return
-    photo, s = timed(register_sequence, views, False, photometric=True)
-    print(row("supportmap sift-icp + photometric", photo.poses, gt, s))
+    # 7-Scenes colour and depth are not registered, so the default leaves the photometric step out
+    for solver in ("sparse", "open3d"):
+        photo, s = timed(register_sequence, views, False, photometric=True, photometric_solver=solver)
+        print(row(f"supportmap sift-icp + photometric forced on ({solver})", photo.poses, gt, s))
     kiss, s = timed(register_sequence, views, False, "kiss-icp")
     print(row("supportmap kiss-icp", kiss.poses, gt, s))
     if colmap:
@@ -151,8 +153,9 @@ def bench_tum() -> None:
           f"deg / {1000 * np.linalg.norm(gap[:3, 3]):.1f} mm: the last column)\n")
     print("| method | translation error mm | rotation error deg | seconds | CPU seconds | error at depth times mm / deg |"
           "\n|---|---|---|---|---|---|")
-    for label, name, kw in (("sift-icp (default)", "sift-icp", {}), ("sift-icp + photometric", "sift-icp",
-                                                                      {"photometric": True}),
+    for label, name, kw in (("sift-icp (default: + sparse photometric)", "sift-icp", {}),
+                            ("sift-icp + Open3D photometric", "sift-icp", {"photometric_solver": "open3d"}),
+                            ("sift-icp, no photometric (ICP only)", "sift-icp", {"photometric": False}),
                             ("kiss-icp", "kiss-icp", {})):
         res, s = timed(register_sequence, seq.views, False, name, gravity=False, **kw)
         est = np.linalg.inv(res.poses[0]) @ res.poses[1]

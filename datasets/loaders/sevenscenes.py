@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 
@@ -87,6 +88,9 @@ def load_sevenscenes(root: str | Path, stride: int = 1, max_views: int | None = 
             h, w = depth.shape
             intr = (read_intrinsics_txt(k_file, w, h) if k_file is not None
                     else CameraIntrinsics(w, h, *DEFAULT_K, DEPTH_SCALE))
+            # the data set's README: colour and depth cameras were not calibrated to each other (the
+            # colour image is 10-25 pixels off the depth at object edges)
+            intr = dataclasses.replace(intr, depth_registered=False)
         elif depth.shape != (intr.height, intr.width):
             raise DataFormatError(df, f"size {depth.shape[1]}x{depth.shape[0]} differs from the first frame "
                                       f"{intr.width}x{intr.height}")
