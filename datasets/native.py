@@ -143,15 +143,20 @@ def read_camera(path: Path) -> tuple[CameraIntrinsics, bool]:
         raise DataFormatError(path, f"image size {w}x{h} is absurd (limit {MAX_SIDE} per side)")
     if cam["fx"] <= 0 or cam["fy"] <= 0 or cam["depth_scale"] <= 0:
         raise DataFormatError(path, "fx, fy and depth_scale must be positive")
+    registered = cam.get("depth_registered", True)
+    if not isinstance(registered, bool):
+        raise DataFormatError(path, f"key 'depth_registered' must be true or false, got {registered!r}")
     intr = CameraIntrinsics(int(w), int(h), float(cam["fx"]), float(cam["fy"]), float(cam["cx"]),
-                            float(cam["cy"]), float(cam["depth_scale"]))
+                            float(cam["cy"]), float(cam["depth_scale"]), registered)
     return intr, bool(cam.get("circular", False))
 
 
 def write_camera(path: Path, intr: CameraIntrinsics, circular: bool) -> None:
-    """Write camera.json."""
+    """Write camera.json; ``"depth_registered": false`` only for colour and depth not registered (7-Scenes)."""
     cam = {"width": intr.width, "height": intr.height, "fx": intr.fx, "fy": intr.fy, "cx": intr.cx,
            "cy": intr.cy, "depth_scale": intr.depth_scale, "circular": bool(circular)}
+    if not intr.depth_registered:   # an optional key beyond FORMAT.md's; readers that do not know it ignore it
+        cam["depth_registered"] = False
     Path(path).write_text(json.dumps(cam, indent=1) + "\n")
 
 

@@ -5,7 +5,7 @@ millimetres across the image) the clouds' best fit is a slightly wrong motion. T
 of the colour image do not share that error. This module refines a pair's transform by
 Gauss-Newton on the intensity differences of a few thousand high-gradient pixels of one view
 projected into the other (direct sparse alignment, as in DSO / semi-dense visual odometry), with
-an affine brightness change between the views, Huber weights and a coarse-to-fine blur schedule.
+an affine brightness change between the views, Huber weights and a coarse-to-fine image pyramid.
 
 It needs colour and depth registered pixel to pixel: where they are not (7-Scenes, whose colour and
 depth come from two cameras a few centimetres apart), colour edges sit 10-25 pixels off the depth
@@ -23,7 +23,8 @@ import numpy as np
 from supportmap.datasets.types import View
 from supportmap.registration.metrics import rotation_angle_deg
 
-# seconds on 640x480 views: selection ~4 ms, each Gauss-Newton step on 3000 points < 1 ms
+# 640x480 views, one thread: a source's preparation ~6 ms (register_sequence does it beside SIFT), one
+# refinement ~13 ms (about 18 Gauss-Newton steps on ~2000 points over the three levels)
 
 
 @dataclass

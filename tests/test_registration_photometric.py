@@ -7,26 +7,17 @@ import dataclasses
 import numpy as np
 import pytest
 
-from supportmap.datasets.errors import ConfigError
+from supportmap.datasets.errors import ConfigError, DataFormatError
 from supportmap.datasets.native import read_sequence
 from supportmap.registration import register_sequence
-from supportmap.registration.metrics import rotation_angle_deg
 from supportmap.registration.photometric import photometric_refine_sparse, select_pixels
+from test_registration import rigid as _rigid
+from test_registration import transform_error as error
 
 
 def rigid(rotvec_deg, t) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    out = np.eye(4)
-    out[:3, :3] = Rotation.from_rotvec(np.radians(rotvec_deg)).as_matrix()
-    out[:3, 3] = t
-    return out
-
-
-def error(est: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    """(rotation degrees, translation metres) of est relative to truth."""
-    e = np.linalg.inv(truth) @ est
-    return float(rotation_angle_deg(e[:3, :3])), float(np.linalg.norm(e[:3, 3]))
+    """4x4 rigid transform from a rotation vector in degrees and a translation."""
+    return _rigid(np.radians(rotvec_deg), t)
 
 
 @pytest.fixture(scope="module")
@@ -109,3 +100,23 @@ def test_bad_photometric_settings_are_config_errors(pair):
         register_sequence([a, b], False, photometric="sometimes")
     with pytest.raises(ConfigError, match="photometric solver"):
         register_sequence([a, b], False, photometric_solver="dense")
+
+
+def test_unregistered_colour_and_depth_survive_conversion_to_native(tmp_path, shared_data):
+    import json
+
+    from supportmap.datasets.loaders.sevenscenes import load_sevenscenes
+    from supportmap.datasets.native import read_camera, write_camera
+
+    intr = load_sevenscenes(shared_data / "sevenscenes-kitchen", max_views=1).intrinsics
+    write_camera(tmp_path / "camera.json", intr, False)
+    assert json.loads((tmp_path / "camera.json").read_text())["depth_registered"] is False
+    back, _ = read_camera(tmp_path / "camera.json")
+    assert back == intr and not back.depth_registered
+    write_camera(tmp_path / "camera.json", dataclasses.replace(intr, depth_registered=True), False)
+    assert "depth_registered" not in json.loads((tmp_path / "camera.json").read_text())  # FORMAT.md's keys only
+    assert read_camera(tmp_path / "camera.json")[0].depth_registered
+    (tmp_path / "camera.json").write_text(json.dumps({**json.loads((tmp_path / "camera.json").read_text()),
+                                                      "depth_registered": "no"}))
+    with pytest.raises(DataFormatError, match="depth_registered"):
+        read_camera(tmp_path / "camera.json")
