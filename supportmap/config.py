@@ -60,6 +60,16 @@ class RegistrationConfig(_Section):
     photometric_solver: Literal["sparse", "open3d"] = Field(
         "sparse", description="sparse = registration/photometric.py (3000 high-gradient pixels, 0.04 s CPU "
         "per pair); open3d = Open3D's dense colour-term RGB-D odometry at half resolution (0.15 s)")
+    icp_solver: Literal["scipy", "open3d"] = Field(
+        "scipy", description="scipy = registration/icp.py, one k-d tree per view built once (Open3D's "
+        "transforms within 0.1 mm / 0.01 deg); open3d = Open3D's point-to-plane ICP")
+    icp_iterations: int = Field(30, ge=1, description="ICP iterations per stage of a pair (15 raised the 40-frame "
+                                "7-Scenes ATE from 3.5 to 4.1 cm)")
+    overlap_iterations: int = Field(20, ge=1, description="ICP iterations of an extra overlap edge, started from "
+                                    "the optimised poses (40 frames: 2.97 cm at 30, 2.96 at 20, 3.11 at 10)")
+    icp_tolerance: tuple[float, float] = Field(
+        (1e-4, 1e-5), description="ICP's stop test (relative fitness change, inlier RMSE change in metres): "
+        "stops once it has settled (ICP CPU -30 %, same 7-Scenes ATE); Open3D's own default is (1e-6, 1e-6)")
     extra_edges: int = Field(0, description="also register views 2..1+extra_edges apart (extra pose-graph edges); "
                                             "0 measured best on 7-Scenes")
     global_fallback: bool = Field(True, description="FPFH + RANSAC global registration for failed adjacent pairs")

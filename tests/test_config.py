@@ -57,3 +57,17 @@ def test_dump_then_load_is_identity(tmp_path):
     dump_config(cfg, tmp_path / "config.yaml")
     assert yaml.safe_load((tmp_path / "config.yaml").read_text())["registration"]["voxel_size"] == 0.03
     assert load_config(tmp_path / "config.yaml") == cfg
+
+
+def test_registration_section_is_register_sequence_keywords_with_its_defaults():
+    import inspect
+
+    from supportmap.registration.sequence import register_sequence
+
+    params = inspect.signature(register_sequence).parameters
+    fields = load_config(None).registration.model_dump()
+    fields.pop("map_voxel_size")  # the fused map's, not registration's
+    assert params["backend"].default == fields.pop("backend")
+    for key, value in fields.items():
+        assert key in params, f"registration.{key} is not a register_sequence keyword"
+        assert params[key].default == value, (key, params[key].default, value)
