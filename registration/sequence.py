@@ -21,8 +21,8 @@ from supportmap.registration.metrics import rotation_angle_deg
 from supportmap.registration.pairwise import (PairReport, icp_source, overlap_fraction, register_pair,
                                               photometric_refine, register_pair_from_poses, register_pair_global,
                                               view_cloud)
-from supportmap.registration.posegraph import connected_views, optimise_pose_graph
 from supportmap.registration.photometric import photometric_refine_sparse, prepare_source
+from supportmap.registration.posegraph import connected_views, optimise_pose_graph
 
 log = logging.getLogger(__name__)
 

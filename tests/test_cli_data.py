@@ -45,12 +45,21 @@ def test_info_json_on_real_tum_pair(monkeypatch, capsys, shared_data):
     assert info["poses"] == 2 and info["labels"] == 0 and info["annotations"] is None
     assert 0.5 < info["depth_min_m"] < info["depth_max_m"] < 5.0
     assert 60.0 < info["depth_valid_percent"] < 90.0
+    assert info["intrinsics"]["depth_registered"] is True
+
+
+def test_info_says_when_colour_and_depth_are_not_registered(monkeypatch, capsys, shared_data):
+    code, out, _ = run_cli(monkeypatch, capsys, "info", str(shared_data / "sevenscenes-kitchen"))
+    assert code == 0 and "not registered" in out
+    code, out, _ = run_cli(monkeypatch, capsys, "info", str(shared_data / "sevenscenes-kitchen"), "--json")
+    assert code == 0 and json.loads(out)["intrinsics"]["depth_registered"] is False
 
 
 def test_info_table_on_osd(monkeypatch, capsys, shared_data):
     code, out, _ = run_cli(monkeypatch, capsys, "info", str(shared_data / "osd" / "test18.pcd"))
     assert code == 0
     assert "osd" in out and "640x480" in out and "1 of 1 views, 3 ids" in out and "poses" in out
+    assert "registered (one pixel grid)" in out
 
 
 def test_convert_tum_to_native_and_back(monkeypatch, capsys, shared_data, tmp_path):

@@ -59,6 +59,8 @@ def _table(info: dict) -> Table:
         ("views", f"{n}" + (" (circular)" if info["circular"] else "")),
         ("resolution", f"{k['width']}x{k['height']}"),
         ("intrinsics", f"fx={k['fx']:g} fy={k['fy']:g} cx={k['cx']:g} cy={k['cy']:g} depth_scale={k['depth_scale']:g}"),
+        ("colour and depth", "registered (one pixel grid)" if k.get("depth_registered", True)
+         else "not registered (photometric refinement off)"),
         ("depth range", depth),
         ("depth valid", f"{info['depth_valid_percent']:.1f} %"),
         ("poses", f"{info['poses']} of {n}" if info["poses"] else "no"),
