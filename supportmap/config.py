@@ -55,11 +55,12 @@ class RegistrationConfig(_Section):
     photometric: Literal["auto"] | bool = Field(
         "auto", description="refine neighbouring pairs by direct photometric alignment after ICP; auto = "
         "when colour and depth are registered (CameraIntrinsics.depth_registered: not 7-Scenes). Generated "
-        "scenes: median ATE 2.8 -> 0.9 mm; TUM pair rotation 0.99 -> 0.42 deg; 7-Scenes, whose colour and "
+        "scenes: median ATE 2.8 -> 0.8 mm; TUM pair rotation 0.99 -> 0.42 deg; 7-Scenes, whose colour and "
         "depth are not registered, 12 frames 1.8 -> 2.0 cm when forced on")
     photometric_solver: Literal["sparse", "open3d"] = Field(
-        "sparse", description="sparse = registration/photometric.py (3000 high-gradient pixels, 0.04 s CPU "
-        "per pair); open3d = Open3D's dense colour-term RGB-D odometry at half resolution (0.15 s)")
+        "sparse", description="sparse = registration/photometric.py (up to 3000 high-gradient pixels, ~0.015 s "
+        "CPU per pair; generated scenes median ATE 0.8 mm, TUM 0.42 deg); open3d = Open3D's dense colour-term "
+        "RGB-D odometry at half resolution (~0.15 s; 1.3 mm, TUM 0.29 deg)")
     icp_solver: Literal["scipy", "open3d"] = Field(
         "scipy", description="scipy = registration/icp.py, one k-d tree per view built once (Open3D's "
         "transforms within 0.1 mm / 0.01 deg); open3d = Open3D's point-to-plane ICP")
