@@ -62,7 +62,7 @@ def select_pixels(view: View, max_points: int = 3000, max_depth: float = 4.0, ce
     box = np.ones((5, 5), np.uint8)
     # no step between the readings of the 5 x 5 window
     ok = (z > 0) & (z <= max_depth)
-    ok &= (cv2.dilate(z, box) - cv2.erode(np.where(z > 0, z, np.inf).astype(np.float32), box)) <= edge_margin * z
+    ok &= (cv2.dilate(z, box) - cv2.erode(np.where(z > 0, z, np.inf), box)) <= edge_margin * z
     ok[:4], ok[-4:], ok[:, :4], ok[:, -4:] = False, False, False, False
     score = np.where(ok, mag, 0.0)
     h, w = score.shape
@@ -148,11 +148,12 @@ def photometric_refine_sparse(view_i: View, view_j: View, init: np.ndarray, *, m
     ``init`` (direct alignment converges only from close) and at least ``min_points`` points took part.
     A level ends when a step moves less than ``stop`` (metres, radians; twice that per coarser level)
     on every axis (20 generated scenes: median ATE 0.86 mm with 8 steps and (2e-5, 1e-4), 0.84 mm with
-    these defaults at 0.8 times the time). ``source``: view j's ``prepare_source`` when already at hand (same ``levels``,
-    ``max_points``, ``max_depth``).
+    these defaults at 0.8 times the time). ``source``: view j's ``prepare_source`` when already at hand;
+    it then fixes the pyramid depth, and ``levels``, ``max_points`` and ``max_depth`` are not used.
     """
     init = np.asarray(init, dtype=np.float64)
     src = prepare_source(view_j, levels, max_points, max_depth) if source is None else source
+    levels = len(src.refs)
     if len(src.points) < min_points:
         return PhotometricResult(init, False, len(src.points),
                                  reason=f"only {len(src.points)} textured pixels with depth")
