@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 
-class _Components:
+class RegionComponents:
     """Union-find over (view, local) regions that refuses to join two objects seen apart in one view."""
 
     def __init__(self, nodes: list[tuple[int, int]], neighbours: list[set[tuple[int, int]]]) -> None:
@@ -12,6 +12,7 @@ class _Components:
         self.neighbours = neighbours
 
     def find(self, n: tuple[int, int]) -> tuple[int, int]:
+        """The root (smallest member once joined) of the component holding region ``n``."""
         while self.parent[n] != n:
             self.parent[n] = self.parent[self.parent[n]]
             n = self.parent[n]
@@ -28,6 +29,7 @@ class _Components:
         return True
 
     def union(self, a: tuple[int, int], b: tuple[int, int]) -> bool:
+        """Join the components of ``a`` and ``b`` when ``compatible``; False when refused."""
         ra, rb = self.find(a), self.find(b)
         if ra == rb:
             return True

@@ -6,11 +6,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from supportmap.multiview.components import _Components
+from supportmap.multiview.components import RegionComponents
 from supportmap.multiview.mapping import image_shifts, project
 
 
-def _component_luts(comps: _Components, cues: list) -> tuple[list, list[np.ndarray]]:
+def _component_luts(comps: RegionComponents, cues: list) -> tuple[list, list[np.ndarray]]:
     """Current component roots and, per view, an array local id -> component index."""
     roots = sorted({comps.find(n) for n in comps.parent})
     rid = {r: k for k, r in enumerate(roots)}
@@ -106,7 +106,7 @@ def covisible_votes(cues: list, luts: list[np.ndarray], n_comp: int, v: int, tol
     return _votes(counts, cues, luts, len(cues[v].ids) + 1, n_comp)
 
 
-def _merge_covisible(comps: _Components, cues: list, notes: list[str], min_points: int = 10,
+def merge_covisible(comps: RegionComponents, cues: list, notes: list[str], min_points: int = 10,
                      min_share: float = 0.5, own_ratio: float = 0.5, tolerance: float = 0.02,
                      search: int = 12, counts: Callable[[int], list] | None = None) -> None:
     """Join a region of one view to another component that the other views' points place on it.

@@ -9,11 +9,11 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from supportmap.multiview.components import _Components
+from supportmap.multiview.components import RegionComponents
 from supportmap.multiview.mapping import sorted_unique
 
 
-def _merge_by_overlap(comps: _Components, cues: list, min_overlap: float, notes: list[str]) -> None:
+def merge_by_overlap(comps: RegionComponents, cues: list, min_overlap: float, notes: list[str]) -> None:
     """Join components never seen in one view whose voxels overlap (an object that reappears later)."""
     keys, owner = [], []
     roots = sorted({comps.find(n) for n in comps.parent})
@@ -53,7 +53,7 @@ def _merge_by_overlap(comps: _Components, cues: list, min_overlap: float, notes:
             notes.append(f"regions {a} and {b} joined: same place in space (overlap {score[k]:.2f})")
 
 
-class _Clouds:
+class RegionClouds:
     """Each (view, local id) region's world points and their box, for nearest-neighbour gaps between regions."""
 
     def __init__(self, grouped: list[tuple[dict[int, np.ndarray], dict[int, np.ndarray]]]) -> None:
@@ -97,8 +97,8 @@ class _Clouds:
 _NO_POINTS = np.zeros((0, 3))
 
 
-def _merge_reappearing(comps: _Components, cues: list, notes: list[str], max_gap: float,
-                       query_cap: int = 300, clouds: _Clouds | None = None) -> None:
+def merge_reappearing(comps: RegionComponents, cues: list, notes: list[str], max_gap: float,
+                       query_cap: int = 300, clouds: RegionClouds | None = None) -> None:
     """Join a region of view b absent from view b-1 to a region of an earlier, non-adjacent view that left
     when their 3D points lie together (10th percentile of nearest-neighbour gaps under ``max_gap``), mutually.
 
@@ -106,12 +106,12 @@ def _merge_reappearing(comps: _Components, cues: list, notes: list[str], max_gap
     nearness does, and only regions that are absent from b-1 and b are candidates. Gaps are
     searched only up to the distance that can still bring the percentile under ``max_gap``
     (regions whose boxes lie farther apart are not searched): beyond it a gap only has to lose.
-    ``clouds``: the regions' points (``_Clouds``), when already grouped.
+    ``clouds``: the regions' points (``RegionClouds``), when already grouped.
     """
     def views_of(node: tuple[int, int]) -> set[int]:
         return {v for v, _ in comps.members[comps.find(node)]}
 
-    clouds = _Clouds([_grouped(c) for c in cues]) if clouds is None else clouds
+    clouds = RegionClouds([points_and_boxes(c) for c in cues]) if clouds is None else clouds
     for b in range(2, len(cues)):
         if cues[b].points is None:
             continue
@@ -163,13 +163,11 @@ def _percentile_reach(n: int, q: float, limit: float) -> float:
     return float(limit * 1.01 / t) if t >= 0.01 else (float(limit) * 1.01 if t == 0 else np.inf)
 
 
-def _points_by_region(c) -> dict[int, np.ndarray]:
-    """A view's world points grouped by local region id (one stable sort, no per-region scan)."""
-    return _grouped(c)[0]
+def points_and_boxes(c) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """A view's world points grouped by local region id and each region's box (2x3: min, max corner).
 
-
-def _grouped(c) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
-    """``_points_by_region`` and each region's box (2x3: min, max corner) from the same sort."""
+    One stable sort of the points by label, no per-region scan; the input of ``RegionClouds``.
+    """
     if c.points is None or not len(c.points):
         return {}, {}
     order = np.argsort(c.point_labels, kind="stable")
@@ -200,8 +198,8 @@ def _percentile_rows(d: np.ndarray, q: float) -> np.ndarray:
     return out
 
 
-def _merge_orphans(comps: _Components, cues: list, notes: list[str], orphan_gap: float,
-                   clouds: _Clouds | None = None) -> None:
+def merge_orphans(comps: RegionComponents, cues: list, notes: list[str], orphan_gap: float,
+                   clouds: RegionClouds | None = None) -> None:
     """Join a region seen by one view only to the one component whose 3D points it lies on.
 
     A sliver of an object (mostly hidden in its view) often has too little co-visible evidence
@@ -211,7 +209,7 @@ def _merge_orphans(comps: _Components, cues: list, notes: list[str], orphan_gap:
     Gaps are searched up to 4 ``orphan_gap``, region by region of the component: a median
     under 2 ``orphan_gap`` (all the test needs exactly) has both middle gaps under 4.
     """
-    clouds = _Clouds([_grouped(c) for c in cues]) if clouds is None else clouds
+    clouds = RegionClouds([points_and_boxes(c) for c in cues]) if clouds is None else clouds
     roots = sorted({comps.find(n) for n in comps.parent})
     orphans = [r for r in roots if len(comps.members[r]) == 1 and len(clouds.points(comps.members[r][0]))]
     # the components as they are before any join here; one without points has no gap

@@ -11,7 +11,9 @@ region ids, then one row per view ``i,c_1,...,c_n`` where c_g is the region's
 local id in view i, 0 if the view does not show it.
 
 The table's data class and its building live here; the union-find is in
-``components``, the passes over non-adjacent views in ``covisible`` and ``reappear``.
+``components``, the passes over non-adjacent views in ``covisible`` and ``reappear``, the
+threads that run the table-free work in ``executor``. ``region_table`` is T_R as the pipeline
+fuses it: built, then the global regions that join different objects split (``unmerge``).
 """
 
 from __future__ import annotations
@@ -19,8 +21,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import logging
-from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -28,10 +29,17 @@ import numpy as np
 
 from supportmap.datasets.errors import ConfigError, DataFormatError
 from supportmap.datasets.types import View
-from supportmap.multiview.components import _Components
-from supportmap.multiview.covisible import _merge_covisible, covisible_counts
-from supportmap.multiview.mapping import DEFAULT_EVIDENCE, map_two_views, region_cues
-from supportmap.multiview.reappear import _Clouds, _grouped, _merge_by_overlap, _merge_orphans, _merge_reappearing
+from supportmap.multiview.components import RegionComponents
+from supportmap.multiview.covisible import covisible_counts, merge_covisible
+from supportmap.multiview.executor import Tasks
+from supportmap.multiview.mapping import DEFAULT_EVIDENCE, RegionMatch, map_two_views, region_cues
+from supportmap.multiview.reappear import (
+    RegionClouds,
+    merge_by_overlap,
+    merge_orphans,
+    merge_reappearing,
+    points_and_boxes,
+)
 
 log = logging.getLogger(__name__)
 
@@ -157,11 +165,12 @@ def build_region_table(views: list[View], labels: list[np.ndarray], circular: bo
     nearest-neighbour distances) under which a region that reappears joins one that left
     (8 cm: opposite faces of a small prop); ``orphan_gap`` the median 3D gap under which a region
     seen by one view only joins the component it lies on (1 cm ~ Kinect noise; 0 = off);
-    ``covisible`` checks every view against all the others (``_merge_covisible``), a region
+    ``covisible`` checks every view against all the others (``merge_covisible``), a region
     joining another component on ``covisible_points`` co-visible points (every second point
     of the other views: 10 ~ the pairwise ``min_points``; measured on 20 generated scenes).
     ``features``: per-view SIFT features to reuse. ``workers``: threads (the caller's included) for
-    the work that needs no table (cues, pair matches, co-visible counts); the table does not depend on it.
+    the work that needs no table (cues, pair matches, co-visible counts; ``executor.Tasks``); the table
+    does not depend on it.
     """
     params = dict(params, min_matches=min_matches, min_points=min_points, min_share=min_share,
                   depth_tolerance=depth_tolerance, split_share=split_share, search=search, seed=seed)
@@ -169,84 +178,81 @@ def build_region_table(views: list[View], labels: list[np.ndarray], circular: bo
         raise ConfigError(f"{len(views)} views but {len(labels)} label images")
     if poses is not None:
         views = [dataclasses.replace(v, pose=p) for v, p in zip(views, poses)]
-    pool = ThreadPoolExecutor(workers - 1, thread_name_prefix="mapping") if workers > 1 and len(views) > 1 else None
-    try:
+    helpers = workers - 1 if workers > 1 and len(views) > 1 else 0
+    with Tasks(helpers, name="mapping") as tasks:
         return _build(views, labels, circular, evidence, nonadjacent, min_overlap, max_gap, voxel_size,
-                      features, orphan_gap, covisible, covisible_points, params, pool)
-    finally:
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
-
-
-class _Jobs:
-    """Work that needs no table, run in order by a helper thread and by the caller while it waits for a result."""
-
-    def __init__(self, pool: ThreadPoolExecutor | None) -> None:
-        self.pool, self.jobs, self.futures, self.done = pool, [], [], {}
-
-    def add(self, job: Callable[[], object]) -> int:
-        """Queue ``job``; its number for ``result``."""
-        self.jobs.append(job)
-        self.futures.append(self.pool.submit(job) if self.pool is not None else None)
-        return len(self.jobs) - 1
-
-    def result(self, k: int) -> object:
-        """Result of job ``k``; while it runs on the helper, the caller runs the next jobs not begun."""
-        while k not in self.done:
-            f = self.futures[k]
-            if f is None or f.cancel():
-                self.done[k] = self.jobs[k]()
-            elif f.done():
-                return f.result()
-            else:
-                later = next((j for j in range(k + 1, len(self.jobs)) if j not in self.done
-                              and self.futures[j] is not None and self.futures[j].cancel()), None)
-                if later is None:
-                    return f.result()
-                self.done[later] = self.jobs[later]()
-        return self.done[k]
+                      features, orphan_gap, covisible, covisible_points, params, tasks)
 
 
 def _build(views: list[View], labels: list[np.ndarray], circular: bool, evidence: str, nonadjacent: bool,
            min_overlap: float, max_gap: float, voxel_size: float, features: list | None, orphan_gap: float,
-           covisible: bool, covisible_points: int, params: dict, pool: ThreadPoolExecutor | None) -> RegionTable:
-    """``build_region_table`` once its arguments are checked; the work that needs no table shared with ``pool``."""
+           covisible: bool, covisible_points: int, params: dict, tasks: Tasks) -> RegionTable:
+    """``build_region_table`` once its arguments are checked; the work that needs no table queued on ``tasks``."""
     n = len(views)
     depth_tolerance, search, min_share = params["depth_tolerance"], params["search"], params["min_share"]
-    jobs = _Jobs(pool)
-    first = [jobs.add(lambda i=i: region_cues(views[i], labels[i], evidence, voxel_size,
-                                              features=None if features is None else features[i]))
-             for i in range(n)]
-    cues = [jobs.result(k) for k in first]
-    pairs = [(i - 1, i) for i in range(1, n)]
-    if circular and n > 2:
-        pairs.append((n - 1, 0))  # cross-check last -> first
-    extra = nonadjacent and evidence != "sift" and n > 2
-    # queued in the order they are needed: pair matches, co-visible counts per view, points per region
-    matching = [jobs.add(lambda a=a, b=b: map_two_views(cues[a], None, cues[b], None, evidence=evidence,
-                                                        voxel_size=voxel_size, **params)) for a, b in pairs]
-    counting = [jobs.add(lambda v=v: covisible_counts(cues, v, depth_tolerance, search)) for v in range(n)] \
-        if extra and covisible else []
-    grouping = [jobs.add(lambda c=c: _grouped(c)) for c in cues] if extra else []
+    # 1. each view's region cues: labels, depth points, voxels, neighbouring regions (and SIFT features)
+    cues = [t.result() for t in tasks.map(lambda i: region_cues(
+        views[i], labels[i], evidence, voxel_size, features=None if features is None else features[i]), range(n))]
+    # 2. the pairs mapped (thesis 4.3.1): each view to the previous one; a circular capture also last -> first
+    pairs = [(i - 1, i) for i in range(1, n)] + ([(n - 1, 0)] if circular and n > 2 else [])
+    nonadjacent = nonadjacent and evidence != "sift" and n > 2
+    # the work that needs no table, queued in the order it is needed: pair matches, co-visible counts, region points
+    matches = tasks.map(lambda ab: map_two_views(cues[ab[0]], None, cues[ab[1]], None, evidence=evidence,
+                                                 voxel_size=voxel_size, **params), pairs)
+    counts = tasks.map(lambda v: covisible_counts(cues, v, depth_tolerance, search), range(n)) \
+        if nonadjacent and covisible else []
+    grouped = tasks.map(points_and_boxes, cues) if nonadjacent else []
+    # 3. T_R from the first view on: matched regions share a column, the others open new ones
     nodes = [(i, int(loc)) for i, c in enumerate(cues) for loc in c.ids]
-    comps = _Components(nodes, [c.neighbours for c in cues])
+    comps = RegionComponents(nodes, [c.neighbours for c in cues])
     notes: list[str] = []
-    for (a, b), k in zip(pairs, matching):
-        match = jobs.result(k)
-        notes += [f"views {a}->{b}: {m}" for m in match.log]
-        for i, j in match.pairs:
-            if not comps.union((a, i), (b, j)):
-                notes.append(f"views {a}->{b}: region {i} -> {j} inconsistent with the table; not joined")
-    if extra:
-        _merge_by_overlap(comps, cues, min_overlap, notes)
+    for (a, b), match in zip(pairs, matches):
+        notes += _join_matched(comps, a, b, match.result())
+    # 4. registered views: columns of non-adjacent views joined by where their regions lie in space
+    if nonadjacent:
+        merge_by_overlap(comps, cues, min_overlap, notes)
         if covisible:
-            _merge_covisible(comps, cues, notes, covisible_points, min_share, tolerance=depth_tolerance, search=search,
-                             counts=lambda v: jobs.result(counting[v]))
-        clouds = _Clouds([jobs.result(k) for k in grouping])
-        _merge_reappearing(comps, cues, notes, max_gap, clouds=clouds)
+            merge_covisible(comps, cues, notes, covisible_points, min_share, tolerance=depth_tolerance, search=search,
+                            counts=lambda v: counts[v].result())
+        clouds = RegionClouds([t.result() for t in grouped])
+        merge_reappearing(comps, cues, notes, max_gap, clouds=clouds)
         if orphan_gap > 0:
-            _merge_orphans(comps, cues, notes, orphan_gap, clouds=clouds)
+            merge_orphans(comps, cues, notes, orphan_gap, clouds=clouds)
+    # 5. one column per component
     return _table_from(comps, nodes, n, notes)
+
+
+def _join_matched(comps: RegionComponents, a: int, b: int, match: RegionMatch) -> list[str]:
+    """Join the regions ``map_two_views`` matched between views ``a`` and ``b``; the notes of the mapping."""
+    notes = [f"views {a}->{b}: {m}" for m in match.log]
+    for i, j in match.pairs:
+        if not comps.union((a, i), (b, j)):
+            notes.append(f"views {a}->{b}: region {i} -> {j} inconsistent with the table; not joined")
+    return notes
+
+
+def region_table(views: list[View], labels: list[np.ndarray], classes: Sequence[Mapping[int, str]],
+                 relations: Sequence[Sequence], split_mixed_min_views: int = 2, split_stacked_min_views: int = 2,
+                 **mapping) -> RegionTable:
+    """T_R as the pipeline fuses it: ``build_region_table`` (``mapping``: its keyword arguments), then the
+    global regions that join different objects split, by structure class then stacks (thesis 4.3.2).
+
+    ``classes``: per view, local id -> structure class (``split_mixed_regions``, skipped when
+    ``split_mixed_min_views`` is 0); ``relations``: per view, support relations in local ids
+    (``split_stacked_regions`` on the regions' world centroids, skipped when ``split_stacked_min_views``
+    is 0). The defaults are config's ``fusion.split_mixed_min_views`` and ``fusion.split_stacked_min_views``.
+    """
+    from supportmap.multiview import unmerge  # unmerge builds on RegionTable: imported when called
+
+    table = build_region_table(views, labels, **mapping)
+    if split_mixed_min_views:
+        table = unmerge.split_mixed_regions(table, classes, min_views=split_mixed_min_views)
+    if split_stacked_min_views:
+        poses = mapping.get("poses")
+        posed = views if poses is None else [dataclasses.replace(v, pose=p) for v, p in zip(views, poses)]
+        table = unmerge.split_stacked_regions(table, relations, unmerge.region_centroids(posed, labels),
+                                              min_views=split_stacked_min_views)
+    return table
 
 
 def place_regions(grid: np.ndarray, aliases: dict[tuple[int, int], int],
@@ -260,7 +266,7 @@ def place_regions(grid: np.ndarray, aliases: dict[tuple[int, int], int],
             aliases[(v, loc)] = g
 
 
-def _table_from(comps: _Components, nodes: list[tuple[int, int]], n_views: int, notes: list[str]) -> RegionTable:
+def _table_from(comps: RegionComponents, nodes: list[tuple[int, int]], n_views: int, notes: list[str]) -> RegionTable:
     """Columns in order of first appearance (view, local id); smallest local id of a split in the cell."""
     roots = sorted({comps.find(x) for x in nodes}, key=lambda r: min(comps.members[r]))
     table = np.zeros((n_views, len(roots)), dtype=np.int32)

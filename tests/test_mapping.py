@@ -295,11 +295,11 @@ def test_percentile_rows_equal_numpy():
 def test_region_gaps_exact_within_reach():
     from scipy.spatial.distance import cdist
 
-    from supportmap.multiview.reappear import _Clouds
+    from supportmap.multiview.reappear import RegionClouds
 
     rng = np.random.default_rng(5)
     pts = rng.uniform(0, 0.5, size=(400, 3))
-    clouds = _Clouds([({1: pts}, {1: np.stack([pts.min(axis=0), pts.max(axis=0)])})])
+    clouds = RegionClouds([({1: pts}, {1: np.stack([pts.min(axis=0), pts.max(axis=0)])})])
     q = rng.uniform(-0.2, 0.7, size=(200, 3))
     truth = cdist(q, pts).min(axis=1)
     got = clouds.gaps((0, 1), q, 0.05)

@@ -130,7 +130,7 @@ MUTATIONS: list[Mutation] = [
       ("tests/test_unmerge.py::test_floor_and_table_split_into_two_global_regions",),
       "split_mixed_regions leaves T_R unchanged"),
     M("region-table-identity", "multiview/region_table.py",
-      "    pool = ThreadPoolExecutor(workers - 1, thread_name_prefix=\"mapping\") if workers > 1 and len(views) > 1 else None",
+      "    helpers = workers - 1 if workers > 1 and len(views) > 1 else 0",
       "    grid = np.zeros((len(labels), max(int(np.max(lab)) for lab in labels)), dtype=np.int32)\n"
       "    for v, lab in enumerate(labels):\n"
       "        for k in np.unique(lab[lab > 0]):\n"
