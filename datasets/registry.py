@@ -67,24 +67,24 @@ def _native_detect(path: Path) -> bool:
         return True  # let the native reader report the unreadable file
 
 
-LOADERS: dict[str, SequenceLoader] = {
-    "native": FormatLoader("native", "supportmap folder: camera.json, color/, depth/, [poses.txt, labels/, scene.json]",
-                           _native_detect, native.read_sequence),
-    "7scenes": FormatLoader("7scenes", "Microsoft 7-Scenes: frame-XXXXXX.color/.depth/.pose + camera-intrinsics.txt",
-                            sevenscenes.detect, sevenscenes.load_sevenscenes),
-    "tum": FormatLoader("tum", "TUM RGB-D: rgb/ depth/ by timestamp + *groundtruth*.txt",
-                        tum.detect, tum.load_tum),
-    "redwood": FormatLoader("redwood", "Redwood / Open3D reconstruction: color/ depth/ + .log trajectory",
-                            redwood.detect, redwood.load_redwood),
-    "osd": FormatLoader("osd", "Object Segmentation Database: organized PCD files with a label field",
-                        osd.detect, osd.load_osd),
-    "labelme": FormatLoader("labelme", "LabelMe JSON polygons beside colour (and depth) images",
-                            labelme.detect, labelme.load_labelme),
-    "nyu": FormatLoader("nyu", "NYU Depth v2 labelled set: nyu_depth_v2_labeled.mat [+ support_labels.mat]",
-                        nyu.detect, nyu.load_nyu),
-    "realsense": FormatLoader("realsense", "RealSense recording: a librealsense .bag file (or a folder holding one)",
-                              realsense.detect, realsense.load_realsense),
-}
+# Each format named once: its loader's name is its key.
+LOADERS: dict[str, SequenceLoader] = {f.name: f for f in (
+    FormatLoader("native", "supportmap folder: camera.json, color/, depth/, [poses.txt, labels/, scene.json]",
+                 _native_detect, native.read_sequence),
+    FormatLoader("7scenes", "Microsoft 7-Scenes: frame-XXXXXX.color/.depth/.pose + camera-intrinsics.txt",
+                 sevenscenes.detect, sevenscenes.load_sevenscenes),
+    FormatLoader("tum", "TUM RGB-D: rgb/ depth/ by timestamp + *groundtruth*.txt", tum.detect, tum.load_tum),
+    FormatLoader("redwood", "Redwood / Open3D reconstruction: color/ depth/ + .log trajectory",
+                 redwood.detect, redwood.load_redwood),
+    FormatLoader("osd", "Object Segmentation Database: organized PCD files with a label field",
+                 osd.detect, osd.load_osd),
+    FormatLoader("labelme", "LabelMe JSON polygons beside colour (and depth) images",
+                 labelme.detect, labelme.load_labelme),
+    FormatLoader("nyu", "NYU Depth v2 labelled set: nyu_depth_v2_labeled.mat [+ support_labels.mat]",
+                 nyu.detect, nyu.load_nyu),
+    FormatLoader("realsense", "RealSense recording: a librealsense .bag file (or a folder holding one)",
+                 realsense.detect, realsense.load_realsense),
+)}
 
 
 # Detection tries the most specific layouts first (a LabelMe folder may also hold color/ and depth/,
