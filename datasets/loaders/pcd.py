@@ -125,14 +125,21 @@ def _check_body(path: Path, kind: str, body: bytes, dtypes: list[np.dtype], coun
             raise DataFormatError(path, f"PCD compressed data is truncated ({len(body) - 8} of {csize} bytes)")
 
 
-def read_pcd(path: str | Path) -> tuple[dict[str, np.ndarray], int, int]:
-    """Read a PCD file into ({field: array of POINTS values}, width, height); ascii, binary or binary_compressed."""
-    path = Path(path)
+def _checked_file(path: Path) -> tuple[bytes, tuple[list[str], list[np.dtype], list[int], int, int, int, str, int]]:
+    """The bytes of a PCD file and its ``_layout``, once the data after the header can hold what it promises."""
     if not path.is_file():
         raise DataFormatError(path, "file does not exist")
     raw = path.read_bytes()
-    fields, dtypes, counts, width, height, npts, kind, pos = _layout(path, raw)
+    layout = _layout(path, raw)
+    fields, dtypes, counts, width, height, npts, kind, pos = layout
     _check_body(path, kind, raw[pos:], dtypes, counts, npts)
+    return raw, layout
+
+
+def read_pcd(path: str | Path) -> tuple[dict[str, np.ndarray], int, int]:
+    """Read a PCD file into ({field: array of POINTS values}, width, height); ascii, binary or binary_compressed."""
+    path = Path(path)
+    raw, (fields, dtypes, counts, width, height, npts, kind, pos) = _checked_file(path)
     try:
         cloud = PointCloud.from_fileobj(io.BytesIO(raw))
     except Exception as exc:  # noqa: BLE001 - pypcd4 raises ValueError, RuntimeError, struct.error, ...
@@ -154,12 +161,8 @@ def read_pcd(path: str | Path) -> tuple[dict[str, np.ndarray], int, int]:
 def read_pcd_python(path: str | Path) -> tuple[dict[str, np.ndarray], int, int]:
     """The former reader (numpy, pure-Python LZF): same answers as :func:`read_pcd`, 30x slower on LZF data."""
     path = Path(path)
-    if not path.is_file():
-        raise DataFormatError(path, "file does not exist")
-    raw = path.read_bytes()
-    fields, dtypes, counts, width, height, npts, kind, pos = _layout(path, raw)
+    raw, (fields, dtypes, counts, width, height, npts, kind, pos) = _checked_file(path)
     body = raw[pos:]
-    _check_body(path, kind, body, dtypes, counts, npts)
     out: dict[str, np.ndarray] = {}
     if kind == "ascii":
         try:
