@@ -7,8 +7,10 @@ import numpy as np
 
 from supportmap.datasets.synthetic.bodies import rotation_angle
 from supportmap.datasets.synthetic.physics import (
-    Sim, build_sim, contacts, free_poses, max_speed, remove_bodies, restore_bodies, run, run_until_rest, set_state,
+    Sim, build_sim, free_poses, max_speed, remove_bodies, restore_bodies, run, run_until_rest, set_state,
 )
+from supportmap.datasets.synthetic.replay import inside
+from supportmap.datasets.synthetic.truth import displaced, touching
 from supportmap.multiview.physics_model import ReconstructionModel
 
 PENETRATION = 0.0005   # metres: deeper contacts are lifted apart before settling
@@ -31,14 +33,7 @@ class SimModel:
 
     def displaced(self, before: dict, ignore: set[int]) -> dict[int, float]:
         """Props (not in ``ignore``) that moved or turned beyond the tolerances since ``before``."""
-        out = {}
-        for gid, (p, q) in free_poses(self.sim).items():
-            if gid in ignore:
-                continue
-            d = float(np.linalg.norm(p - before[gid][0]))
-            if d > self.move_tol or rotation_angle(q, before[gid][1]) > self.turn_tol:
-                out[gid] = d
-        return out
+        return displaced(before, free_poses(self.sim), ignore, self.move_tol, self.turn_tol)
 
     def moved_by(self, gid: int, watch: set[int] | None = None, with_: tuple[int, ...] = ()) -> dict[int, float]:
         """Props that move when ``gid`` alone is taken away from the rest state (cached).
@@ -66,18 +61,9 @@ class SimModel:
         return self._moved[gid]
 
     def touching(self) -> dict[tuple[int, int], tuple[float, float]]:
-        """{(a, b) a < b: (force-weighted mean |n_z|, signed n_z: + when b is above a)} at rest."""
+        """``truth.touching`` of the rest state: {(a, b) a < b: (mean |n_z|, signed n_z: + when b is above a)}."""
         restore_bodies(self.sim)
-        set_state(self.sim, self.rest)
-        acc: dict[tuple[int, int], list[float]] = {}
-        for a, b, n, f, _ in contacts(self.sim):
-            key = (min(a, b), max(a, b))
-            w = max(f, 1e-9)
-            s = acc.setdefault(key, [0.0, 0.0, 0.0])
-            s[0] += w * abs(float(n[2]))
-            s[1] += w
-            s[2] += w * float(n[2]) * (1.0 if a == key[0] else -1.0)
-        return {k: (v[0] / v[1], v[2] / v[1]) for k, v in acc.items()}
+        return touching(self.sim, self.rest)
 
     def replay(self, order: list[int], target: int, contents: dict[int, list[int]],
                resting: set[int] = frozenset()) -> dict[int, int]:
@@ -104,17 +90,6 @@ class SimModel:
                 break
         restore_bodies(self.sim)
         return out
-
-
-def inside(obj: int, contents: dict[int, list[int]]) -> list[int]:
-    """Everything inside ``obj`` (nested containers included): it leaves with it."""
-    out, todo = [], list(contents.get(obj, []))
-    while todo:
-        c = todo.pop(0)
-        if c not in out:
-            out.append(c)
-            todo.extend(contents.get(c, []))
-    return out
 
 
 def lift_penetrations(m: SimModel, props: set[int], max_adjust: float) -> dict[int, float]:

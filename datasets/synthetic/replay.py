@@ -71,7 +71,7 @@ def replay_order(scene_dir: Path, target: int, order: list[int], settle_seconds:
     before = free_poses(sim)
     removed: set[int] = set()
     for i in [*order, target]:
-        batch = [i] + [c for c in _inside(i, contained) if c not in removed]  # contents leave with their container
+        batch = [i] + [c for c in inside(i, contained) if c not in removed]  # contents leave with their container
         remove_bodies(sim, batch)
         removed.update(batch)
         run_until_rest(sim, settle_seconds)
@@ -98,8 +98,8 @@ def _contents(scene_dir: Path) -> dict[int, list[int]]:
     return {int(k): [int(i) for i in v] for k, v in state.get("contained", {}).items()}
 
 
-def _inside(obj: int, contained: dict[int, list[int]]) -> list[int]:
-    """Everything inside ``obj``, nested containers included."""
+def inside(obj: int, contained: dict[int, list[int]]) -> list[int]:
+    """Everything inside ``obj`` (nested containers included): it leaves with it. ``contained``: container -> ids."""
     out, todo = [], list(contained.get(obj, []))
     while todo:
         c = todo.pop(0)

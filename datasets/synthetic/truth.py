@@ -72,18 +72,25 @@ def moved_props(sim: Sim, qpos: np.ndarray, removed: list[int], seconds: float =
     run_until_rest(sim, seconds)
     after = free_poses(sim)
     restore_bodies(sim)
+    return displaced(before, after, set(removed), move_tol, np.radians(turn_tol_deg))
+
+
+def displaced(before: dict, after: dict, ignore: set[int], move_tol: float, turn_tol: float) -> dict[int, float]:
+    """{prop: metres moved} of the props of ``after`` (not in ``ignore``) that moved more than ``move_tol``
+    or turned more than ``turn_tol`` radians since ``before`` (both as ``free_poses`` gives them)."""
     out = {}
     for gid, (p, q) in after.items():
-        if gid in removed:
+        if gid in ignore:
             continue
         d = float(np.linalg.norm(p - before[gid][0]))
-        if d > move_tol or rotation_angle(q, before[gid][1]) > np.radians(turn_tol_deg):
+        if d > move_tol or rotation_angle(q, before[gid][1]) > turn_tol:
             out[gid] = d
     return out
 
 
-def _touching(sim: Sim, qpos: np.ndarray) -> dict[tuple[int, int], tuple[float, float]]:
-    """{(lower id, upper id) by position: (force-weighted mean |n_z|, total normal force)} of touching bodies."""
+def touching(sim: Sim, qpos: np.ndarray) -> dict[tuple[int, int], tuple[float, float]]:
+    """{(a, b) a < b: (force-weighted mean |n_z|, force-weighted signed n_z: + when b sits above a)} of the
+    bodies touching in state ``qpos``: how much of each contact is support from below, and which way up."""
     set_state(sim, qpos)
     acc: dict[tuple[int, int], list[float]] = {}
     for a, b, n, f, _ in contacts(sim):
@@ -113,7 +120,7 @@ def physics_truth(sim: Sim, layout: SceneLayout, qpos: np.ndarray, seconds: floa
                   move_tol: float = MOVE_TOL, turn_tol_deg: float = TURN_TOL_DEG,
                   vertical_cos: float = VERTICAL_COS) -> Truth:
     """Support triplets, must_remove and precedence of a settled scene, found by removing each prop in turn."""
-    touch = _touching(sim, qpos)
+    touch = touching(sim, qpos)
     props = sim.free_ids
     moved = {}
     for b in props:
