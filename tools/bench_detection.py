@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -29,12 +28,9 @@ from supportmap.datasets.native import read_sequence
 from supportmap.evaluation.detection_eval import detection_counts, precision_recall
 from supportmap.inference.detection import load_templates
 
+from scenes import add_scene_arguments, keyword_settings, scene_dirs, scene_root
+
 BUCKETS = (50, 500, 2000, 8000)  # visible pixels of the object: [50, 500), [500, 2000), [2000, 8000), >= 8000
-
-
-def scene_dirs(root: Path) -> list[Path]:
-    """Scene folders under ``root`` (folders holding camera.json), sorted."""
-    return sorted(p.parent for p in root.glob("*/camera.json"))
 
 
 def bench_scene(job: tuple) -> list[dict]:
@@ -86,22 +82,9 @@ def summarise(records: list[dict]) -> dict:
     return out
 
 
-def _parse(value: str):
-    for cast in (int, float):
-        try:
-            return cast(value)
-        except ValueError:
-            pass
-    return {"true": True, "false": False}.get(value.lower(), value)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, help="folder of native scene folders")
-    ap.add_argument("--generate", type=int, default=0, help="generate this many scenes instead of --data")
-    ap.add_argument("--seed", type=int, default=1000)
-    ap.add_argument("--frontal", action="store_true", help="generated scenes: frontal views")
-    ap.add_argument("--views", type=int, default=1, help="generated scenes: views per scene")
+    add_scene_arguments(ap, seed=1000, views=1, frontal=True)
     ap.add_argument("--scenes", type=int, default=None, help="use only the first N scenes")
     ap.add_argument("--max-views", type=int, default=None, help="views per scene searched")
     ap.add_argument("--regions", choices=("labels", "segment"), default="labels")
@@ -111,14 +94,10 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None, help="write the summary (and per-call records) here")
     args = ap.parse_args()
 
-    overrides = dict(kv.split("=", 1) for kv in args.set)
-    overrides = {k: _parse(v) for k, v in overrides.items()}
-    root = args.data
-    if args.generate:
-        from supportmap.datasets.synthetic import generate_dataset
-
-        root = Path(tempfile.mkdtemp(prefix="bench_det_"))
-        generate_dataset(root, args.generate, args.views, args.seed, frontal=args.frontal, workers=1)
+    overrides = keyword_settings(args.set)
+    root = scene_root(args, "bench_det_")
+    if root is None:
+        ap.error("give --data or --generate")
     scenes = scene_dirs(root)[:args.scenes]
     jobs = [(s, scenes[(i + 1) % len(scenes)], overrides, args.regions, args.min_pixels, args.max_views)
             for i, s in enumerate(scenes)]

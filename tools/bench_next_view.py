@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from scenes import add_scene_arguments
+
 SETTINGS = {"output": {"map": False, "overlays": False, "report": False},
             "segmentation": {"regions": "labels"}, "pipeline": {"use_given_poses": True}}
 
@@ -209,10 +211,9 @@ def plot(summary: dict, path: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, help="folder of generated scenes (scene_*) with 16 views each")
-    ap.add_argument("--generate", type=int, default=6, help="scenes to generate when --data is not given")
-    ap.add_argument("--seed", type=int, default=5000, help="generator seed (5000+: never used for tuning)")
-    ap.add_argument("--views", type=int, default=16, help="ring views per generated scene")
+    add_scene_arguments(ap, seed=5000, views=16, generate=6,
+                        data="folder of generated scenes (scene_*) with 16 views each",
+                        seed_help="generator seed (5000+: never used for tuning)", views_help="ring views per generated scene")
     ap.add_argument("--steps", type=int, default=5, help="views added up to this many")
     ap.add_argument("--draws", type=int, default=5, help="random draws")
     ap.add_argument("--workers", type=int, default=2)

@@ -28,7 +28,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -39,10 +38,7 @@ from supportmap.datasets.native import read_sequence
 from supportmap.inference.merge import load_merge_model
 from supportmap.inference.segmentation import best_overlap, segment_view
 
-
-def scene_dirs(root: Path) -> list[Path]:
-    """Scene folders under ``root`` (folders holding camera.json), sorted."""
-    return sorted(p.parent for p in root.glob("*/camera.json"))
+from scenes import add_scene_arguments, keyword_settings, scene_dirs, scene_root
 
 
 def bench_segmentation(seqs: list, model: dict | None, min_pixels: int, max_views: int | None) -> dict:
@@ -160,11 +156,7 @@ def bench_speed(scene: Path, model: dict | None, repeat: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, help="folder of native scene folders")
-    ap.add_argument("--generate", type=int, default=0, help="generate this many scenes instead of --data")
-    ap.add_argument("--seed", type=int, default=1000)
-    ap.add_argument("--frontal", action="store_true", help="generated scenes: one frontal view each")
-    ap.add_argument("--views", type=int, default=1, help="generated scenes: views per scene")
+    add_scene_arguments(ap, seed=1000, views=1, frontal=True)
     ap.add_argument("--max-views", type=int, default=None, help="views per scene to segment")
     ap.add_argument("--osd", type=Path, default=None, help="folder of OSD .pcd clouds")
     ap.add_argument("--model", type=Path, default=None, help="merge model (default: the shipped one)")
@@ -182,7 +174,7 @@ def main() -> None:
     model = {} if args.no_merge else load_merge_model(args.model)
     out: dict = {}
     if args.domains is not None:
-        kwargs = {k: json.loads(val) for k, val in (kv.split("=", 1) for kv in args.set)}
+        kwargs = keyword_settings(args.set)
 
         def model_for(name: str) -> dict | None:
             if args.lodo is None or args.no_merge:
@@ -198,12 +190,7 @@ def main() -> None:
         return
     if args.speed is not None:
         out["speed"] = bench_speed(args.speed, model, args.repeat)
-    root = args.data
-    if args.generate:
-        from supportmap.datasets.synthetic import generate_dataset
-
-        root = Path(tempfile.mkdtemp(prefix="bench_seg_"))
-        generate_dataset(root, args.generate, args.views, args.seed, frontal=args.frontal, workers=1)
+    root = scene_root(args, "bench_seg_")
     if root is not None:
         seqs = [read_sequence(p) for p in scene_dirs(root)]
         out["generated"] = bench_segmentation(seqs, model, args.min_pixels, args.max_views)

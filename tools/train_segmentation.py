@@ -20,8 +20,6 @@ scenes used for training must not be the ones measured by bench_segmentation.py
 from __future__ import annotations
 
 import argparse
-import json
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -30,12 +28,14 @@ from supportmap.datasets.native import read_sequence
 from supportmap.inference.merge import LEGACY_FEATURES, MODEL_PATH, fit_merge_classifier, gbt_probability, save_merge_model
 from supportmap.inference.segmentation import merge_training_pairs
 
+from scenes import add_scene_arguments, keyword_settings, scene_dirs, scene_root
+
 
 def domain_pairs(root: Path, kwargs: dict) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Pair features and labels of every labelled view, per domain folder of ``root``."""
     out = {}
     for d in sorted(p for p in root.iterdir() if p.is_dir()):
-        seqs = [read_sequence(p.parent) for p in sorted(d.glob("*/camera.json"))]
+        seqs = [read_sequence(p) for p in scene_dirs(d)]
         pairs = [merge_training_pairs(v, **kwargs) for s in seqs for v in s.views if v.labels is not None]
         out[d.name] = (np.concatenate([p[0] for p in pairs]), np.concatenate([p[1] for p in pairs]))
     return out
@@ -58,10 +58,8 @@ def train_lodo(root: Path, out_dir: Path, seed: int, kwargs: dict, loud: bool = 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, help="folder of labelled native scene folders")
-    ap.add_argument("--generate", type=int, default=0, help="generate this many scenes instead of --data")
-    ap.add_argument("--views", type=int, default=2, help="generated scenes: views per scene")
-    ap.add_argument("--seed", type=int, default=100, help="generation and training seed")
+    add_scene_arguments(ap, seed=100, views=2, data="folder of labelled native scene folders",
+                        seed_help="generation and training seed")
     ap.add_argument("--out", type=Path, default=MODEL_PATH)
     ap.add_argument("--lodo", type=Path, default=None, help="folder of domain folders (tune seeds)")
     ap.add_argument("--out-dir", type=Path, default=None, help="--lodo: where the models go")
@@ -74,21 +72,16 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a merge_training_pairs keyword argument (repeatable), e.g. chroma=0")
     args = ap.parse_args()
-    kwargs = {k: json.loads(val) for k, val in (kv.split("=", 1) for kv in args.set)}
+    kwargs = keyword_settings(args.set)
     if args.lodo is not None:
         train_lodo(args.lodo, args.out_dir or ap.error("--lodo needs --out-dir"), args.seed, kwargs,
                    args.loud_colors, args.extra, len(LEGACY_FEATURES) if args.legacy_features else None)
         return
 
-    root = args.data
-    if args.generate:
-        from supportmap.datasets.synthetic import generate_dataset
-
-        root = Path(tempfile.mkdtemp(prefix="train_seg_"))
-        generate_dataset(root, args.generate, args.views, args.seed, frontal=False, workers=1)
+    root = scene_root(args, "train_seg_")
     if root is None:
         ap.error("give --data or --generate")
-    seqs = [read_sequence(p.parent) for p in sorted(root.glob("*/camera.json"))]
+    seqs = [read_sequence(p) for p in scene_dirs(root)]
     # the steps of train_merge_model, kept apart to report the training accuracy
     pairs = [merge_training_pairs(v, **kwargs) for s in seqs for v in s.views if v.labels is not None]
     X = np.concatenate([p[0] for p in pairs])
