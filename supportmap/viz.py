@@ -22,6 +22,7 @@ import dataclasses
 import os
 import tempfile
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 
@@ -34,13 +35,17 @@ TYPE_RGB = {"below": (40, 200, 40), "side": (255, 140, 0), "containment": (40, 1
 ORDER_RGB = (255, 40, 40)
 
 
-def _rerun():
+def require_rerun() -> ModuleType:
+    """The rerun module, or ConfigError saying how to install it (the commands call it before any work)."""
     try:
         import rerun as rr
     except ImportError:
         raise ConfigError("the 3D view needs rerun-sdk: pip install 'supportmap[viz]' (or pip install rerun-sdk)") \
             from None
     return rr
+
+
+_rerun = require_rerun  # the former private name, still imported by supportmap/commands
 
 
 def _palette(n: int) -> np.ndarray:
@@ -51,7 +56,7 @@ def _palette(n: int) -> np.ndarray:
 
 def log_result(rec, res: Results, views: list[View] | None = None, target: int | None = None) -> None:
     """Log everything of ``res`` into the recording stream ``rec`` (``views``: the input views, for images)."""
-    rr = _rerun()
+    rr = require_rerun()
     names = {int(k): printable(v) for k, v in res.names.items()}
     regions = {int(r["id"]): r for r in res.support.get("regions", [])}
     n = max(regions, default=0)
@@ -140,7 +145,7 @@ def log_result(rec, res: Results, views: list[View] | None = None, target: int |
 def write_recording(path: str | Path, res: Results, views: list[View] | None = None,
                     target: int | None = None) -> Path:
     """Write ``res`` as a rerun recording ``path`` (through a temporary file beside it and a rename)."""
-    rr = _rerun()
+    rr = require_rerun()
     path = Path(path)
     if path.suffix != ".rrd":
         raise ConfigError(f"{path}: a rerun recording is a .rrd file")
@@ -165,7 +170,7 @@ def write_recording(path: str | Path, res: Results, views: list[View] | None = N
 
 def spawn_viewer(res: Results, views: list[View] | None = None, target: int | None = None) -> None:
     """Open the rerun viewer on ``res`` (needs a screen)."""
-    rr = _rerun()
+    rr = require_rerun()
     rec = rr.RecordingStream("supportmap")
     rec.spawn()
     log_result(rec, res, views, target)
