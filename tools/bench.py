@@ -21,6 +21,7 @@ import subprocess
 import sys
 import time
 import tracemalloc
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -462,37 +463,33 @@ def main(argv: list[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
+    def sweep(key: str, items: list, note: Callable[[object], str], measure: Callable[[object], dict]) -> None:
+        """``data[key]``: one measurement per item, logged before and saved after each."""
+        data[key] = []
+        for item in items:
+            log(note(item))
+            data[key].append(measure(item))
+            save()
+
+    def pipeline(n_views: int, n_props: int) -> dict:
+        return run_sub("pipeline", scene(scenes_dir, n_views, n_props, args.seed), args.regions,
+                       given_poses=args.given_poses)
+
     if "views" in only:
-        data["views"] = []
-        for n in plan["views"]:
-            log(f"views sweep: {n} views")
-            data["views"].append(run_sub("pipeline", scene(scenes_dir, n, VIEW_PROPS, args.seed), args.regions,
-                                         given_poses=args.given_poses))
-            save()
+        sweep("views", plan["views"], lambda n: f"views sweep: {n} views", lambda n: pipeline(n, VIEW_PROPS))
     if "objects" in only:
-        data["objects"] = []
-        for k in plan["objects"]:
-            log(f"objects sweep: {k} props")
-            data["objects"].append(run_sub("pipeline", scene(scenes_dir, OBJECT_VIEWS, k, args.seed), args.regions,
-                                           given_poses=args.given_poses))
-            save()
+        sweep("objects", plan["objects"], lambda k: f"objects sweep: {k} props", lambda k: pipeline(OBJECT_VIEWS, k))
     if "calls" in only:
         data["calls"] = [run_sub("calls", scene(scenes_dir, OBJECT_VIEWS, k, args.seed)) for k in plan["objects"]]
         save()
     if "registration" in only:
-        data["registration"] = []
-        for n in plan["reg_views"]:
-            log(f"registration references: {n} views")
-            data["registration"].append(run_sub("registration", scene(scenes_dir, n, VIEW_PROPS, args.seed)))
-            save()
+        sweep("registration", plan["reg_views"], lambda n: f"registration references: {n} views",
+              lambda n: run_sub("registration", scene(scenes_dir, n, VIEW_PROPS, args.seed)))
     if "memory" in only:
-        data["memory"] = []
         runs = [(n, True) for n in plan["memory_views"]] + [(n, False) for n in plan["memory_registered_views"]]
-        for n, given in runs:
-            log(f"memory: {n} views, {'given' if given else 'registered'} poses")
-            data["memory"].append(run_sub("memory", scene(scenes_dir, n, VIEW_PROPS, args.seed), args.regions,
-                                          given_poses=given))
-            save()
+        sweep("memory", runs, lambda r: f"memory: {r[0]} views, {'given' if r[1] else 'registered'} poses",
+              lambda r: run_sub("memory", scene(scenes_dir, r[0], VIEW_PROPS, args.seed), args.regions,
+                                given_poses=r[1]))
     save()
     print(markdown(data))
     return 0
