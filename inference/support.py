@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,12 +53,29 @@ def rules_params(model: dict | None) -> dict:
     return {"beta1": float(m["beta1"]), "beta2": float(m["beta2"])} if "beta1" in m else {}
 
 
+RULE_THRESHOLDS = tuple(name for name, p in inspect.signature(rules_support).parameters.items()
+                        if p.kind == inspect.Parameter.KEYWORD_ONLY)  # Procedure 2's named thresholds
+
+
+def check_rule_thresholds(rule_thresholds: dict | None) -> dict:
+    """``rule_thresholds`` as keyword arguments of ``rules_support``; ConfigError naming any unknown name."""
+    given = dict(rule_thresholds or {})
+    unknown = sorted(set(given) - set(RULE_THRESHOLDS))
+    if unknown:
+        raise ConfigError(f"inference.rules: unknown threshold(s) {', '.join(map(repr, unknown))}; "
+                          f"the known ones are {', '.join(RULE_THRESHOLDS)}")
+    return given
+
+
 def infer_support_calls(regions: dict[int, Region], classes: dict[int, StructureClass], method: str = "rules",
                         target: int | None = None, model: dict | None = None,
-                        structure_model: dict | None = None) -> tuple[list[SupportRelation], int]:
+                        structure_model: dict | None = None,
+                        rule_thresholds: dict | None = None) -> tuple[list[SupportRelation], int]:
     """Like ``infer_support`` but also returns the number of support-classifier calls."""
+    thresholds = check_rule_thresholds(rule_thresholds)
     if method == "rules":
-        return rules_support(regions, classes, **rules_params(model)), 0
+        # given thresholds win over the model's learned f_depth logistic (beta1, beta2)
+        return rules_support(regions, classes, **{**rules_params(model), **thresholds}), 0
     if method == "hierarchical":
         m = _support_model(model)
         if target is not None:
@@ -79,23 +97,30 @@ def infer_support_calls(regions: dict[int, Region], classes: dict[int, Structure
 
 
 def infer_support(regions: dict[int, Region], classes: dict[int, StructureClass], method: str = "rules",
-                  target: int | None = None, model: dict | None = None) -> list[SupportRelation]:
+                  target: int | None = None, model: dict | None = None,
+                  rule_thresholds: dict | None = None) -> list[SupportRelation]:
     """Support relations [R_i, S_i, T_i] among ``regions`` (local ids; supporter 0 = the unseen floor).
 
     method: "rules" (Procedure 2), "hierarchical" (3.1.3; breadth-first from ``target``, or the
     classifier over all pairs when target is None) or "map" (3.1.1, one supporter per region).
+    rule_thresholds: Procedure 2's thresholds by their ``rules_support`` names (RULE_THRESHOLDS);
+    None = its defaults. An unknown name raises ConfigError.
     """
-    return infer_support_calls(regions, classes, method, target, model)[0]
+    return infer_support_calls(regions, classes, method, target, model, rule_thresholds=rule_thresholds)[0]
 
 
 def infer_view_support(view: View, labels: np.ndarray, method: str = "rules", up: np.ndarray | None = None,
                        target: int | None = None, model: dict | None = None,
-                       structure_model: dict | None = None, max_points: int = 2000) -> ViewSupport:
+                       structure_model: dict | None = None, max_points: int = 2000,
+                       rule_thresholds: dict | None = None) -> ViewSupport:
     """Regions, structure classes and support relations of one view from its label image.
 
-    model / structure_model: None = the shipped models; max_points: 3D points kept per region.
+    model / structure_model: None = the shipped models; max_points: 3D points kept per region;
+    rule_thresholds: Procedure 2's thresholds by name (see ``infer_support``), checked before any work.
     """
+    check_rule_thresholds(rule_thresholds)
     regions = compute_regions(view, labels, up=up, max_points=max_points)
     classes = classify_structure(regions, structure_model)
-    relations, calls = infer_support_calls(regions, classes, method, target, model, structure_model)
+    relations, calls = infer_support_calls(regions, classes, method, target, model, structure_model,
+                                           rule_thresholds)
     return ViewSupport(regions, classes, relations, calls)

@@ -272,3 +272,19 @@ def test_load_models_reads_a_trained_folder_and_rejects_a_missing_one(tmp_path):
     shipped = load_model("support_mlp")
     assert set(support) == set(shipped) and all(np.array_equal(support[k], shipped[k]) for k in shipped)
     assert "coef" in structure
+
+
+def test_rule_thresholds_reach_procedure_2(scenes):
+    seq, view, _ = scenes["leaning_book"]
+    default = infer_view_support(view, view.labels, method="rules").relations
+    assert any(r.type == SupportType.SIDE for r in default)  # the book leans on its neighbour
+    # f_depth never reaches 2: no region is in contact from the side, the rest is unchanged
+    no_side = infer_view_support(view, view.labels, method="rules", rule_thresholds={"depth_min": 2.0}).relations
+    assert not any(r.type == SupportType.SIDE for r in no_side)
+    assert [r for r in default if r.type != SupportType.SIDE] == no_side
+
+
+def test_rule_thresholds_unknown_name_is_a_config_error(scenes):
+    _, view, _ = scenes["stack3"]
+    with pytest.raises(ConfigError, match=r"'overlap_mni'.*overlap_min, gap_tol"):
+        infer_view_support(view, view.labels, method="rules", rule_thresholds={"overlap_mni": 0.2})
