@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from supportmap.inference.fill import fill_nearest
-from supportmap.inference.pixel_grid import _planes_of, kinect_sigma
+from supportmap.inference.pixel_grid import channel_planes, kinect_sigma
 
 
 def _flat_pairs(h: int, w: int, dv: int, du: int) -> tuple[slice, slice]:
@@ -80,8 +80,8 @@ def crease_edges(pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, step: int
     ``sigma``: kinect_sigma of the grid's depths when already computed.
     """
     h, w = ok.shape
-    X, Y, Z = (a.ravel() for a in _planes_of(pts))  # flat: pairs are contiguous slices (_flat_pairs)
-    NX, NY, NZ = (a.ravel() for a in _planes_of(normals))
+    X, Y, Z = (a.ravel() for a in channel_planes(pts))  # flat: pairs are contiguous slices (_flat_pairs)
+    NX, NY, NZ = (a.ravel() for a in channel_planes(normals))
     ok = np.ascontiguousarray(ok).ravel()
     edge = np.zeros(h * w, bool)
     directions = ((0, step), (step, 0), (step, step), (step, -step))

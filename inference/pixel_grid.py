@@ -31,7 +31,7 @@ def half_resolution(view: View, factor: int = 2) -> tuple[np.ndarray, np.ndarray
     return depth, color, planar.transpose(1, 2, 0)
 
 
-def _planes_of(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def channel_planes(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The three channel planes of an h x w x 3 array, contiguous (no copy when stored planar)."""
     return tuple(np.ascontiguousarray(a[..., i]) for i in range(3))
 
@@ -47,7 +47,7 @@ def grid_normals(pts: np.ndarray, depth: np.ndarray, step: int = 1, smooth: int 
     valid = depth > 0
     h, w = depth.shape
     s = step
-    X, Y, Z = _planes_of(pts)
+    X, Y, Z = channel_planes(pts)
     n = np.zeros((3, h, w), np.float32)  # stored planar, returned as an h x w x 3 view
     ok = np.zeros((h, w), bool)
     if h > 2 * s and w > 2 * s:

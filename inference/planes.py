@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from supportmap.inference.pixel_grid import _planes_of, kinect_sigma
+from supportmap.inference.pixel_grid import channel_planes, kinect_sigma
 
 
 def find_planes(pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, focal: float, up: np.ndarray | None = None,
@@ -27,8 +27,8 @@ def find_planes(pts: np.ndarray, normals: np.ndarray, ok: np.ndarray, focal: flo
     grid = np.zeros(h * w, np.int32)
     planes: list[np.ndarray] = []
     free = ok.copy()
-    X, Y, Z = _planes_of(pts)  # channel planes: fast full-grid tests
-    NX, NY, NZ = _planes_of(normals)
+    X, Y, Z = channel_planes(pts)  # channel planes: fast full-grid tests
+    NX, NY, NZ = channel_planes(normals)
     flat = [a.ravel() for a in (X, Y, Z, NX, NY, NZ)]
     sig = kinect_sigma(Z) if sigma is None else sigma
     # inlier bands widen with the sensor noise: 3 sigma in distance, normals loosen with depth

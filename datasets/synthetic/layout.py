@@ -105,8 +105,12 @@ def room(rng: np.random.Generator, table_height: float = 0.72, walls: int = 2, f
 
 # ---------------------------------------------------------------- props
 
-def _box_geom(hx: float, hy: float, hz: float) -> list[Geom]:
+def box_geom(hx: float, hy: float, hz: float) -> list[Geom]:
+    """The one box geom of a box-shaped prop, half extents hx, hy, hz (metres)."""
     return [Geom("box", (hx, hy, hz))]
+
+
+_box_geom = box_geom  # the former private name, until handbuilt.py and piles.py import box_geom
 
 
 def basket_geoms(hx: float, hy: float, hz: float, wall: float = 0.008, bottom: float = 0.01) -> tuple[list[Geom], tuple]:
@@ -138,7 +142,7 @@ def stack(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: 
     for _ in range(k):
         hz = float(rng.uniform(0.025, 0.05))
         dx, dy = rng.uniform(-0.006, 0.006, 2)
-        out.append(_prop(ids, rng, "box", _box_geom(hx, hy, hz), (x + dx, y + dy, z + hz + GAP), yaw))
+        out.append(_prop(ids, rng, "box", box_geom(hx, hy, hz), (x + dx, y + dy, z + hz + GAP), yaw))
         z += 2 * hz + GAP
         hx, hy = hx * float(rng.uniform(0.75, 0.92)), hy * float(rng.uniform(0.75, 0.92))
     return out
@@ -150,7 +154,7 @@ def _flat_top(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float,
         r = span / 2 + 0.04
         return _prop(ids, rng, "plate", [Geom("cylinder", (r, 0.008))], (x, y, z + 0.008 + GAP))
     hz = 0.012
-    return _prop(ids, rng, "book", _box_geom(span / 2 + 0.045, float(rng.uniform(0.05, 0.07)), hz),
+    return _prop(ids, rng, "book", box_geom(span / 2 + 0.045, float(rng.uniform(0.05, 0.07)), hz),
                  (x, y, z + hz + GAP))
 
 
@@ -158,7 +162,7 @@ def two_supporters(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: f
     """Two boxes of equal height bridged by a plate or a book (simultaneous support by two objects)."""
     hz = float(rng.uniform(0.03, 0.05))
     half_sep = float(rng.uniform(0.065, 0.08))
-    out = [_prop(ids, rng, "box", _box_geom(0.03, 0.045, hz), (x + s * half_sep, y, z + hz + GAP)) for s in (-1, 1)]
+    out = [_prop(ids, rng, "box", box_geom(0.03, 0.045, hz), (x + s * half_sep, y, z + hz + GAP)) for s in (-1, 1)]
     out.append(_flat_top(ids, rng, x, y, z + 2 * hz + GAP, 2 * half_sep))
     return out
 
@@ -167,11 +171,11 @@ def two_level(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float)
     """A tall box and a two-box stack of the same height, bridged by a plank (support at two levels, Fig. 3.4(b))."""
     h1, h2 = float(rng.uniform(0.025, 0.04)), float(rng.uniform(0.025, 0.04))
     half_sep = float(rng.uniform(0.07, 0.085))
-    tall = _prop(ids, rng, "box", _box_geom(0.03, 0.04, h1 + h2 + GAP / 2), (x - half_sep, y, z + h1 + h2 + GAP * 1.5))
-    low = _prop(ids, rng, "box", _box_geom(0.032, 0.042, h1), (x + half_sep, y, z + h1 + GAP))
-    top = _prop(ids, rng, "box", _box_geom(0.03, 0.04, h2), (x + half_sep, y, z + 2 * h1 + h2 + 2 * GAP))
+    tall = _prop(ids, rng, "box", box_geom(0.03, 0.04, h1 + h2 + GAP / 2), (x - half_sep, y, z + h1 + h2 + GAP * 1.5))
+    low = _prop(ids, rng, "box", box_geom(0.032, 0.042, h1), (x + half_sep, y, z + h1 + GAP))
+    top = _prop(ids, rng, "box", box_geom(0.03, 0.04, h2), (x + half_sep, y, z + 2 * h1 + h2 + 2 * GAP))
     hz = 0.01
-    plank = _prop(ids, rng, "book", _box_geom(half_sep + 0.045, 0.055, hz),
+    plank = _prop(ids, rng, "book", box_geom(half_sep + 0.045, 0.055, hz),
                   (x, y, z + 2 * (h1 + h2) + 2 * GAP + hz + GAP))
     return [tall, low, top, plank]
 
@@ -183,11 +187,11 @@ def leaning(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float) -
     bx, by = 0.045, float(w + 0.02)
     bz = h * np.cos(theta) + 0.02  # the book's top edge meets the box face below its top
     xb = x + 0.04
-    box = _prop(ids, rng, "box", _box_geom(bx, by, bz), (xb, y, z + bz + GAP))
+    box = _prop(ids, rng, "box", box_geom(bx, by, bz), (xb, y, z + bz + GAP))
     face = xb - bx
     cx = face - t * np.cos(theta) - h * np.sin(theta) - GAP
     cz = z + t * np.sin(theta) + h * np.cos(theta) + GAP
-    book = _prop(ids, rng, "book", _box_geom(t, w, h), (cx, y, cz), axis_angle_quat((0, 1, 0), theta))
+    book = _prop(ids, rng, "book", box_geom(t, w, h), (cx, y, cz), axis_angle_quat((0, 1, 0), theta))
     return [box, book]
 
 
@@ -207,7 +211,7 @@ def containment(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: floa
 def occlusion(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float) -> list[Body]:
     """A tall box standing just in front of a small object (partial occlusion in frontal views)."""
     hz = float(rng.uniform(0.08, 0.11))
-    tall = _prop(ids, rng, "box", _box_geom(0.05, 0.025, hz), (x, y - 0.06, z + hz + GAP))
+    tall = _prop(ids, rng, "box", box_geom(0.05, 0.025, hz), (x, y - 0.06, z + hz + GAP))
     small = _small_item(ids, rng, x + float(rng.uniform(-0.02, 0.02)), y + 0.03, z, 0.03)
     return [tall, small]
 
@@ -224,7 +228,7 @@ def shelf(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: 
     for sx in (-0.055, 0.055)[:k]:
         if rng.random() < 0.5:
             hz = float(rng.uniform(0.02, 0.04))
-            out.append(_prop(ids, rng, "box", _box_geom(0.035, 0.04, hz), (x + sx, y, top + hz + GAP), _yaw(rng, 0.3)))
+            out.append(_prop(ids, rng, "box", box_geom(0.035, 0.04, hz), (x + sx, y, top + hz + GAP), _yaw(rng, 0.3)))
         else:
             out.append(_small_item(ids, rng, x + sx, y, top, 0.03))
     return out
@@ -234,7 +238,7 @@ def single(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float) ->
     """One object standing alone."""
     if rng.random() < 0.5:
         hx, hy, hz = rng.uniform(0.03, 0.07, 3)
-        return [_prop(ids, rng, "box", _box_geom(float(hx), float(hy), float(hz)), (x, y, z + hz + GAP), _yaw(rng))]
+        return [_prop(ids, rng, "box", box_geom(float(hx), float(hy), float(hz)), (x, y, z + hz + GAP), _yaw(rng))]
     return [_small_item(ids, rng, x, y, z, 0.045)]
 
 
