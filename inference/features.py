@@ -14,22 +14,62 @@ from supportmap.inference.regions import Region, prefetch_pair_points, sorted_pe
 
 FLOOR = 0
 
+# the support feature vector of a pair (a, b), "b supports a", by name and in this order: the thesis' features
+# of 2.5 (eqs. 2.1-2.5), then the geometric ones of Silberman et al.; support_mlp.npz stores these names
 PAIR_FEATURES = (
     "proximity", "depth_boundary", "boundary_ratio_ab", "boundary_ratio_ba", "containment_ab",
     "containment_ba", "relative_stability", "height_difference", "vertical_gap", "overlap_ab",
     "overlap_ba", "bottom_difference", "top_difference", "horizontal_distance", "virtual_floor",
     "log_size_ratio", "supporter_horizontal", "supported_horizontal", "touching",
 )
+COLUMN = {name: k for k, name in enumerate(PAIR_FEATURES)}  # a feature's column in the vector
 FAR = 3.0  # f_p beyond which two regions cannot touch; the costly features are skipped
+FP_CAP = 10.0  # f_p as a feature is capped here (and the unseen floor gets it): far is far
+# f_depth's logistic (eq. 2.2) before training: the midpoint at d_perp = 3 cm, since one view rarely sees the
+# contact itself, only surfaces a few cm from it (measured on the hand-built leaning book); `supportmap train`
+# learns beta_1, beta_2 into models/support_mlp.npz
+DEPTH_BETA1 = -150.0
+DEPTH_BETA2 = 4.5
 
+
+# ---------------------------------------------------------------- the thesis' equations on plain numbers
+# Each works on floats and numpy arrays alike: the region functions below and the batched pair bounds call them.
+
+def f_p(dist: float | np.ndarray, r_i: float | np.ndarray, r_j: float | np.ndarray) -> float | np.ndarray:
+    """Proximity f_p (Eq. 2.1): dist(C_i, C_j) / (r_i + r_j); below 1 for regions close to each other."""
+    return dist / np.maximum(r_i + r_j, 1e-9)
+
+
+def f_depth(d_perp: float | np.ndarray, beta1: float = DEPTH_BETA1,
+            beta2: float = DEPTH_BETA2) -> float | np.ndarray:
+    """Depth boundary f_depth (Eq. 2.2): 1 / (1 + exp(-(beta_1 d_perp + beta_2))); near 1 = contact,
+    near 0 = a depth edge (d_perp in metres)."""
+    return 1.0 / (1.0 + np.exp(-(beta1 * d_perp + beta2)))
+
+
+def f_stab(stable_i: bool | np.ndarray, stable_j: bool | np.ndarray) -> int | np.ndarray:
+    """Relative stability f_stab (Eq. 2.5): -1 if i stable and j unstable, +1 if i unstable and j stable,
+    else 0 (from the two regions' stability flags, see ``is_stable``)."""
+    si, sj = np.asarray(stable_i, bool), np.asarray(stable_j, bool)
+    return np.where(si & ~sj, -1, np.where(sj & ~si, 1, 0))
+
+
+def depth_betas(model: dict | None) -> tuple[float, float]:
+    """beta_1, beta_2 of f_depth (eq. 2.2): those a support model learned, else the defaults."""
+    if model is not None and "beta1" in model:
+        return float(model["beta1"]), float(model["beta2"])
+    return DEPTH_BETA1, DEPTH_BETA2
+
+
+# ---------------------------------------------------------------- the thesis' features of two regions
 
 def proximity(a: Region, b: Region) -> float:
-    """f_p (eq. 2.1): centroid distance over the sum of circumscribing radii (< 1 means close)."""
-    return float(np.linalg.norm(a.centroid - b.centroid) / max(a.radius + b.radius, 1e-9))
+    """f_p (eq. 2.1) of regions a and b: ``f_p`` of their centroids and circumscribing radii."""
+    return float(f_p(np.linalg.norm(a.centroid - b.centroid), a.radius, b.radius))
 
 
 def boundary_ratio(a: Region, b: Region) -> float:
-    """f_br (eq. 2.3): L(a, b) / perim(a), the share of a's visible boundary that touches b."""
+    """Boundary ratio f_br (Eq. 2.3): L(a, b) / perim(a), the share of a's visible boundary that touches b."""
     return float(a.boundary_length.get(b.id, 0) / max(a.perimeter, 1))
 
 
@@ -101,29 +141,29 @@ def _plane_eigen(a: np.ndarray, *, min_gap: float = 1e-2) -> tuple[np.ndarray, n
 
 def prepare_sides(pairs: list[tuple[Region, Region]], *, quantile: float = 0.25, k: int = 12,
                   max_points: int = 200) -> None:
-    """Compute and cache both sides of d_perp (eq. 2.2) for many region pairs at once.
+    """Compute and cache both sides of ``d_perp`` (eq. 2.2) for many region pairs at once.
 
     The nearest band points of every side come from one k-d tree over all bands, each side's
     points lifted by its own offset along a fourth axis (0 within a side, so distances and
     neighbours are those of the side's own tree); then one batched plane fit. Sides whose band
-    has fewer than k points go the one-side route. Same values as ``_side``, less overhead.
+    has fewer than k points go the one-side route. Same values as ``_side`` (up to rounding: tested), less overhead.
     """
     prefetch_pair_points([(m, j) for a, b in pairs for m, j in ((a.border, b.id), (b.border, a.id), (a.band, b.id),
                                                                   (b.band, a.id))])
     todo, seen = [], set()
     for a, b in pairs:
         for r, o in ((a, b), (b, a)):
-            key = ("side", o.id, quantile, k, max_points)
+            key = _side_key(o, quantile, k, max_points)
             if key in r.extra or (id(r), o.id) in seen:
                 continue
             seen.add((id(r), o.id))
-            border, band = r.border.get(o.id), o.band.get(r.id)
-            if border is None or band is None or len(border) == 0 or len(band) < 3:
+            side = _side_points(r, o)
+            if side is None:
                 r.extra[key] = None
-            elif len(band) < k:
+            elif len(side[1]) < k:
                 _side(r, o, quantile, k, max_points)
             else:
-                todo.append((r, key, _thin(border, max_points), band))
+                todo.append((r, key, _thin(side[0], max_points), side[1]))
     if not todo:
         return
     lift = 1e4  # metres along the fourth axis between sides: far beyond any scene
@@ -135,17 +175,17 @@ def prepare_sides(pairs: list[tuple[Region, Region]], *, quantile: float = 0.25,
     _, idx = tree.query(np.column_stack([borders, nb_side]), k=k)
     dist = _local_plane_distance(borders, bands[idx])
     for (r, key, border, _), d in zip(todo, np.split(dist, np.cumsum([len(x[2]) for x in todo])[:-1])):
-        r.extra[key] = float(sorted_quantile(np.sort(d), quantile))
+        r.extra[key] = _side_term(d, quantile)
 
 
-def boundary_distance(a: Region, b: Region, *, quantile: float = 0.25, k: int = 12,
-                      max_points: int = 200) -> float | None:
-    """d_perp of eq. 2.2 (metres): the boundary pixels' distance to the planes fitted on both sides of
+def d_perp(a: Region, b: Region, *, quantile: float = 0.25, k: int = 12, max_points: int = 200) -> float | None:
+    """d_perp of Eq. 2.2 (metres): the boundary pixels' distance to the planes fitted on both sides of
     the a-b boundary, averaged over the two sides; None when a and b share no boundary.
 
     Planes are fitted locally (to the k band points nearest each boundary point) so that a bent
     boundary still gets a plane. quantile: the thesis takes the maximum; one view's boundary is
     usually part contact, part occlusion, so a contact anywhere (lower quartile) counts.
+    ``prepare_sides`` computes the sides of many pairs at once (tests/test_equations.py: the same values).
     """
     if b.id not in a.boundary_length and a.id not in b.boundary_length:
         return None
@@ -153,29 +193,45 @@ def boundary_distance(a: Region, b: Region, *, quantile: float = 0.25, k: int = 
     return float(np.mean(d)) if d else None
 
 
+def _side_key(o: Region, quantile: float, k: int, max_points: int) -> tuple:
+    """Region.extra key of one side of d_perp towards ``o``, with every parameter its value depends on."""
+    return ("side", o.id, quantile, k, max_points)
+
+
+def _side_points(r: Region, o: Region) -> tuple[np.ndarray, np.ndarray] | None:
+    """One side of d_perp: r's border points with o and o's band points along r; None when the side has
+    no border points or too few band points for a plane."""
+    border, band = r.border.get(o.id), o.band.get(r.id)
+    if border is None or band is None or len(border) == 0 or len(band) < 3:
+        return None
+    return border, band
+
+
+def _side_term(dist: np.ndarray, quantile: float) -> float:
+    """One side's term of d_perp (eq. 2.2) from its border points' plane distances: their ``quantile``."""
+    return float(sorted_quantile(np.sort(dist), quantile))
+
+
 def _side(r: Region, o: Region, quantile: float, k: int, max_points: int) -> float | None:
     """One side of d_perp: r's border points with o against the planes of o's band (cached: it serves
     the pairs r-o and o-r alike); None when that side has no points."""
-    key = ("side", o.id, quantile, k, max_points)
+    key = _side_key(o, quantile, k, max_points)
     if key not in r.extra:
-        border, band = r.border.get(o.id), o.band.get(r.id)
-        r.extra[key] = None if border is None or band is None or len(border) == 0 or len(band) < 3 else \
-            float(sorted_quantile(np.sort(_side_distance(border, band, k, max_points)), quantile))
+        side = _side_points(r, o)
+        r.extra[key] = None if side is None else _side_term(_side_distance(*side, k, max_points), quantile)
     return r.extra[key]
 
 
-def depth_boundary(a: Region, b: Region, *, beta1: float = -150.0, beta2: float = 4.5,
+def depth_boundary(a: Region, b: Region, *, beta1: float = DEPTH_BETA1, beta2: float = DEPTH_BETA2,
                    quantile: float = 0.25) -> float:
-    """f_depth (eq. 2.2): 1 / (1 + exp(-(beta1 d_perp + beta2))); near 1 = contact, near 0 = depth edge.
+    """f_depth (eq. 2.2) of regions a and b: ``f_depth`` of their ``d_perp``; 0 when they share no boundary.
 
-    beta1, beta2: learned by `supportmap train` (models/support_mlp.npz); the defaults put the
-    midpoint at d_perp = 3 cm: one view rarely sees the contact itself, only surfaces a few cm
-    from it (measured on the hand-built leaning book). 0 when no shared boundary.
+    beta1, beta2: learned by `supportmap train` (models/support_mlp.npz); defaults DEPTH_BETA1, DEPTH_BETA2.
     """
-    d = boundary_distance(a, b, quantile=quantile)
+    d = d_perp(a, b, quantile=quantile)
     if d is None:
         return 0.0
-    return float(1.0 / (1.0 + np.exp(-(beta1 * d + beta2))))
+    return float(f_depth(d, beta1, beta2))
 
 
 def _inside_hull(eq: np.ndarray, pts: np.ndarray, tol: float = 1e-9) -> np.ndarray:
@@ -236,7 +292,7 @@ def containment_bound(a: Region, b: Region, *, max_points: int = 500) -> float:
 
 
 def containment(a: Region, b: Region, *, max_points: int = 500) -> float:
-    """f_cnt (eq. 2.4): fraction of a's points inside the 3D convex hull of b (on <= max_points of a)."""
+    """Containment f_cnt (Eq. 2.4): fraction of a's points inside the 3D convex hull of b (on <= max_points of a)."""
     key = ("cnt", b.id, max_points)
     if key not in a.extra:
         a.extra[key] = 0.0
@@ -247,14 +303,16 @@ def containment(a: Region, b: Region, *, max_points: int = 500) -> float:
 
 
 def is_stable(a: Region, *, margin: float = 0.015, sweep: bool = True) -> bool:
-    """Stability of eq. 2.5: the centroid's horizontal projection lies in the 2D hull of the baseline.
+    """Stability, the test behind f_stab (Eq. 2.5, 2.5.5): the centroid's horizontal projection lies in
+    the 2D convex hull of the baseline points' horizontal projections.
 
     One view sees only the front of the baseline; with ``sweep`` the visible baseline is
     extended away from the camera by the region's visible depth, where its hidden part lies.
     margin: 1.5 cm tolerance, about the depth noise of the baseline points.
     """
-    if "stable" in a.extra:
-        return a.extra["stable"]
+    key = ("stable", margin, sweep)
+    if key in a.extra:
+        return a.extra[key]
     base = a.baseline[:, :2]
     c = a.centroid[:2]
     if sweep:
@@ -265,7 +323,7 @@ def is_stable(a: Region, *, margin: float = 0.015, sweep: bool = True) -> bool:
             depth = np.ptp(a.points[:, :2] @ view) if len(a.points) else 0.0
             base = np.concatenate([base, base + depth * view])
     stable = _inside_2d(c, base, margin)
-    a.extra["stable"] = stable
+    a.extra[key] = stable
     return stable
 
 
@@ -288,10 +346,10 @@ def _inside_2d(p: np.ndarray, pts: np.ndarray, margin: float) -> bool:
     return bool(perp <= margin and t.min() - margin <= s <= t.max() + margin)
 
 
-def relative_stability(a: Region, b: Region, **kw) -> int:
-    """f_stab (eq. 2.5): -1 if a stable and b unstable, +1 if a unstable and b stable, else 0."""
-    sa, sb = is_stable(a, **kw), is_stable(b, **kw)
-    return -1 if (sa and not sb) else (1 if (sb and not sa) else 0)
+def relative_stability(a: Region, b: Region, *, margin: float = 0.015, sweep: bool = True) -> int:
+    """f_stab (eq. 2.5) of regions a and b, ``f_stab`` of their ``is_stable`` flags: +1 when a needs b's
+    support from the side (a unstable, b stable), -1 the other way round, else 0."""
+    return int(f_stab(is_stable(a, margin=margin, sweep=sweep), is_stable(b, margin=margin, sweep=sweep)))
 
 
 # ---------------------------------------------------------------- Silberman et al. geometric features
@@ -363,7 +421,7 @@ def vertical_gap(a: Region, b: Region, *, reach: float = 0.03, max_points: int =
 
     reach: 3 cm, a couple of Kinect pixels at 2 m plus the hidden strip under a's edge.
     """
-    key = ("gap", b.id, reach)
+    key = ("gap", b.id, reach, max_points)
     if key in a.extra:
         return a.extra[key]
     pts = _gap_candidates(a, b, reach, max_points)
@@ -380,41 +438,61 @@ def vertical_gap(a: Region, b: Region, *, reach: float = 0.03, max_points: int =
     return gap
 
 
-def pair_features(regions: dict[int, Region], a: int, b: int, *, beta1: float = -150.0,
-                  beta2: float = 4.5) -> np.ndarray:
-    """The feature vector (PAIR_FEATURES order) of "b supports a"; b = FLOOR is the unseen floor."""
+def feature_vector(values: dict[str, float]) -> np.ndarray:
+    """The support feature vector (PAIR_FEATURES order) of one pair from its features by name."""
+    if values.keys() != COLUMN.keys():
+        missing, extra = sorted(COLUMN.keys() - values.keys()), sorted(values.keys() - COLUMN.keys())
+        raise ValueError(f"pair features: missing {missing}, unknown {extra} (the names are PAIR_FEATURES)")
+    return np.array([values[name] for name in PAIR_FEATURES], float)
+
+
+def support_features(regions: dict[int, Region], a: int, b: int, *, beta1: float = DEPTH_BETA1,
+                     beta2: float = DEPTH_BETA2) -> np.ndarray:
+    """The feature vector (PAIR_FEATURES order) of "b supports a"; b = FLOOR is the unseen floor.
+
+    A far pair (f_p > FAR, no shared boundary) gets 0 for the costly features and b's top for the gap.
+    """
     ra = regions[a]
-    f = np.zeros(len(PAIR_FEATURES))
     if b == FLOOR:
         gap = ra.z_min - ra.ground_z
-        f[:] = [10.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, ra.height, gap, 1.0, 1.0, gap, ra.z_max - ra.ground_z,
-                0.0, 1.0, 3.0, 1.0, abs(ra.normal[2]), float(gap < 0.03)]
-        return f
+        return feature_vector({
+            "proximity": FP_CAP, "depth_boundary": 0.0, "boundary_ratio_ab": 0.0, "boundary_ratio_ba": 0.0,
+            "containment_ab": 0.0, "containment_ba": 0.0, "relative_stability": 0.0, "height_difference": ra.height,
+            "vertical_gap": gap, "overlap_ab": 1.0, "overlap_ba": 1.0, "bottom_difference": gap,
+            "top_difference": ra.z_max - ra.ground_z, "horizontal_distance": 0.0, "virtual_floor": 1.0,
+            "log_size_ratio": 3.0, "supporter_horizontal": 1.0, "supported_horizontal": abs(ra.normal[2]),
+            "touching": float(gap < 0.03)})
     rb = regions[b]
     fp = proximity(ra, rb)
     touching = b in ra.boundary_length or a in rb.boundary_length
-    f[0] = min(fp, 10.0)
-    f[7] = height_difference(ra, rb)
-    f[11] = ra.z_min - rb.z_min
-    f[12] = ra.z_max - rb.z_max
-    f[13] = float(np.linalg.norm(ra.centroid[:2] - rb.centroid[:2]))
-    f[15] = float(np.log(max(rb.radius, 1e-3) / max(ra.radius, 1e-3)))
-    f[16] = abs(rb.normal[2])
-    f[17] = abs(ra.normal[2])
-    f[18] = float(touching)
+    f = {
+        "proximity": min(fp, FP_CAP),
+        "height_difference": height_difference(ra, rb),
+        "bottom_difference": ra.z_min - rb.z_min,
+        "top_difference": ra.z_max - rb.z_max,
+        "horizontal_distance": float(np.linalg.norm(ra.centroid[:2] - rb.centroid[:2])),
+        "virtual_floor": 0.0,
+        "log_size_ratio": float(np.log(max(rb.radius, 1e-3) / max(ra.radius, 1e-3))),
+        "supporter_horizontal": abs(rb.normal[2]),
+        "supported_horizontal": abs(ra.normal[2]),
+        "touching": float(touching),
+    }
     if fp > FAR and not touching:
-        f[8] = ra.z_min - rb.z_max
-        return f
-    f[1] = depth_boundary(ra, rb, beta1=beta1, beta2=beta2)
-    f[2] = boundary_ratio(ra, rb)
-    f[3] = boundary_ratio(rb, ra)
-    f[4] = containment(ra, rb)
-    f[5] = containment(rb, ra)
-    f[6] = relative_stability(ra, rb)
-    f[8] = vertical_gap(ra, rb)
-    f[9] = horizontal_overlap(ra, rb)
-    f[10] = horizontal_overlap(rb, ra)
-    return f
+        costly = ("depth_boundary", "boundary_ratio_ab", "boundary_ratio_ba", "containment_ab", "containment_ba",
+                  "relative_stability", "overlap_ab", "overlap_ba")
+        return feature_vector({**f, **dict.fromkeys(costly, 0.0), "vertical_gap": ra.z_min - rb.z_max})
+    f.update({
+        "depth_boundary": depth_boundary(ra, rb, beta1=beta1, beta2=beta2),
+        "boundary_ratio_ab": boundary_ratio(ra, rb),
+        "boundary_ratio_ba": boundary_ratio(rb, ra),
+        "containment_ab": containment(ra, rb),
+        "containment_ba": containment(rb, ra),
+        "relative_stability": relative_stability(ra, rb),
+        "vertical_gap": vertical_gap(ra, rb),
+        "overlap_ab": horizontal_overlap(ra, rb),
+        "overlap_ba": horizontal_overlap(rb, ra),
+    })
+    return feature_vector(f)
 
 
 # ---------------------------------------------------------------- cheap bounds of the pair features
@@ -429,23 +507,25 @@ def _region_table(regions: dict[int, Region], ids: list[int]) -> dict[str, np.nd
             "stable": np.array([i != FLOOR and is_stable(r) for i, r in zip(ids, rs)])}
 
 
-def pair_bounds(regions: dict[int, Region], pairs: list[tuple[int, int]], *, beta1: float = -150.0,
-                beta2: float = 4.5, reach: float = 0.03, rtol: float = 1e-9,
+def pair_bounds(regions: dict[int, Region], pairs: list[tuple[int, int]], *, beta1: float = DEPTH_BETA1,
+                beta2: float = DEPTH_BETA2, reach: float = 0.03, rtol: float = 1e-9,
                 atol: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
-    """Lower and upper bounds of ``pair_features`` for every (a, b) pair, from per-region scalars only.
+    """Lower and upper bounds of ``support_features`` for every (a, b) pair, from per-region scalars only.
 
     Features that are cheap (proximity, heights, sizes, normals, boundary ratios, f_stab) are
     exact up to the slack ``rtol``/``atol``, and so is every feature of a far pair (fp > FAR, not
     touching) and of the unseen floor; the costly ones (f_depth, f_cnt, vertical gap, overlaps) get
-    an interval that ``pair_features`` provably falls in (0 where bounding boxes do not meet).
+    an interval that ``support_features`` provably falls in (0 where bounding boxes do not meet).
     beta1, beta2: f_depth's logistic (eq. 2.2): with beta1 <= 0, d_perp >= 0 caps f_depth at
     1 / (1 + exp(-beta2)).
     reach: vertical_gap's horizontal reach.
     rtol, atol: every interval but those of the integer features (f_stab, touching) is widened outward by
     rtol * |value| + atol, and the proximity and box tests that open the costly features lean the same
-    way: the vectorised arithmetic here and the scalar one of ``pair_features`` may differ in the last
+    way: the vectorised arithmetic here and the scalar one of ``support_features`` may differ in the last
     bits (norms, logs: by CPU and numpy build, ~1e-16 relative), and a bound that skips a pair must hold
     whatever those bits are. The slack is far below anything the classifier tells apart.
+    f_p, f_depth and f_stab come from the equations' functions; tests/test_equations.py checks every bound
+    against ``support_features``.
     """
     n = len(pairs)
     lo, hi = np.zeros((n, len(PAIR_FEATURES))), np.zeros((n, len(PAIR_FEATURES)))
@@ -458,23 +538,26 @@ def pair_bounds(regions: dict[int, Region], pairs: list[tuple[int, int]], *, bet
     ia, ib = np.searchsorted(ids, pa), np.searchsorted(ids, pb)
     real = pb != FLOOR
     ca, cb = t["centroid"][ia], t["centroid"][ib]
-    fp = np.linalg.norm(ca - cb, axis=1) / np.maximum(t["radius"][ia] + t["radius"][ib], 1e-9)
+    fp = f_p(np.linalg.norm(ca - cb, axis=1), t["radius"][ia], t["radius"][ib])
     touching = np.array([b != FLOOR and (b in regions[a].boundary_length or a in regions[b].boundary_length)
                          for a, b in pairs])
+    c = COLUMN
     f = lo  # the exact features first, then copied into hi
-    f[:, 0] = np.minimum(fp, 10.0)
-    f[:, 2] = [boundary_ratio(regions[a], regions[b]) if tc else 0.0 for (a, b), tc in zip(pairs, touching)]
-    f[:, 3] = [boundary_ratio(regions[b], regions[a]) if tc else 0.0 for (a, b), tc in zip(pairs, touching)]
-    f[:, 7] = ca[:, 2] - cb[:, 2]
-    f[:, 11] = t["z_min"][ia] - t["z_min"][ib]
-    f[:, 12] = t["z_max"][ia] - t["z_max"][ib]
-    f[:, 13] = np.linalg.norm(ca[:, :2] - cb[:, :2], axis=1)
-    f[:, 15] = np.log(np.maximum(t["radius"][ib], 1e-3) / np.maximum(t["radius"][ia], 1e-3))
-    f[:, 16] = t["normal_z"][ib]
-    f[:, 17] = t["normal_z"][ia]
-    f[:, 18] = touching
+    f[:, c["proximity"]] = np.minimum(fp, FP_CAP)
+    f[:, c["boundary_ratio_ab"]] = [boundary_ratio(regions[a], regions[b]) if tc else 0.0
+                                    for (a, b), tc in zip(pairs, touching)]
+    f[:, c["boundary_ratio_ba"]] = [boundary_ratio(regions[b], regions[a]) if tc else 0.0
+                                    for (a, b), tc in zip(pairs, touching)]
+    f[:, c["height_difference"]] = ca[:, 2] - cb[:, 2]
+    f[:, c["bottom_difference"]] = t["z_min"][ia] - t["z_min"][ib]
+    f[:, c["top_difference"]] = t["z_max"][ia] - t["z_max"][ib]
+    f[:, c["horizontal_distance"]] = np.linalg.norm(ca[:, :2] - cb[:, :2], axis=1)
+    f[:, c["log_size_ratio"]] = np.log(np.maximum(t["radius"][ib], 1e-3) / np.maximum(t["radius"][ia], 1e-3))
+    f[:, c["supporter_horizontal"]] = t["normal_z"][ib]
+    f[:, c["supported_horizontal"]] = t["normal_z"][ia]
+    f[:, c["touching"]] = touching
     gap = t["z_min"][ia] - t["z_max"][ib]  # exact where b is nowhere near a horizontally
-    f[:, 8] = gap
+    f[:, c["vertical_gap"]] = gap
     hi[:] = f
     near = real & ((fp * (1.0 - rtol) - atol <= FAR) | touching)
     box_a, box_b = t["box"][ia], t["box"][ib]
@@ -485,17 +568,18 @@ def pair_bounds(regions: dict[int, Region], pairs: list[tuple[int, int]], *, bet
                       axis=1)
 
     meet3, meet2, reach2 = meet(3) & near, meet(2) & near, meet(2, reach) & near
-    sa, sb = t["stable"][ia], t["stable"][ib]  # f_stab, as relative_stability
-    lo[:, 6] = hi[:, 6] = np.where(near, np.where(sa & ~sb, -1, np.where(sb & ~sa, 1, 0)), 0)
-    hi[:, 1] = np.where(touching & near, 1.0 / (1.0 + np.exp(-beta2)) if beta1 <= 0 else 1.0, 0.0)
-    hi[:, 4] = hi[:, 5] = meet3
-    hi[:, 9] = hi[:, 10] = meet2
+    lo[:, c["relative_stability"]] = hi[:, c["relative_stability"]] = np.where(
+        near, f_stab(t["stable"][ia], t["stable"][ib]), 0)
+    # f_depth falls with d_perp >= 0 when beta1 <= 0: its value at d_perp = 0 caps it
+    hi[:, c["depth_boundary"]] = np.where(touching & near, f_depth(0.0, beta1, beta2) if beta1 <= 0 else 1.0, 0.0)
+    hi[:, c["containment_ab"]] = hi[:, c["containment_ba"]] = meet3
+    hi[:, c["overlap_ab"]] = hi[:, c["overlap_ba"]] = meet2
     # b's top next to a: a height of b's points (box corners z), or b's z_max
-    lo[:, 8] = np.where(reach2, t["z_min"][ia] - np.maximum(t["z_max"][ib], box_b[:, 5]), gap)
-    hi[:, 8] = np.where(reach2, t["z_min"][ia] - np.minimum(t["z_max"][ib], box_b[:, 2]), gap)
+    lo[:, c["vertical_gap"]] = np.where(reach2, t["z_min"][ia] - np.maximum(t["z_max"][ib], box_b[:, 5]), gap)
+    hi[:, c["vertical_gap"]] = np.where(reach2, t["z_min"][ia] - np.minimum(t["z_max"][ib], box_b[:, 2]), gap)
     for k in np.flatnonzero(~real):
-        lo[k] = hi[k] = pair_features(regions, pairs[k][0], FLOOR)
-    real_valued = [k for k, name in enumerate(PAIR_FEATURES) if name not in ("relative_stability", "touching")]
+        lo[k] = hi[k] = support_features(regions, pairs[k][0], FLOOR)
+    real_valued = [k for name, k in c.items() if name not in ("relative_stability", "touching")]
     lo[:, real_valued] -= rtol * np.abs(lo[:, real_valued]) + atol
     hi[:, real_valued] += rtol * np.abs(hi[:, real_valued]) + atol
     return lo, hi

@@ -15,14 +15,17 @@ from collections import deque
 import numpy as np
 
 from supportmap.datasets.types import StructureClass, SupportRelation, SupportType
-from supportmap.inference.features import (FAR, FLOOR, PAIR_FEATURES, containment, containment_bound,
-                                           horizontal_overlap, overlap_bound, pair_bounds, pair_features, prepare_sides,
-                                           vertical_gap, vertical_gap_bounds)
+from supportmap.inference.features import (COLUMN, FAR, FLOOR, PAIR_FEATURES, containment, containment_bound,
+                                           depth_betas, horizontal_overlap, overlap_bound, pair_bounds, prepare_sides,
+                                           support_features, vertical_gap, vertical_gap_bounds)
 from supportmap.inference.regions import Region
 
 log = logging.getLogger(__name__)
 
 NOT_RELATED = 0  # output 0; outputs 1, 2, 3 are SupportType values
+# the columns of the costly features the bounds narrow one group at a time
+CNT_AB, CNT_BA, GAP = COLUMN["containment_ab"], COLUMN["containment_ba"], COLUMN["vertical_gap"]
+OVERLAP_AB, OVERLAP_BA = COLUMN["overlap_ab"], COLUMN["overlap_ba"]
 
 
 def mlp_probabilities(model: dict, x: np.ndarray) -> np.ndarray:
@@ -42,9 +45,9 @@ def pair_probabilities(regions: dict[int, Region], pairs: list[tuple[int, int]],
     """MLP probabilities for every (supported, supporter) pair, in one batch."""
     if not pairs:
         return np.zeros((0, 4))
-    kw = {"beta1": float(model["beta1"]), "beta2": float(model["beta2"])} if "beta1" in model else {}
+    beta1, beta2 = depth_betas(model)
     prepare_sides([(regions[a], regions[b]) for a, b in pairs if b != FLOOR and _touching(regions, a, b)])
-    x = np.stack([pair_features(regions, a, b, **kw) for a, b in pairs])
+    x = np.stack([support_features(regions, a, b, beta1=beta1, beta2=beta2) for a, b in pairs])
     return mlp_probabilities(model, x)
 
 
@@ -85,30 +88,30 @@ def mlp_surely_unrelated(model: dict, lo: np.ndarray, hi: np.ndarray, *, margin:
 def _exact_overlaps(regions: dict[int, Region], a: int, b: int, lo: np.ndarray, hi: np.ndarray) -> None:
     """Set the horizontal overlaps of a near pair's bounds to their values."""
     ra, rb = regions[a], regions[b]
-    lo[9] = hi[9] = horizontal_overlap(ra, rb)
-    lo[10] = hi[10] = horizontal_overlap(rb, ra)
+    lo[OVERLAP_AB] = hi[OVERLAP_AB] = horizontal_overlap(ra, rb)
+    lo[OVERLAP_BA] = hi[OVERLAP_BA] = horizontal_overlap(rb, ra)
 
 
 def _exact_containment(regions: dict[int, Region], a: int, b: int, lo: np.ndarray, hi: np.ndarray) -> None:
     """Set f_cnt (both ways) of a near pair's bounds to its values."""
     ra, rb = regions[a], regions[b]
-    lo[4] = hi[4] = containment(ra, rb)
-    lo[5] = hi[5] = containment(rb, ra)
+    lo[CNT_AB] = hi[CNT_AB] = containment(ra, rb)
+    lo[CNT_BA] = hi[CNT_BA] = containment(rb, ra)
 
 
 def _box_bounds(regions: dict[int, Region], a: int, b: int, lo: np.ndarray, hi: np.ndarray) -> None:
     """Narrow a near pair's f_cnt, vertical gap and overlap bounds by box tests on the points (no hull, no tree)."""
     ra, rb = regions[a], regions[b]
-    hi[4] = min(hi[4], containment_bound(ra, rb))
-    hi[5] = min(hi[5], containment_bound(rb, ra))
-    lo[8], hi[8] = vertical_gap_bounds(ra, rb)
-    hi[9] = min(hi[9], overlap_bound(ra, rb))
-    hi[10] = min(hi[10], overlap_bound(rb, ra))
+    hi[CNT_AB] = min(hi[CNT_AB], containment_bound(ra, rb))
+    hi[CNT_BA] = min(hi[CNT_BA], containment_bound(rb, ra))
+    lo[GAP], hi[GAP] = vertical_gap_bounds(ra, rb)
+    hi[OVERLAP_AB] = min(hi[OVERLAP_AB], overlap_bound(ra, rb))
+    hi[OVERLAP_BA] = min(hi[OVERLAP_BA], overlap_bound(rb, ra))
 
 
 def _exact_gap(regions: dict[int, Region], a: int, b: int, lo: np.ndarray, hi: np.ndarray) -> None:
     """Set the vertical gap of a near pair's bounds to its value."""
-    lo[8] = hi[8] = vertical_gap(regions[a], regions[b])
+    lo[GAP] = hi[GAP] = vertical_gap(regions[a], regions[b])
 
 
 # the costly features in the order they are computed for the pairs not decided yet (cheapest, most
@@ -131,12 +134,13 @@ def related_probabilities(regions: dict[int, Region], pairs: list[tuple[int, int
     prob[:, NOT_RELATED] = 1.0
     if n == 0:
         return prob, exact, np.ones(0)
-    kw = {"beta1": float(model["beta1"]), "beta2": float(model["beta2"])} if "beta1" in model else {}
-    lo, hi = pair_bounds(regions, pairs, **kw)
+    beta1, beta2 = depth_betas(model)
+    lo, hi = pair_bounds(regions, pairs, beta1=beta1, beta2=beta2)
     todo = np.flatnonzero(~mlp_surely_unrelated(model, lo, hi))
     for step in STEPS:  # f_depth, the costliest, is left to pair_probabilities
         for k in todo:
-            if pairs[k][1] != FLOOR and (lo[k, 0] <= FAR or lo[k, 18]):  # a near pair: costly features open
+            if pairs[k][1] != FLOOR and (lo[k, COLUMN["proximity"]] <= FAR or lo[k, COLUMN["touching"]]):
+                # a near pair: its costly features are open
                 step(regions, pairs[k][0], pairs[k][1], lo[k], hi[k])
         todo = todo[~mlp_surely_unrelated(model, lo[todo], hi[todo])]
     margins = mlp_margins(model, lo, hi)

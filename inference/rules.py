@@ -2,37 +2,54 @@
 
 from __future__ import annotations
 
+import inspect
+
 import numpy as np
 
+from supportmap.datasets.errors import ConfigError
 from supportmap.datasets.types import StructureClass, SupportRelation, SupportType
 from supportmap.inference import features as F
 from supportmap.inference.hierarchical import floor_region
 from supportmap.inference.regions import FRINGE_TOP, Region
 
+# ---------------------------------------------------------------- Procedure 2's thresholds, by name
+# (the keyword defaults of rules_support; config section inference.rules gives them by the lower-case names)
+OVERLAP_MIN = 0.1  # horzSupport: share of the supported footprint over the supporter
+GAP_TOL = 0.03  # horzSupport: 3 cm vertical slack for resting contact (Kinect noise plus the hidden contact strip)
+PROX_MAX = 1.5  # findClosestSupport: f_p < 1 means close (2.5.1), 1.5 leaves room for large supporters' radii
+# findBestSupport: supporters below are kept if their f_br is at least this share of the best f_br
+# (several supporters are allowed: support by multiple objects)
+BR_KEEP = 0.35
+# findContainment: f_cnt above which support is containment (a quarter: one view sees mostly the part of a
+# contained object that sticks out of its container)
+CNT_MIN = 0.25
+DEPTH_MIN = 0.5  # findRegionsInContact: f_depth above which two regions are in contact
+# findContainment: a region whose footprint lies within a prop's (SINK_OVERLAP) and whose visible bottom is
+# 1 cm (SINK_MIN, about the rim noise) below that prop's rim comes out of it, so it is contained even when
+# only its top shows above the rim (f_cnt small)
+SINK_MIN = 0.01
+SINK_OVERLAP = 0.8
+# support from the side by leaning: a flat slab (planarity >= LEAN_PLANARITY) whose face is tilted from
+# vertical (|n_z| of its face normal within LEAN_TILT, about 9-37 degrees) and whose top lies at least
+# LEAN_MIN (1.5 cm) further toward a touching region than its bottom leans on it, even where the stability
+# test of eq. 2.5 passes (its foot is seen in front of its centroid; measured on the leaning books of 20
+# generated scenes)
+LEAN_PLANARITY = 0.9
+LEAN_TILT = (0.15, 0.6)
+LEAN_MIN = 0.015
+
 
 def rules_support(regions: dict[int, Region], classes: dict[int, StructureClass], *,
-                  overlap_min: float = 0.1, gap_tol: float = 0.03, prox_max: float = 1.5,
-                  br_keep: float = 0.35, cnt_min: float = 0.25, depth_min: float = 0.5,
-                  sink_min: float = 0.01, sink_overlap: float = 0.8,
-                  beta1: float = -150.0, beta2: float = 4.5, lean_planarity: float = 0.9,
-                  lean_tilt: tuple[float, float] = (0.15, 0.6), lean_min: float = 0.015) -> list[SupportRelation]:
-    """Support relations of every region by Procedure 2 (local ids; supporter 0 = the unseen floor).
+                  overlap_min: float = OVERLAP_MIN, gap_tol: float = GAP_TOL, prox_max: float = PROX_MAX,
+                  br_keep: float = BR_KEEP, cnt_min: float = CNT_MIN, depth_min: float = DEPTH_MIN,
+                  sink_min: float = SINK_MIN, sink_overlap: float = SINK_OVERLAP,
+                  beta1: float = F.DEPTH_BETA1, beta2: float = F.DEPTH_BETA2,
+                  lean_planarity: float = LEAN_PLANARITY, lean_tilt: tuple[float, float] = LEAN_TILT,
+                  lean_min: float = LEAN_MIN) -> list[SupportRelation]:
+    """Support relations of every region by Procedure 2 (3.1.2; local ids; supporter 0 = the unseen floor).
 
-    overlap_min: share of the supported footprint over the supporter for "horzSupport";
-    gap_tol: 3 cm vertical slack for resting contact (Kinect noise plus the hidden contact strip);
-    prox_max: f_p < 1 means close (2.5.1), 1.5 leaves room for large supporters' radii;
-    br_keep: supporters below keep if their f_br is at least this share of the best f_br
-    (several supporters are allowed: support by multiple objects);
-    cnt_min: f_cnt above which support is containment (a quarter: one view sees mostly the part
-    of a contained object that sticks out of its container); depth_min: f_depth above which two
-    regions are in contact; sink_min, sink_overlap: a region whose footprint lies within a prop's
-    (sink_overlap) and whose visible bottom is 1 cm (sink_min, about the rim noise) below that prop's
-    rim comes out of it, so it is contained even when only its top shows above the rim (f_cnt small).
-    lean_planarity, lean_tilt, lean_min: a flat slab (planarity >= 0.9) whose face is tilted from
-    vertical (|n_z| of its face normal within 0.15-0.6, about 9-37 degrees) and whose top lies at least
-    1.5 cm further toward a touching region than its bottom leans on it: it is supported from the side
-    even where the stability test of eq. 2.5 passes (its foot is seen in front of its centroid; measured
-    on the leaning books of 20 generated scenes).
+    The thresholds are the module's constants of the same names in capitals (where each comes from);
+    beta1, beta2: f_depth's logistic (eq. 2.2), features.DEPTH_BETA1 and DEPTH_BETA2 unless learned.
     """
     floor = floor_region(classes, regions)  # CanSeeFloor / findFloorRegion
     rels: list[SupportRelation] = []
@@ -128,7 +145,7 @@ def _leans_on(a: Region, b: Region, planarity: float, tilt: tuple[float, float],
 
 def _support_from_side(regions: dict[int, Region], classes: dict[int, StructureClass], i: int, below: list[int],
                        below_of: dict[int, list[int]], depth_min: float, beta1: float, beta2: float,
-                       lean: tuple[float, tuple[float, float], float] = (0.9, (0.15, 0.6), 0.015)) -> list[int]:
+                       lean: tuple[float, tuple[float, float], float]) -> list[int]:
     """findRegionsInContact (f_depth), minus regions below and regions i supports, kept if stable (f_stab)
     or when i leans on the region (a tilted slab, ``_leans_on``)."""
     a = regions[i]
@@ -145,3 +162,22 @@ def _support_from_side(regions: dict[int, Region], classes: dict[int, StructureC
         if F.depth_boundary(a, b, beta1=beta1, beta2=beta2) >= depth_min:
             out.append(j)
     return out
+
+
+# Procedure 2's thresholds by name, with their defaults: rules_support's keyword arguments
+RULE_THRESHOLDS = {name: p.default for name, p in inspect.signature(rules_support).parameters.items()
+                   if p.kind == inspect.Parameter.KEYWORD_ONLY}
+
+
+def check_rule_thresholds(rule_thresholds: dict | None) -> dict:
+    """``rule_thresholds`` as keyword arguments of ``rules_support``; ConfigError naming any unknown name.
+
+    A None value stands for the default: for beta1 and beta2 that is the support model's learned
+    f_depth logistic, so a config can list every name without overriding what training learned.
+    """
+    given = dict(rule_thresholds or {})
+    unknown = sorted(set(given) - set(RULE_THRESHOLDS))
+    if unknown:
+        raise ConfigError(f"inference.rules: unknown threshold(s) {', '.join(map(repr, unknown))}; "
+                          f"the known ones are {', '.join(RULE_THRESHOLDS)}")
+    return {name: value for name, value in given.items() if value is not None}

@@ -11,8 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from supportmap.datasets.errors import NotBuiltError
+from supportmap.datasets.errors import DataFormatError, NotBuiltError
 from supportmap.datasets.types import StructureClass
+from supportmap.inference.features import PAIR_FEATURES
 from supportmap.inference.regions import Region
 
 MODELS = Path(__file__).resolve().parent / "models"
@@ -23,6 +24,10 @@ STRUCTURE_FEATURES = (
     "normal_z", "planarity", "log_pixels", "image_row", "image_col", "touches_border", "radius",
     "camera_distance", "bottom_rank", "top_rank",
 )
+
+
+# the input features each kind of model is trained on (stored in the model as "features")
+MODEL_FEATURES = {"structure": STRUCTURE_FEATURES, "support_mlp": PAIR_FEATURES}
 
 
 def region_features(regions: dict[int, Region]) -> tuple[list[int], np.ndarray]:
@@ -57,11 +62,40 @@ def _load(path: str) -> dict[str, np.ndarray]:
 
 
 def load_model(name: str, path: str | Path | None = None) -> dict[str, np.ndarray]:
-    """A shipped model (``models/<name>.npz``) or the one at ``path``, as a dict of arrays."""
+    """A shipped model (``models/<name>.npz``) or the one at ``path``, as a dict of arrays, its input
+    features checked against the ones this version computes (``check_model_features``)."""
     p = Path(path) if path is not None else MODELS / f"{name}.npz"
     if not p.is_file():
         raise NotBuiltError(f"{p}: model not found; train it with `supportmap train --data DIR --out {p.parent}`")
-    return _load(str(p))
+    model = _load(str(p))
+    if name in MODEL_FEATURES:
+        check_model_features(model, MODEL_FEATURES[name], p)
+    return model
+
+
+def check_model_features(model: dict, expected: tuple[str, ...], path: str | Path) -> None:
+    """DataFormatError naming ``path`` unless the model reads the features ``expected``, in that order.
+
+    The model's stored names ("features") decide; a model that stores none is accepted when it has as
+    many inputs as there are names (the width of its "mean").
+    """
+    if "features" in model:
+        names = tuple(str(n) for n in np.asarray(model["features"]).tolist())
+        if names == tuple(expected):
+            return
+        missing = [n for n in expected if n not in names]
+        unknown = [n for n in names if n not in expected]
+        what = (f"it lacks {missing}" if missing else "") + ("; " if missing and unknown else "") + \
+            (f"it has {unknown}, which this version does not compute" if unknown else "")
+        if not what:
+            k = next(i for i, (x, y) in enumerate(zip(names, expected)) if x != y)
+            what = f"its column {k} is {names[k]!r} where this version has {expected[k]!r}"
+        raise DataFormatError(path, f"the model's input features differ from this version's: {what}; "
+                                    "retrain it with `supportmap train`")
+    width = np.asarray(model["mean"]).shape[-1] if "mean" in model else None
+    if width is not None and width != len(expected):
+        raise DataFormatError(path, f"the model stores no feature names and reads {width} features where this "
+                                    f"version computes {len(expected)}; retrain it with `supportmap train`")
 
 
 def structure_probabilities(regions: dict[int, Region], model: dict | None = None) -> tuple[list[int], np.ndarray]:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,7 +11,8 @@ from supportmap.datasets.errors import ConfigError, NotBuiltError
 from supportmap.datasets.types import StructureClass, SupportRelation, View
 from supportmap.inference.hierarchical import hierarchical_support, pairwise_support
 from supportmap.inference.regions import Region, compute_regions
-from supportmap.inference.rules import rules_support
+from supportmap.inference.features import depth_betas
+from supportmap.inference.rules import check_rule_thresholds, rules_support
 from supportmap.inference.structure import classify_structure, load_model, structure_probabilities
 
 METHODS = ("rules", "hierarchical", "map")
@@ -45,26 +45,13 @@ def load_models(folder: str | Path | None) -> tuple[dict | None, dict | None]:
 
 
 def rules_params(model: dict | None) -> dict:
-    """The learned f_depth logistic (beta_1, beta_2 of eq. 2.2) from the support model, when it has them."""
+    """f_depth's logistic (beta_1, beta_2 of eq. 2.2) for Procedure 2: the support model's, else the defaults."""
     try:
         m = _support_model(model)
-    except NotBuiltError:  # no trained model: the documented defaults of features.depth_boundary
-        return {}
-    return {"beta1": float(m["beta1"]), "beta2": float(m["beta2"])} if "beta1" in m else {}
-
-
-RULE_THRESHOLDS = tuple(name for name, p in inspect.signature(rules_support).parameters.items()
-                        if p.kind == inspect.Parameter.KEYWORD_ONLY)  # Procedure 2's named thresholds
-
-
-def check_rule_thresholds(rule_thresholds: dict | None) -> dict:
-    """``rule_thresholds`` as keyword arguments of ``rules_support``; ConfigError naming any unknown name."""
-    given = dict(rule_thresholds or {})
-    unknown = sorted(set(given) - set(RULE_THRESHOLDS))
-    if unknown:
-        raise ConfigError(f"inference.rules: unknown threshold(s) {', '.join(map(repr, unknown))}; "
-                          f"the known ones are {', '.join(RULE_THRESHOLDS)}")
-    return given
+    except NotBuiltError:  # no trained model: features.DEPTH_BETA1, DEPTH_BETA2
+        m = None
+    beta1, beta2 = depth_betas(m)
+    return {"beta1": beta1, "beta2": beta2}
 
 
 def infer_support_calls(regions: dict[int, Region], classes: dict[int, StructureClass], method: str = "rules",
@@ -103,8 +90,8 @@ def infer_support(regions: dict[int, Region], classes: dict[int, StructureClass]
 
     method: "rules" (Procedure 2), "hierarchical" (3.1.3; breadth-first from ``target``, or the
     classifier over all pairs when target is None) or "map" (3.1.1, one supporter per region).
-    rule_thresholds: Procedure 2's thresholds by their ``rules_support`` names (RULE_THRESHOLDS);
-    None = its defaults. An unknown name raises ConfigError.
+    rule_thresholds: Procedure 2's thresholds by their ``rules_support`` names (rules.RULE_THRESHOLDS);
+    None, or a None value, = the default (beta1, beta2: the support model's). An unknown name raises ConfigError.
     """
     return infer_support_calls(regions, classes, method, target, model, rule_thresholds=rule_thresholds)[0]
 

@@ -152,12 +152,12 @@ def test_depth_boundary_contact_versus_depth_edge():
                          (4, (-0.3, 0.3, 0.1), (0.1, 0.1, 0.1)), (3, (-0.3, 0.3, 0.25), (0.06, 0.06, 0.05)),
                          (5, (0.35, 0.8, 0.5), (0.08, 0.05, 0.08))])
     regions = compute_regions(view, view.labels)
-    assert F.boundary_distance(regions[3], regions[4]) < 0.008  # measured 4.1 mm
+    assert F.d_perp(regions[3], regions[4]) < 0.008  # measured 4.1 mm
     assert F.depth_boundary(regions[3], regions[4]) > 0.9  # measured 0.980
-    assert F.boundary_distance(regions[5], regions[2]) > 0.05  # measured 8.8 cm
+    assert F.d_perp(regions[5], regions[2]) > 0.05  # measured 8.8 cm
     assert F.depth_boundary(regions[5], regions[2]) < 0.01  # measured 0.0002
     assert F.depth_boundary(regions[3], regions[5]) == 0.0  # no shared boundary
-    fv = F.pair_features(regions, 3, 4)
+    fv = F.support_features(regions, 3, 4)
     assert fv.shape == (len(F.PAIR_FEATURES),)
     assert fv[F.PAIR_FEATURES.index("vertical_gap")] == pytest.approx(0.0, abs=0.008)  # measured 3.8 mm
 
@@ -243,68 +243,13 @@ def test_boundary_distance_is_symmetric_and_lazy_points_match_pixels():
     # a's border with b lies on the contact: 5 cm below a's centre, right above b's top face (z = 0.2)
     assert np.median(a.border[4][:, 2]) == pytest.approx(0.2, abs=0.01)
     assert np.all(np.abs(b.band[3][:, 2] - 0.2) < 0.03)  # b's band beside the contact: its top face
-    d_ab = F.boundary_distance(a, b)
+    d_ab = F.d_perp(a, b)
     for r in regions.values():
         r.extra.clear()
-    assert F.boundary_distance(b, a) == pytest.approx(d_ab, rel=1e-12, abs=1e-15)  # one value, whichever side asks
+    assert F.d_perp(b, a) == pytest.approx(d_ab, rel=1e-12, abs=1e-15)  # one value, whichever side asks
 
 
-# ---------------------------------------------------------------- cheap bounds of the pair features
-
-@pytest.fixture(scope="module")
-def scene_regions(circular_scene) -> dict:
-    """Regions of the first view of the generated circular scene (ground-truth labels)."""
-    from supportmap.datasets.native import read_sequence
-
-    view = read_sequence(circular_scene).views[0]
-    return compute_regions(view, view.labels)
-
-
-def test_pair_bounds_hold_the_features_of_every_pair(scene_regions):
-    regions = scene_regions
-    pairs = [(a, b) for a in sorted(regions) for b in sorted(regions) + [F.FLOOR] if a != b]
-    lo, hi = F.pair_bounds(regions, pairs, beta1=-100.0, beta2=4.0)
-    x = np.stack([F.pair_features(regions, a, b, beta1=-100.0, beta2=4.0) for a, b in pairs])
-    # the bounds hold by construction: widened outward beyond the last-bit differences between the
-    # vectorised arithmetic of the bounds and the scalar one of the features (norms, logs: by CPU)
-    assert np.all(lo <= x) and np.all(x <= hi)
-    p = F.PAIR_FEATURES.index("proximity")  # widened well beyond rounding even where it is exact
-    assert np.all(x[:, p] - lo[:, p] > 1e-12 * x[:, p]) and np.all(hi[:, p] - x[:, p] > 1e-12 * x[:, p])
-    tight = np.flatnonzero(np.all(hi - lo <= 1e-6 * (1 + np.abs(x)), axis=1))
-    assert 0 < len(tight) < len(pairs)  # far pairs and the unseen floor are exact, near ones are not
-    np.testing.assert_allclose(lo[tight], x[tight], rtol=1e-8, atol=1e-10)
-    np.testing.assert_allclose(hi[tight], x[tight], rtol=1e-8, atol=1e-10)
-    # the costly features of near pairs are open, the cheap ones (f_p, heights, f_br, f_stab) exact
-    cheap = [F.PAIR_FEATURES.index(n) for n in ("proximity", "boundary_ratio_ab", "relative_stability",
-                                               "height_difference", "touching")]
-    np.testing.assert_allclose(lo[:, cheap], x[:, cheap], rtol=1e-8, atol=1e-10)
-    np.testing.assert_allclose(hi[:, cheap], x[:, cheap], rtol=1e-8, atol=1e-10)
-    open_rows = np.setdiff1d(np.arange(len(pairs)), tight)
-    assert np.all((hi - lo)[open_rows].max(axis=1) > 1e-3)  # what is open is open by far more than the slack
-
-
-def test_box_bounds_of_containment_overlap_and_vertical_gap(scene_regions):
-    regions = scene_regions
-    closer = 0
-    for a in regions.values():
-        for b in regions.values():
-            if a.id == b.id:
-                continue
-            assert F.containment(a, b) <= F.containment_bound(a, b)
-            assert F.horizontal_overlap(a, b) <= F.overlap_bound(a, b)
-            g_lo, g_hi = F.vertical_gap_bounds(a, b)
-            assert g_lo <= F.vertical_gap(a, b) <= g_hi
-            closer += g_hi - g_lo < 0.05
-    assert closer > 0  # the bounds are tight for some pairs, or they would save nothing
-    # a box resting on another: contained nowhere, gap within the bounds around zero
-    view = render_boxes([FLOOR_BOX, (4, (0.0, 0.3, 0.1), (0.1, 0.1, 0.1)), (3, (0.0, 0.3, 0.25), (0.06, 0.06, 0.05))])
-    r = compute_regions(view, view.labels)
-    assert F.containment_bound(r[3], r[4]) < 0.2
-    g_lo, g_hi = F.vertical_gap_bounds(r[3], r[4])
-    assert g_lo <= 0.015 and g_hi >= -0.015
-
-
-# ---------------------------------------------------------------- batched d_perp and closed-form plane fits
+# ---------------------------------------------------------------- closed-form plane fits (d_perp)
 
 def test_plane_eigen_matches_eigh_on_planes_lines_and_blobs():
     rng = np.random.default_rng(5)
@@ -324,31 +269,6 @@ def test_plane_eigen_matches_eigh_on_planes_lines_and_blobs():
     # an exactly degenerate (isotropic) scatter falls back to eigh and still gives a unit vector
     ev_i, n_i = F._plane_eigen(np.eye(3)[None] * 2.0)
     assert np.allclose(ev_i, 2.0) and np.isclose(np.linalg.norm(n_i), 1.0)
-
-
-def test_prepare_sides_gives_the_one_side_values(circular_scene):
-    from supportmap.datasets.native import read_sequence
-
-    view = read_sequence(circular_scene).views[0]
-    one, many = compute_regions(view, view.labels), compute_regions(view, view.labels)
-    pairs = sorted({(min(i, j), max(i, j)) for i in one for j in one[i].boundary_length if j in one})
-    assert len(pairs) > 3
-    F.prepare_sides([(many[i], many[j]) for i, j in pairs])
-    computed = 0
-    for i, j in pairs:
-        for r, o in ((i, j), (j, i)):
-            key = ("side", o, 0.25, 12, 200)
-            assert key in many[r].extra  # cached by the batch: boundary_distance does no further work
-            # border and band points fetched in one batch are those of the lazy access
-            np.testing.assert_allclose(many[r].border[o], one[r].border[o], rtol=0, atol=1e-12)
-            np.testing.assert_allclose(many[o].band[r], one[o].band[r], rtol=0, atol=1e-12)
-            want, got = F._side(one[r], one[o], 0.25, 12, 200), many[r].extra[key]
-            assert (want is None) == (got is None)
-            if want is not None:
-                computed += 1
-                assert got == pytest.approx(want, abs=1e-12)
-        assert F.boundary_distance(many[i], many[j]) == pytest.approx(F.boundary_distance(one[i], one[j]), abs=1e-12)
-    assert computed > 3
 
 
 def test_compute_regions_counts_valid_points_with_holes_and_negative_labels():

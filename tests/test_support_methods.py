@@ -282,6 +282,10 @@ def test_rule_thresholds_reach_procedure_2(scenes):
     no_side = infer_view_support(view, view.labels, method="rules", rule_thresholds={"depth_min": 2.0}).relations
     assert not any(r.type == SupportType.SIDE for r in no_side)
     assert [r for r in default if r.type != SupportType.SIDE] == no_side
+    # None: the default, for beta1 and beta2 the shipped model's learned f_depth logistic
+    same = infer_view_support(view, view.labels, method="rules", rule_thresholds={"beta1": None, "beta2": None,
+                                                                                  "depth_min": None}).relations
+    assert same == default
 
 
 def test_rule_thresholds_unknown_name_is_a_config_error(scenes):
