@@ -161,12 +161,19 @@ def template_footprint(template: np.ndarray, hom: np.ndarray, shape: tuple[int, 
     return cv2.warpPerspective(mask, hom, (shape[1], shape[0]), flags=cv2.INTER_NEAREST) > 0
 
 
-def merge_inlier_segments(labels: np.ndarray, inliers: np.ndarray, th_contri: float = 0.1,
-                          th_inliers: int = 7, th_distance: float = 100.0, footprint: np.ndarray | None = None,
-                          min_cover: float = 0.3) -> Detection:
+# Procedure 1's thresholds, the thesis' values (2.4): a segment must hold 10 % of the inliers (TH_CONTRI), a
+# match at least 7 inliers (TH_INLIERS), a blob lie within 100 pixels of the best one at 640 x 480 (TH_DISTANCE)
+TH_CONTRI = 0.1
+TH_INLIERS = 7
+TH_DISTANCE = 100.0
+
+
+def merge_inlier_segments(labels: np.ndarray, inliers: np.ndarray, th_contri: float = TH_CONTRI,
+                          th_inliers: int = TH_INLIERS, th_distance: float = TH_DISTANCE,
+                          footprint: np.ndarray | None = None, min_cover: float = 0.3) -> Detection:
     """Procedure 1: the target region from the inliers (u, v) of one template and a segmented image.
 
-    Thesis defaults: TH_CONTRI 10 %, TH_INLIERS 7, TH_DISTANCE 100 pixels (at 640 x 480).
+    th_contri, th_inliers, th_distance: TH_CONTRI, TH_INLIERS, TH_DISTANCE of Procedure 1.
     Beyond the thesis: with a ``footprint`` (the template mapped by its homography), a
     segment is also dropped when under ``min_cover`` of its area lies inside it (a
     table holding a few inliers along an object's rim is not part of the object).
@@ -291,8 +298,8 @@ def colour_detection(view: View, labels: np.ndarray, templates: list[np.ndarray]
     return Detection(True, regions, mask, np.zeros((0, 2)), speaks[int(best_t[b])], float(score[b]), cue="colour")
 
 
-def detect_target(view: View, labels: np.ndarray, templates: list[np.ndarray], th_contri: float = 0.1,
-                  th_inliers: int = 7, th_distance: float = 100.0, *, ratio: float = 0.85,
+def detect_target(view: View, labels: np.ndarray, templates: list[np.ndarray], th_contri: float = TH_CONTRI,
+                  th_inliers: int = TH_INLIERS, th_distance: float = TH_DISTANCE, *, ratio: float = 0.85,
                   geometry: str = "homography", ransac_px: float = 5.0, contrast: float = 0.01,
                   upscale: float = 2.0, min_cover: float = 0.3, colour: bool = True, th_colour: float = 0.6,
                   seed: int = 0) -> Detection:

@@ -26,7 +26,7 @@ NONE = -1  # "no supporter": only the floor has none
 
 
 def prior_energy(ci: int, cj: int, t: int, *, penalty: float = 6.0) -> float:
-    """E_P for region of class ci held by a region of class cj with type t (cj = -1: no supporter).
+    """E_P of eq. 3.2 for region of class ci held by a region of class cj with type t (cj = -1: no supporter).
 
     penalty: an implausible pair costs as much as a support likelihood of e^-6 (Silberman et
     al. use hard constraints for the same pairs; a finite cost keeps the program feasible).
@@ -49,7 +49,8 @@ def map_support(regions: dict[int, Region], classes: dict[int, StructureClass], 
                 class_prob: np.ndarray | None = None, max_candidates: int = 5,
                 floor_present: bool | None = None,
                 integral: bool = False) -> tuple[list[SupportRelation], dict[int, StructureClass]]:
-    """MAP supporter, type and class of every region; returns relations (local ids) and classes.
+    """MAP supporter, type and class of every region (Eq. 3.1: the argmin of the energy of eq. 3.2); returns
+    relations (local ids) and classes.
 
     class_prob: P(M_i) rows in sorted-id order (CLASSES columns); one-hot of ``classes`` when None.
     max_candidates: supporters kept per region, the most probable by the support classifier.
