@@ -11,7 +11,8 @@ from supportmap.datasets.errors import ConfigError, NotBuiltError
 from supportmap.datasets.types import StructureClass, SupportRelation, View
 from supportmap.inference.hierarchical import hierarchical_support, pairwise_support
 from supportmap.inference.regions import Region, compute_regions
-from supportmap.inference.rules import rules_support
+from supportmap.inference.features import depth_betas
+from supportmap.inference.rules import check_rule_thresholds, rules_support
 from supportmap.inference.structure import classify_structure, load_model, structure_probabilities
 
 METHODS = ("rules", "hierarchical", "map")
@@ -44,20 +45,24 @@ def load_models(folder: str | Path | None) -> tuple[dict | None, dict | None]:
 
 
 def rules_params(model: dict | None) -> dict:
-    """The learned f_depth logistic (beta_1, beta_2 of eq. 2.2) from the support model, when it has them."""
+    """f_depth's logistic (beta_1, beta_2 of eq. 2.2) for Procedure 2: the support model's, else the defaults."""
     try:
         m = _support_model(model)
-    except NotBuiltError:  # no trained model: the documented defaults of features.depth_boundary
-        return {}
-    return {"beta1": float(m["beta1"]), "beta2": float(m["beta2"])} if "beta1" in m else {}
+    except NotBuiltError:  # no trained model: features.DEPTH_BETA1, DEPTH_BETA2
+        m = None
+    beta1, beta2 = depth_betas(m)
+    return {"beta1": beta1, "beta2": beta2}
 
 
 def infer_support_calls(regions: dict[int, Region], classes: dict[int, StructureClass], method: str = "rules",
                         target: int | None = None, model: dict | None = None,
-                        structure_model: dict | None = None) -> tuple[list[SupportRelation], int]:
+                        structure_model: dict | None = None,
+                        rule_thresholds: dict | None = None) -> tuple[list[SupportRelation], int]:
     """Like ``infer_support`` but also returns the number of support-classifier calls."""
+    thresholds = check_rule_thresholds(rule_thresholds)
     if method == "rules":
-        return rules_support(regions, classes, **rules_params(model)), 0
+        # given thresholds win over the model's learned f_depth logistic (beta1, beta2)
+        return rules_support(regions, classes, **{**rules_params(model), **thresholds}), 0
     if method == "hierarchical":
         m = _support_model(model)
         if target is not None:
@@ -79,23 +84,30 @@ def infer_support_calls(regions: dict[int, Region], classes: dict[int, Structure
 
 
 def infer_support(regions: dict[int, Region], classes: dict[int, StructureClass], method: str = "rules",
-                  target: int | None = None, model: dict | None = None) -> list[SupportRelation]:
+                  target: int | None = None, model: dict | None = None,
+                  rule_thresholds: dict | None = None) -> list[SupportRelation]:
     """Support relations [R_i, S_i, T_i] among ``regions`` (local ids; supporter 0 = the unseen floor).
 
     method: "rules" (Procedure 2), "hierarchical" (3.1.3; breadth-first from ``target``, or the
     classifier over all pairs when target is None) or "map" (3.1.1, one supporter per region).
+    rule_thresholds: Procedure 2's thresholds by their ``rules_support`` names (rules.RULE_THRESHOLDS);
+    None, or a None value, = the default (beta1, beta2: the support model's). An unknown name raises ConfigError.
     """
-    return infer_support_calls(regions, classes, method, target, model)[0]
+    return infer_support_calls(regions, classes, method, target, model, rule_thresholds=rule_thresholds)[0]
 
 
 def infer_view_support(view: View, labels: np.ndarray, method: str = "rules", up: np.ndarray | None = None,
                        target: int | None = None, model: dict | None = None,
-                       structure_model: dict | None = None, max_points: int = 2000) -> ViewSupport:
+                       structure_model: dict | None = None, max_points: int = 2000,
+                       rule_thresholds: dict | None = None) -> ViewSupport:
     """Regions, structure classes and support relations of one view from its label image.
 
-    model / structure_model: None = the shipped models; max_points: 3D points kept per region.
+    model / structure_model: None = the shipped models; max_points: 3D points kept per region;
+    rule_thresholds: Procedure 2's thresholds by name (see ``infer_support``), checked before any work.
     """
+    check_rule_thresholds(rule_thresholds)
     regions = compute_regions(view, labels, up=up, max_points=max_points)
     classes = classify_structure(regions, structure_model)
-    relations, calls = infer_support_calls(regions, classes, method, target, model, structure_model)
+    relations, calls = infer_support_calls(regions, classes, method, target, model, structure_model,
+                                           rule_thresholds)
     return ViewSupport(regions, classes, relations, calls)
