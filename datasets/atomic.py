@@ -154,11 +154,14 @@ class OutputKind:
     children: "OutputKind | None" = None   # a folder of such folders (every entry one of them)
 
 
-RESULT = OutputKind(
-    "a supportmap result folder", ("support.json", "registration.json"),
-    ("poses.txt", "map.ply", "map_points.ply", "regions", "region_table.csv", "support.json", "order.json",
-     "report.html", "overlays", "config.yaml", "timings.json", "registration.json", "trajectory_tum.txt",
-     "trajectory.log", "physics.xml", "*.rrd"))
+# Every entry a result folder may hold (FORMAT.md), True where every `run` result has it (read_results needs it).
+RESULT_ENTRIES = {
+    "poses.txt": True, "map.ply": True, "map_points.ply": False, "regions": False, "region_table.csv": True,
+    "support.json": True, "order.json": True, "report.html": False, "overlays": False, "config.yaml": True,
+    "timings.json": False, "registration.json": False, "trajectory_tum.txt": False, "trajectory.log": False,
+    "physics.xml": False, "*.rrd": False}
+RESULT_FILES = tuple(name for name, always in RESULT_ENTRIES.items() if always)
+RESULT = OutputKind("a supportmap result folder", ("support.json", "registration.json"), tuple(RESULT_ENTRIES))
 RESULTS = OutputKind("a folder of supportmap result folders (supportmap run --each)", (), children=RESULT)
 SEQUENCE = OutputKind(
     "a native sequence folder", ("camera.json",),

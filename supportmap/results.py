@@ -2,7 +2,7 @@
 
 Layout written by :func:`write_results`::
 
-    poses.txt  trajectory_tum.txt  [trajectory.log]  map.ply  regions/NNNNNN.png  region_table.csv
+    poses.txt  trajectory_tum.txt  [trajectory.log]  map.ply  map_points.ply  regions/NNNNNN.png  region_table.csv
     support.json  order.json  report.html  overlays/NNNNNN.png  config.yaml  timings.json
 
 An interrupted or failed write leaves an earlier OUT untouched and removes its
@@ -15,19 +15,24 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import re
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 import yaml
 
-from supportmap.datasets.atomic import RESULT, atomic_folder, check_output
+from supportmap.datasets.atomic import RESULT, RESULT_FILES, atomic_folder, check_output
 from supportmap.datasets.errors import DataFormatError
 from supportmap.datasets.loaders.redwood import write_log
 from supportmap.datasets.native import matrix_to_quat, read_png, read_poses, write_poses
+
+if TYPE_CHECKING:
+    from supportmap.registration.tsdf import FusedMap
 
 PNG_FAST = [cv2.IMWRITE_PNG_COMPRESSION, 1]  # level 1: ~5x faster than the default 3, files ~20% larger
 # One fixed PNG filter and run-length zlib instead of trying every filter per row (tools/bench_pipeline.py,
@@ -37,7 +42,6 @@ PNG_REGIONS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMW
 PNG_PICTURES = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
                 cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
 WRITE_THREADS = 2  # PNG encoding in parallel: the target machine has 2 cores
-RESULT_FILES = ("poses.txt", "map.ply", "region_table.csv", "support.json", "order.json", "config.yaml")
 _SURROGATE = re.compile("[\ud800-\udfff]")  # what UTF-8 cannot encode: undecodable file-name bytes, lone surrogates
 
 
@@ -82,6 +86,7 @@ class Results:
     orders: list[dict]                              # order.json "orders"
     map_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
     map_colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
+    map: "FusedMap | None" = None                   # the TSDF mesh (map.ply); its points are map_points
     overlays: list[np.ndarray] | None = None        # per view RGB pictures
     report_html: str | None = None
     config: dict = field(default_factory=dict)      # the resolved config (Config.model_dump)
@@ -98,6 +103,8 @@ class Results:
     def __post_init__(self) -> None:
         if self.view_ids is None:
             self.view_ids = list(range(len(self.view_names)))
+        if self.map is not None and len(self.map_points) == 0:   # the mesh's point cloud is the map's points
+            self.map_points, self.map_colors = self.map.points, self.map.point_colors
 
     @property
     def n_views(self) -> int:
@@ -127,7 +134,7 @@ def _write_into(root: Path, res: Results) -> None:
     write_poses(root / "poses.txt", dict(zip(ids, res.poses)))
     write_trajectories(root, res.poses, ids, res.timestamps,
                        redwood_log=bool(res.config.get("output", {}).get("redwood_log", False)))
-    write_ply(root / "map.ply", res.map_points, res.map_colors)
+    write_map(root, res)
     images: list[tuple[Path, np.ndarray, bool]] = []  # (file, image, is RGB); converted while writing
     (root / "regions").mkdir()
     for i, reg in enumerate(res.regions):
@@ -151,6 +158,18 @@ def _write_into(root: Path, res: Results) -> None:
             "registration": res.registration, "warnings": res.warnings,
             "names": {str(k): v for k, v in sorted(res.names.items())}}
     (root / "timings.json").write_text(json.dumps(printable_data(meta), indent=1) + "\n")
+
+
+def write_map(root: Path, res: Results) -> None:
+    """map.ply (the TSDF mesh: colour and global region id per vertex) and map_points.ply (the fused points).
+
+    Without a mesh (``res.map`` None) map.ply holds the points as map_points.ply does.
+    """
+    write_ply(root / "map_points.ply", res.map_points, res.map_colors)
+    if res.map is None:
+        write_ply(root / "map.ply", res.map_points, res.map_colors)
+    else:
+        write_ply(root / "map.ply", res.map.vertices, res.map.colors, res.map.regions, res.map.triangles)
 
 
 def format_tum_trajectory(poses: list[np.ndarray | None], ids: list[int],
@@ -215,41 +234,131 @@ def parse_region_table(path: Path) -> tuple[list[int], np.ndarray, list[int]]:
     return ids, body.reshape(len(rows) - 1, len(ids)), views
 
 
-def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
-    """Write a coloured point cloud as binary little-endian PLY (x y z float32, red green blue uchar)."""
+def write_ply(path: Path, points: np.ndarray, colors: np.ndarray, regions: np.ndarray | None = None,
+              triangles: np.ndarray | None = None) -> None:
+    """Write a coloured point cloud or mesh as binary little-endian PLY, through a temporary file and a rename.
+
+    Vertex properties x y z (float32), red green blue (uint8), with ``regions`` also region (int32, global
+    region id, 0 = none); with ``triangles`` a face element of vertex_indices (uchar count, int32 indices).
+    """
+    path = Path(path)
     pts = np.asarray(points, dtype="<f4").reshape(-1, 3)
-    col = np.asarray(colors, dtype=np.uint8).reshape(-1, 3)
+    col = np.clip(np.rint(np.asarray(colors, dtype=np.float64)), 0, 255).astype(np.uint8).reshape(-1, 3) \
+        if np.asarray(colors).dtype != np.uint8 else np.asarray(colors).reshape(-1, 3)
     if len(col) != len(pts):
         raise DataFormatError(path, f"{len(pts)} points but {len(col)} colours")
-    rec = np.empty(len(pts), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    if regions is not None:
+        reg = np.asarray(regions).reshape(-1)
+        if len(reg) != len(pts):
+            raise DataFormatError(path, f"{len(pts)} points but {len(reg)} region ids")
+        fields.append(("region", "<i4"))
+    rec = np.empty(len(pts), dtype=fields)
     rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
-    rec["r"], rec["g"], rec["b"] = col[:, 0], col[:, 1], col[:, 2]
-    header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(pts)}\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
-    with open(path, "wb") as f:
-        f.write(header.encode("ascii"))
-        f.write(rec.tobytes())
+    rec["red"], rec["green"], rec["blue"] = col[:, 0], col[:, 1], col[:, 2]
+    if regions is not None:
+        rec["region"] = reg
+    header = [f"ply\nformat binary_little_endian 1.0\nelement vertex {len(pts)}\n"]
+    header += [f"property {_PLY_TYPES[np.dtype(t).str]} {name}\n" for name, t in fields]
+    faces = None
+    if triangles is not None:
+        tri = np.asarray(triangles).reshape(-1, 3)
+        if len(tri) and (tri.min() < 0 or tri.max() >= len(pts)):
+            raise DataFormatError(path, f"triangle indices outside the {len(pts)} vertices")
+        faces = np.empty(len(tri), dtype=_FACE)
+        faces["n"] = 3
+        faces["i"] = tri
+        header.append(f"element face {len(tri)}\nproperty list uchar int vertex_indices\n")
+    header.append("end_header\n")
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write("".join(header).encode("ascii"))
+            f.write(rec.tobytes())
+            if faces is not None:
+                f.write(faces.tobytes())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
-def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a PLY written by :func:`write_ply` into (Nx3 float32 points, Nx3 uint8 colours)."""
-    data = Path(path).read_bytes()
+_PLY_TYPES = {"<f4": "float", "|u1": "uchar", "<i4": "int"}
+_PLY_DTYPES = {"float": "<f4", "float32": "<f4", "uchar": "u1", "uint8": "u1", "int": "<i4", "int32": "<i4",
+               "double": "<f8", "float64": "<f8", "char": "i1", "short": "<i2", "ushort": "<u2", "uint": "<u4"}
+_FACE = np.dtype([("n", "u1"), ("i", "<i4", (3,))])
+_COLOR_NAMES = (("red", "r"), ("green", "g"), ("blue", "b"))
+
+
+@dataclass
+class PlyData:
+    """What :func:`read_ply` returns: vertices, colours, region ids (None when absent), triangles (None: a cloud)."""
+
+    points: np.ndarray             # (N, 3) float32
+    colors: np.ndarray             # (N, 3) uint8
+    regions: np.ndarray | None     # (N,) int32
+    triangles: np.ndarray | None   # (M, 3) int32
+
+    def __iter__(self):            # points, colors = read_ply(path), as before meshes
+        return iter((self.points, self.colors))
+
+
+def read_ply(path: Path) -> PlyData:
+    """Read a binary little-endian PLY as :func:`write_ply` writes it (any scalar vertex properties, triangles)."""
+    path = Path(path)
+    data = path.read_bytes()
     end = data.find(b"end_header\n")
     if not data.startswith(b"ply\n") or end < 0:
         raise DataFormatError(path, "not a PLY file")
     header = data[:end].decode("ascii", errors="replace").splitlines()
-    n = next((int(l.split()[2]) for l in header if l.startswith("element vertex")), None)
-    if n is None or "format binary_little_endian 1.0" not in header:
-        raise DataFormatError(path, "expected a binary little-endian PLY with a vertex element")
-    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
-    body = data[end + len(b"end_header\n"):]
-    if len(body) < n * dt.itemsize:
-        raise DataFormatError(path, "PLY is truncated")
-    rec = np.frombuffer(body, dtype=dt, count=n)
-    pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
-    col = np.stack([rec["r"], rec["g"], rec["b"]], axis=1)
-    return pts, col
+    if "format binary_little_endian 1.0" not in header:
+        raise DataFormatError(path, "expected a binary little-endian PLY")
+    elements: list[tuple[str, int, list]] = []
+    for line in header[1:]:
+        words = line.split()
+        if not words or words[0] in ("format", "comment", "obj_info"):
+            continue
+        if words[0] == "element" and len(words) == 3:
+            elements.append((words[1], int(words[2]), []))
+        elif words[0] == "property" and elements:
+            elements[-1][2].append(words[1:])
+        else:
+            raise DataFormatError(path, f"unreadable PLY header line {line!r}")
+    body = memoryview(data)[end + len(b"end_header\n"):]
+    offset = 0
+    verts = tris = None
+    for name, count, props in elements:
+        if name == "face":
+            if props != [["list", "uchar", "int", "vertex_indices"]]:
+                raise DataFormatError(path, "faces must be 'property list uchar int vertex_indices'")
+            if len(body) - offset < count * _FACE.itemsize:
+                raise DataFormatError(path, "PLY is truncated")
+            faces = np.frombuffer(body, dtype=_FACE, count=count, offset=offset)
+            offset += count * _FACE.itemsize
+            if count and (faces["n"] != 3).any():
+                raise DataFormatError(path, "only triangle faces are supported")
+            tris = faces["i"].astype(np.int32)
+            continue
+        if any(p[0] == "list" or p[0] not in _PLY_DTYPES for p in props):
+            raise DataFormatError(path, f"element {name}: only scalar properties of known types are supported")
+        dt = np.dtype([(p[1], _PLY_DTYPES[p[0]]) for p in props])
+        if len(body) - offset < count * dt.itemsize:
+            raise DataFormatError(path, "PLY is truncated")
+        rec = np.frombuffer(body, dtype=dt, count=count, offset=offset)
+        offset += count * dt.itemsize
+        if name == "vertex":
+            verts = rec
+    if verts is None or not {"x", "y", "z"} <= set(verts.dtype.names):
+        raise DataFormatError(path, "expected a vertex element with x, y, z")
+    pts = np.stack([verts["x"], verts["y"], verts["z"]], axis=1).astype(np.float32)
+    names = set(verts.dtype.names)
+    cols = [next((n for n in pair if n in names), None) for pair in _COLOR_NAMES]
+    col = (np.stack([verts[c] for c in cols], axis=1).astype(np.uint8) if all(cols)
+           else np.zeros((len(pts), 3), np.uint8))
+    reg = verts["region"].astype(np.int32) if "region" in names else None
+    if tris is not None and len(tris) and (tris.min() < 0 or tris.max() >= len(pts)):
+        raise DataFormatError(path, f"face indices outside the {len(pts)} vertices")
+    return PlyData(pts, col, reg, tris)
 
 
 # ---------------------------------------------------------------- reading
@@ -272,7 +381,14 @@ def read_results(out: str | Path) -> Results:
         raise DataFormatError(out / "region_table.csv", f"rows for views {rows} but region images for {view_ids}")
     support = _read_json(out / "support.json")
     orders = _read_json(out / "order.json").get("orders", [])
-    pts, col = read_ply(out / "map.ply")
+    ply = read_ply(out / "map.ply")
+    pts, col, fused = ply.points, ply.colors, None
+    if ply.triangles is not None:   # a mesh map: its points are map_points.ply
+        from supportmap.registration.tsdf import FusedMap
+
+        cloud = read_ply(out / "map_points.ply") if (out / "map_points.ply").is_file() else ply
+        pts, col = cloud.points, cloud.colors
+        fused = FusedMap(ply.points, ply.triangles, ply.colors, ply.regions, pts, col)
     overlays = None
     if (out / "overlays").is_dir():
         overlays = [cv2.cvtColor(read_png(f), cv2.COLOR_BGR2RGB) for f in sorted((out / "overlays").glob("*.png"))]
@@ -281,7 +397,7 @@ def read_results(out: str | Path) -> Results:
     meta = _read_json(out / "timings.json") if (out / "timings.json").is_file() else {}
     names = [f.stem for f in region_files]
     return Results(view_names=meta.get("views", names), poses=poses, regions=regions, region_ids=ids, table=table,
-                   support=support, orders=orders, map_points=pts, map_colors=col, overlays=overlays,
+                   support=support, orders=orders, map_points=pts, map_colors=col, map=fused, overlays=overlays,
                    report_html=report, config=config, timings=meta.get("timings", {}),
                    cache=meta.get("cache", {"hits": 0, "misses": 0}), registration=meta.get("registration", []),
                    warnings=meta.get("warnings", []),
