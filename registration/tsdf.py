@@ -29,6 +29,7 @@ TRUNC_VOXELS = 4.0       # truncation distance in voxels (24 mm): above the sens
 DEPTH_MAX = 2.5          # metres; farther readings (walls behind the pile, Kinect noise ~ z^2) are left out
 LABEL_DEPTH_TOL = 0.02   # a vertex takes a view's region only where its depth agrees with that view's reading
 BLOCK_RESOLUTION = 8
+MAX_BLOCKS = 40_000       # blocks allocated up front at most (240 MB); more are added as needed
 
 
 @dataclass
@@ -77,8 +78,6 @@ def _check_views(views: list[View], poses: list[np.ndarray | None]) -> list[tupl
         if pose.shape != (4, 4) or not np.isfinite(pose).all():
             raise SupportMapError(f"map: the pose of view {i} is not a finite 4x4 matrix (shape {pose.shape})")
         used.append((view, pose))
-    if not used:
-        raise SupportMapError(f"map: none of the {len(views)} views has a pose")
     return used
 
 
@@ -89,11 +88,15 @@ def _intrinsic_tensor(view: View) -> o3c.Tensor:
 
 def integrate_views(used: list[tuple[View, np.ndarray]], voxel_size: float = VOXEL_SIZE,
                     trunc_voxels: float = TRUNC_VOXELS, depth_max: float = DEPTH_MAX) -> o3d.t.geometry.VoxelBlockGrid:
-    """A VoxelBlockGrid (tsdf, weight, colour 0..255) holding every (view, camera-to-world pose) of ``used``."""
-    # blocks touched by one view ~ its valid pixels spread over the blocks' faces; grown by Open3D if short
-    block_count = max(4096, 2500 * len(used))
+    """A VoxelBlockGrid (tsdf, weight, colour 0..255) holding every (view, camera-to-world pose) of ``used``.
+
+    A block of 8^3 voxels takes 6 KB (float32 distance, uint16 weight and colour); the capacity is
+    allocated up front (a 640x480 view of a pile at 1 m touches ~800 new 6 mm blocks, later views of the
+    same surfaces fewer) and Open3D grows it, at the cost of a rehash, if a capture needs more.
+    """
+    block_count = int(min(max(4096, 1000 * len(used)), MAX_BLOCKS))
     grid = o3d.t.geometry.VoxelBlockGrid(
-        attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.uint16, o3c.uint16),
         attr_channels=((1), (1), (3)), voxel_size=float(voxel_size), block_resolution=BLOCK_RESOLUTION,
         block_count=block_count, device=o3c.Device("CPU:0"))
     for view, pose in used:
@@ -114,7 +117,8 @@ def integrate_views(used: list[tuple[View, np.ndarray]], voxel_size: float = VOX
 def build_map(views: list[View], poses: list[np.ndarray | None], voxel_size: float = VOXEL_SIZE,
               trunc_voxels: float = TRUNC_VOXELS, depth_max: float = DEPTH_MAX, weight_threshold: float = 1.0,
               points: bool = True, points_voxel_size: float = 0.005, points_stride: int = 3) -> FusedMap:
-    """The TSDF mesh of ``views`` at camera-to-world ``poses`` (views without a pose are skipped).
+    """The TSDF mesh of ``views`` at camera-to-world ``poses`` (views without a pose are skipped: an empty map
+    when none has one, as registration leaves views it could not place without a pose).
 
     ``voxel_size`` metres, truncation ``trunc_voxels`` voxels, readings beyond ``depth_max`` metres ignored;
     vertices need ``weight_threshold`` observations. With ``points`` the voxel-averaged cloud of
@@ -124,8 +128,8 @@ def build_map(views: list[View], poses: list[np.ndarray | None], voxel_size: flo
     if voxel_size <= 0 or trunc_voxels <= 0 or depth_max <= 0:
         raise SupportMapError(f"map: voxel size {voxel_size}, truncation {trunc_voxels} voxels and depth cut "
                               f"{depth_max} m must be positive")
-    grid = integrate_views(used, voxel_size, trunc_voxels, depth_max)
-    if grid.hashmap().size() == 0:
+    grid = integrate_views(used, voxel_size, trunc_voxels, depth_max) if used else None
+    if grid is None or grid.hashmap().size() == 0:
         verts, tris, cols = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8)
     else:
         mesh = grid.extract_triangle_mesh(weight_threshold=float(weight_threshold))
@@ -134,7 +138,7 @@ def build_map(views: list[View], poses: list[np.ndarray | None], voxel_size: flo
         cols = np.clip(mesh.vertex.colors.numpy() + 0.5, 0, 255).astype(np.uint8) if len(verts) \
             else np.zeros((0, 3), np.uint8)
     fused = FusedMap(verts, tris, cols)
-    if points:
+    if points and used:
         from supportmap.registration.fusion import fuse_map
 
         cloud = fuse_map([v for v, _ in used], [p for _, p in used], voxel_size=points_voxel_size,

@@ -163,9 +163,13 @@ def _write_into(root: Path, res: Results) -> None:
 def write_map(root: Path, res: Results) -> None:
     """map.ply (the TSDF mesh: colour and global region id per vertex) and map_points.ply (the fused points).
 
-    Without a mesh (``res.map`` None) map.ply holds the points as map_points.ply does.
+    Without a mesh (``res.map`` None) map.ply holds the points as map_points.ply does. The points are the
+    mesh's own (``res.map.points``) where it has them, else ``res.map_points``.
     """
-    write_ply(root / "map_points.ply", res.map_points, res.map_colors)
+    if res.map is not None and len(res.map.points):
+        write_ply(root / "map_points.ply", res.map.points, res.map.point_colors)
+    else:
+        write_ply(root / "map_points.ply", res.map_points, res.map_colors)
     if res.map is None:
         write_ply(root / "map.ply", res.map_points, res.map_colors)
     else:

@@ -170,8 +170,8 @@ def test_clear_errors_for_no_views_and_mismatched_poses(views):
         build_map([], [])
     with pytest.raises(SupportMapError, match="2 views but 1 poses"):
         build_map(views[:2], [views[0].pose])
-    with pytest.raises(SupportMapError, match="none of the 2 views has a pose"):
-        build_map(views[:2], [None, None])
+    empty = build_map(views[:2], [None, None])                   # nothing registered: an empty map
+    assert len(empty.vertices) == len(empty.triangles) == len(empty.points) == 0
     with pytest.raises(SupportMapError, match="not a finite 4x4"):
         build_map(views[:1], [np.eye(3)])
     fused = FusedMap(np.zeros((1, 3)), np.zeros((0, 3)), np.zeros((1, 3)))

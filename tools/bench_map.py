@@ -2,14 +2,16 @@
 
 Usage:
     .venv/bin/python tools/bench_map.py --data /tmp/map6000 [--scenes 3] [--seven 12]
-    .venv/bin/python tools/bench_map.py --data /tmp/map5000 --tune     # voxel size / truncation / depth cut
+    .venv/bin/python tools/bench_map.py --data /tmp/map5000 --tune [--voxels 0.006,0.008 --truncs 3,4 \
+        --depth-cuts 2,3]                                               # voxel size / truncation / depth cut
     (scenes from: supportmap synth --out /tmp/map6000 --scenes 3 --seed 6000)
 
 Poses are the scenes' ground truth (7-Scenes: the dataset's own). Accuracy is the distance of every mesh
 vertex to the true surfaces: the generator's bodies at their settled poses (simulation.xml/.json), as one
 ray-casting scene; printed are the median and 90th percentile in millimetres, and the share of the true
 surface seen by the views that the mesh covers within 1 cm. Seconds are wall and process CPU of each step.
-Sizes are those of the PLY files the result folder gets (float32, binary).
+CPU seconds are those of the whole process (all threads): on a loaded machine wall seconds mostly
+measure the wait for a core. Sizes are those of the PLY files the result folder gets (float32, binary).
 """
 
 from __future__ import annotations
@@ -135,27 +137,27 @@ def seven_rows(n: int, **params) -> list[dict]:
 
 
 def print_table(rows: list[dict]) -> None:
-    print("| scene | views | vertices | median mm | p90 mm | cover 1cm | fuse_map s | TSDF s (cpu) | label s "
-          "| map.ply MB | map_points.ply MB | today's map.ply MB |")
+    print("| scene | views | vertices | median mm | p90 mm | cover 1cm | fuse_map CPU s (wall) | TSDF CPU s (wall) "
+          "| label CPU s (wall) | map.ply MB | map_points.ply MB | today's map.ply MB |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         acc = (f"{r['median_mm']:.1f} | {r['p90_mm']:.1f} | {r['coverage']:.2f}" if "median_mm" in r
                else "- | - | -")
-        print(f"| {r['name']} | {r['views']} | {r['vertices']} | {acc} | {r['fuse_s']:.2f} | "
-              f"{r['tsdf_s']:.2f} ({r['tsdf_cpu']:.2f}) | {r['label_s']:.2f} | {r['mesh_mb']:.1f} | "
+        print(f"| {r['name']} | {r['views']} | {r['vertices']} | {acc} | {r['fuse_cpu']:.2f} ({r['fuse_s']:.2f}) | "
+              f"{r['tsdf_cpu']:.2f} ({r['tsdf_s']:.2f}) | {r['label_cpu']:.2f} ({r['label_s']:.2f}) | {r['mesh_mb']:.1f} | "
               f"{r['points_mb']:.1f} | {r['cloud_mb']:.1f} |")
 
 
-def tune(data: Path, scenes: int) -> None:
+def tune(data: Path, scenes: int, voxels: list[float], truncs: list[float], cuts: list[float]) -> None:
     """Accuracy and time over a small grid of voxel size, truncation and depth cut (median over scenes)."""
     seqs = [(s, read_sequence(s).views, truth_surfaces(s))
             for s in sorted(p for p in data.iterdir() if (p / "simulation.json").is_file())[:scenes]]
-    print("| voxel mm | trunc voxels | depth cut m | median mm | p90 mm | cover 1cm | TSDF s |")
+    print("| voxel mm | trunc voxels | depth cut m | median mm | p90 mm | cover 1cm | TSDF CPU s |")
     print("|---|---|---|---|---|---|---|")
-    for vs, tr, dm in itertools.product((0.004, 0.006, 0.008), (3.0, 4.0, 6.0), (2.0, 2.5)):
+    for vs, tr, dm in itertools.product(voxels, truncs, cuts):
         med, p90, cov, sec = [], [], [], []
         for _, views, surfaces in seqs:
-            fused, t, _ = timed(build_map, views, [v.pose for v in views], voxel_size=vs, trunc_voxels=tr,
+            fused, _, t = timed(build_map, views, [v.pose for v in views], voxel_size=vs, trunc_voxels=tr,
                                 depth_max=dm, points=False)
             d = distances(surfaces, fused.vertices)
             truth = seen_truth(surfaces, views, dm, stride=8)
@@ -178,12 +180,16 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=3)
     ap.add_argument("--seven", type=int, default=0, help="also the first N 7-Scenes kitchen frames")
     ap.add_argument("--tune", action="store_true", help="grid over voxel size / truncation / depth cut")
+    ap.add_argument("--voxels", default="0.004,0.006,0.008", help="--tune: voxel sizes (m)")
+    ap.add_argument("--truncs", default="3,4,6", help="--tune: truncations (voxels)")
+    ap.add_argument("--depth-cuts", default="2.0,2.5,3.0", help="--tune: depth cuts (m)")
     ap.add_argument("--voxel", type=float, default=VOXEL_SIZE)
     ap.add_argument("--trunc", type=float, default=TRUNC_VOXELS)
     ap.add_argument("--depth-max", type=float, default=DEPTH_MAX)
     a = ap.parse_args()
     if a.tune:
-        tune(a.data, a.scenes)
+        floats = lambda text: [float(x) for x in text.split(",")]   # noqa: E731
+        tune(a.data, a.scenes, floats(a.voxels), floats(a.truncs), floats(a.depth_cuts))
         return
     params = {"voxel_size": a.voxel, "trunc_voxels": a.trunc, "depth_max": a.depth_max}
     rows = synthetic_rows(a.data, a.scenes, **params) if a.data else []
