@@ -23,10 +23,10 @@ import open3d.core as o3c
 from supportmap.datasets.errors import SupportMapError
 from supportmap.datasets.types import View
 
-# Tuned on generated seeds 5000-5002 with ground-truth poses (tools/bench_map.py --tune): see docs/registration.md.
-VOXEL_SIZE = 0.006       # metres; a 640x480 Kinect pixel is 2 mm at 1 m, so 6 mm voxels are still 3 pixels wide
-TRUNC_VOXELS = 4.0       # truncation distance in voxels (24 mm): above the sensor noise at the pile's distance
-DEPTH_MAX = 2.5          # metres; farther readings (walls behind the pile, Kinect noise ~ z^2) are left out
+# Chosen on generated seeds 5000-5002 with ground-truth poses (tools/bench_map.py --tune).
+VOXEL_SIZE = 0.008       # metres; 8 mm is as accurate as 4-6 mm on generated piles (median 0.9 mm) at half the cost
+TRUNC_VOXELS = 3.0       # truncation in voxels (24 mm): above the sensor noise at the pile, below thin props
+DEPTH_MAX = 2.5          # metres; farther readings (Kinect noise grows as z^2) are left out
 LABEL_DEPTH_TOL = 0.02   # a vertex takes a view's region only where its depth agrees with that view's reading
 BLOCK_RESOLUTION = 8
 MAX_BLOCKS = 40_000       # blocks allocated up front at most (240 MB); more are added as needed
@@ -64,6 +64,12 @@ class FusedMap:
             raise SupportMapError(f"map: triangle indices outside the {n} vertices")
 
 
+    @classmethod
+    def empty(cls) -> "FusedMap":
+        """A map of nothing (no view registered, or the map turned off)."""
+        return cls(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)))
+
+
 def _check_views(views: list[View], poses: list[np.ndarray | None]) -> list[tuple[View, np.ndarray]]:
     """The (view, pose) pairs with a pose; a clear error for no views, a pose count that differs or bad poses."""
     if len(views) == 0:
@@ -91,8 +97,8 @@ def integrate_views(used: list[tuple[View, np.ndarray]], voxel_size: float = VOX
     """A VoxelBlockGrid (tsdf, weight, colour 0..255) holding every (view, camera-to-world pose) of ``used``.
 
     A block of 8^3 voxels takes 6 KB (float32 distance, uint16 weight and colour); the capacity is
-    allocated up front (a 640x480 view of a pile at 1 m touches ~800 new 6 mm blocks, later views of the
-    same surfaces fewer) and Open3D grows it, at the cost of a rehash, if a capture needs more.
+    allocated up front (12 7-Scenes kitchen frames fill 9600 blocks of 8 mm voxels, 10 views of a generated
+    pile 8000 of 6 mm) and Open3D grows it, at the cost of a rehash, if a capture needs more.
     """
     block_count = int(min(max(4096, 1000 * len(used)), MAX_BLOCKS))
     grid = o3d.t.geometry.VoxelBlockGrid(
@@ -101,7 +107,7 @@ def integrate_views(used: list[tuple[View, np.ndarray]], voxel_size: float = VOX
         block_count=block_count, device=o3c.Device("CPU:0"))
     for view, pose in used:
         depth = np.ascontiguousarray(view.depth, dtype=np.float32)
-        if not (depth > 0).any():
+        if not ((depth > 0) & (depth < depth_max)).any():   # Open3D raises when a view touches no block
             continue
         k = _intrinsic_tensor(view)
         ext = o3c.Tensor(np.linalg.inv(pose), o3c.float64)   # world-to-camera
@@ -121,7 +127,7 @@ def build_map(views: list[View], poses: list[np.ndarray | None], voxel_size: flo
     when none has one, as registration leaves views it could not place without a pose).
 
     ``voxel_size`` metres, truncation ``trunc_voxels`` voxels, readings beyond ``depth_max`` metres ignored;
-    vertices need ``weight_threshold`` observations. With ``points`` the voxel-averaged cloud of
+    a vertex needs more than ``weight_threshold`` views to see it. With ``points`` the voxel-averaged cloud of
     :func:`fuse_map` (``points_voxel_size``, every ``points_stride``-th pixel) is built too.
     """
     used = _check_views(views, poses)
@@ -130,14 +136,14 @@ def build_map(views: list[View], poses: list[np.ndarray | None], voxel_size: flo
                               f"{depth_max} m must be positive")
     grid = integrate_views(used, voxel_size, trunc_voxels, depth_max) if used else None
     if grid is None or grid.hashmap().size() == 0:
-        verts, tris, cols = np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8)
+        fused = FusedMap.empty()
     else:
         mesh = grid.extract_triangle_mesh(weight_threshold=float(weight_threshold))
-        verts = mesh.vertex.positions.numpy().astype(np.float32, copy=False)
-        tris = mesh.triangle.indices.numpy().astype(np.int32) if "indices" in mesh.triangle else np.zeros((0, 3))
-        cols = np.clip(mesh.vertex.colors.numpy() + 0.5, 0, 255).astype(np.uint8) if len(verts) \
-            else np.zeros((0, 3), np.uint8)
-    fused = FusedMap(verts, tris, cols)
+        if "positions" in mesh.vertex and "indices" in mesh.triangle and len(mesh.triangle.indices):
+            fused = FusedMap(mesh.vertex.positions.numpy(), mesh.triangle.indices.numpy(),
+                             np.clip(mesh.vertex.colors.numpy() + 0.5, 0, 255))
+        else:   # no voxel seen often enough
+            fused = FusedMap.empty()
     if points and used:
         from supportmap.registration.fusion import fuse_map
 

@@ -166,14 +166,20 @@ def write_map(root: Path, res: Results) -> None:
     Without a mesh (``res.map`` None) map.ply holds the points as map_points.ply does. The points are the
     mesh's own (``res.map.points``) where it has them, else ``res.map_points``.
     """
-    if res.map is not None and len(res.map.points):
-        write_ply(root / "map_points.ply", res.map.points, res.map.point_colors)
-    else:
-        write_ply(root / "map_points.ply", res.map_points, res.map_colors)
     if res.map is None:
+        write_ply(root / "map_points.ply", res.map_points, res.map_colors)
         write_ply(root / "map.ply", res.map_points, res.map_colors)
-    else:
+    elif len(res.map.points) == 0 and len(res.map_points):
+        write_ply(root / "map_points.ply", res.map_points, res.map_colors)
         write_ply(root / "map.ply", res.map.vertices, res.map.colors, res.map.regions, res.map.triangles)
+    else:
+        write_fused_map(root, res.map)
+
+
+def write_fused_map(root: Path, fused: "FusedMap") -> None:
+    """map.ply (mesh with colour and region per vertex) and map_points.ply (its point cloud) into ``root``."""
+    write_ply(root / "map.ply", fused.vertices, fused.colors, fused.regions, fused.triangles)
+    write_ply(root / "map_points.ply", fused.points, fused.point_colors)
 
 
 def format_tum_trajectory(poses: list[np.ndarray | None], ids: list[int],

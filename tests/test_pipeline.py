@@ -12,8 +12,8 @@ from supportmap.evaluation.metrics import majority_labels
 from supportmap.pipeline import _Cache, _to_global, local_labels
 from supportmap.results import read_results, write_results
 
-FORMAT_FILES = ("poses.txt", "map.ply", "region_table.csv", "support.json", "order.json", "report.html",
-                "config.yaml")
+FORMAT_FILES = ("poses.txt", "map.ply", "map_points.ply", "region_table.csv", "support.json", "order.json",
+                "report.html", "config.yaml")
 
 
 # ---------------------------------------------------------------- pieces

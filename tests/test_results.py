@@ -49,7 +49,7 @@ def small_results() -> Results:
 def test_round_trip(tmp_path):
     res = small_results()
     out = write_results(tmp_path / "out", res)
-    for name in ("poses.txt", "map.ply", "regions/000000.png", "regions/000001.png", "region_table.csv",
+    for name in ("poses.txt", "map.ply", "map_points.ply", "regions/000000.png", "regions/000001.png", "region_table.csv",
                  "support.json", "order.json", "report.html", "overlays/000000.png", "config.yaml"):
         assert (out / name).is_file(), name
     back = read_results(out)
@@ -69,6 +69,9 @@ def test_round_trip(tmp_path):
     assert (out / "region_table.csv").read_text().splitlines()[:2] == ["view,1,2,3", "0,2,0,1"]
     order = json.loads((out / "order.json").read_text())
     assert order["orders"][0]["per_view"][0]["steps"] == [{"region": 1, "visible": True}]
+    assert back.map is None                                      # points only: map.ply is the cloud too
+    (out / "map_points.ply").unlink()                            # as an earlier release wrote it
+    np.testing.assert_allclose(read_results(out).map_points, res.map_points)
 
 
 def test_ply_is_readable_by_open3d(tmp_path):

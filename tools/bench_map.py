@@ -144,21 +144,23 @@ def print_table(rows: list[dict]) -> None:
         acc = (f"{r['median_mm']:.1f} | {r['p90_mm']:.1f} | {r['coverage']:.2f}" if "median_mm" in r
                else "- | - | -")
         print(f"| {r['name']} | {r['views']} | {r['vertices']} | {acc} | {r['fuse_cpu']:.2f} ({r['fuse_s']:.2f}) | "
-              f"{r['tsdf_cpu']:.2f} ({r['tsdf_s']:.2f}) | {r['label_cpu']:.2f} ({r['label_s']:.2f}) | {r['mesh_mb']:.1f} | "
-              f"{r['points_mb']:.1f} | {r['cloud_mb']:.1f} |")
+              f"{r['tsdf_cpu']:.2f} ({r['tsdf_s']:.2f}) | {r['label_cpu']:.2f} ({r['label_s']:.2f}) | "
+              f"{r['mesh_mb']:.1f} | {r['points_mb']:.1f} | {r['cloud_mb']:.1f} |")
 
 
-def tune(data: Path, scenes: int, voxels: list[float], truncs: list[float], cuts: list[float]) -> None:
-    """Accuracy and time over a small grid of voxel size, truncation and depth cut (median over scenes)."""
+def tune(data: Path, scenes: int, voxels: list[float], truncs: list[float], cuts: list[float],
+         weights: list[float]) -> None:
+    """Accuracy and time over a small grid of voxel size, truncation, depth cut and weight threshold (median
+    over scenes)."""
     seqs = [(s, read_sequence(s).views, truth_surfaces(s))
             for s in sorted(p for p in data.iterdir() if (p / "simulation.json").is_file())[:scenes]]
-    print("| voxel mm | trunc voxels | depth cut m | median mm | p90 mm | cover 1cm | TSDF CPU s |")
-    print("|---|---|---|---|---|---|---|")
-    for vs, tr, dm in itertools.product(voxels, truncs, cuts):
+    print("| voxel mm | trunc voxels | depth cut m | weight > | median mm | p90 mm | cover 1cm | TSDF CPU s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for vs, tr, dm, wt in itertools.product(voxels, truncs, cuts, weights):
         med, p90, cov, sec = [], [], [], []
         for _, views, surfaces in seqs:
             fused, _, t = timed(build_map, views, [v.pose for v in views], voxel_size=vs, trunc_voxels=tr,
-                                depth_max=dm, points=False)
+                                depth_max=dm, weight_threshold=wt, points=False)
             d = distances(surfaces, fused.vertices)
             truth = seen_truth(surfaces, views, dm, stride=8)
             m = o3d.t.geometry.TriangleMesh()
@@ -170,7 +172,8 @@ def tune(data: Path, scenes: int, voxels: list[float], truncs: list[float], cuts
             p90.append(np.percentile(d, 90))
             cov.append((distances(mesh, truth) < 0.01).mean())
             sec.append(t)
-        print(f"| {vs * 1000:.0f} | {tr:.0f} | {dm:.1f} | {1000 * np.median(med):.1f} | {1000 * np.median(p90):.1f} "
+        print(f"| {vs * 1000:.0f} | {tr:.0f} | {dm:.1f} | {wt:g} | {1000 * np.median(med):.1f} "
+              f"| {1000 * np.median(p90):.1f} "
               f"| {np.median(cov):.2f} | {np.median(sec):.2f} |", flush=True)
 
 
@@ -183,13 +186,14 @@ def main() -> None:
     ap.add_argument("--voxels", default="0.004,0.006,0.008", help="--tune: voxel sizes (m)")
     ap.add_argument("--truncs", default="3,4,6", help="--tune: truncations (voxels)")
     ap.add_argument("--depth-cuts", default="2.0,2.5,3.0", help="--tune: depth cuts (m)")
+    ap.add_argument("--weights", default="1", help="--tune: weight thresholds (a vertex needs more observations)")
     ap.add_argument("--voxel", type=float, default=VOXEL_SIZE)
     ap.add_argument("--trunc", type=float, default=TRUNC_VOXELS)
     ap.add_argument("--depth-max", type=float, default=DEPTH_MAX)
     a = ap.parse_args()
     if a.tune:
         floats = lambda text: [float(x) for x in text.split(",")]   # noqa: E731
-        tune(a.data, a.scenes, floats(a.voxels), floats(a.truncs), floats(a.depth_cuts))
+        tune(a.data, a.scenes, floats(a.voxels), floats(a.truncs), floats(a.depth_cuts), floats(a.weights))
         return
     params = {"voxel_size": a.voxel, "trunc_voxels": a.trunc, "depth_max": a.depth_max}
     rows = synthetic_rows(a.data, a.scenes, **params) if a.data else []
