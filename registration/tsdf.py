@@ -27,6 +27,8 @@ from supportmap.datasets.types import View
 VOXEL_SIZE = 0.008       # metres; 8 mm is as accurate as 4-6 mm on generated piles (median 0.9 mm) at half the cost
 TRUNC_VOXELS = 3.0       # truncation in voxels (24 mm): above the sensor noise at the pile, below thin props
 DEPTH_MAX = 2.5          # metres; farther readings (Kinect noise grows as z^2) are left out
+WEIGHT_THRESHOLD = 0.0   # a vertex needs more than this many views: 0 keeps what one view alone sees (a frontal
+                         # capture's whole surface; 99% of the seen surface within 1 cm against 83% for 1)
 LABEL_DEPTH_TOL = 0.02   # a vertex takes a view's region only where its depth agrees with that view's reading
 BLOCK_RESOLUTION = 8
 MAX_BLOCKS = 40_000       # blocks allocated up front at most (240 MB); more are added as needed
@@ -121,7 +123,8 @@ def integrate_views(used: list[tuple[View, np.ndarray]], voxel_size: float = VOX
 
 
 def build_map(views: list[View], poses: list[np.ndarray | None], voxel_size: float = VOXEL_SIZE,
-              trunc_voxels: float = TRUNC_VOXELS, depth_max: float = DEPTH_MAX, weight_threshold: float = 1.0,
+              trunc_voxels: float = TRUNC_VOXELS, depth_max: float = DEPTH_MAX,
+              weight_threshold: float = WEIGHT_THRESHOLD,
               points: bool = True, points_voxel_size: float = 0.005, points_stride: int = 3) -> FusedMap:
     """The TSDF mesh of ``views`` at camera-to-world ``poses`` (views without a pose are skipped: an empty map
     when none has one, as registration leaves views it could not place without a pose).

@@ -90,6 +90,13 @@ def test_mesh_lies_on_the_box_and_the_plane(fused, scene):
     assert red[0] > 150 and red[1] < 80                          # the box's colour on its vertices
 
 
+def test_one_view_alone_gives_its_surface(views, scene):
+    one = build_map(views[:1], [views[0].pose], voxel_size=0.006, points=True)
+    assert len(one.triangles) > 2000                             # what one view sees is kept (a frontal capture)
+    assert np.median(scene.compute_distance(o3d.core.Tensor(one.vertices)).numpy()) < 0.002
+    assert len(one.points) > 1000 and one.point_colors.dtype == np.uint8
+
+
 def test_label_map_gives_each_surface_its_region(fused, views):
     label_map(fused, views, [v.labels for v in views])
     on_box = _box_distance(fused.vertices.astype(np.float64)) < 0.003

@@ -1,7 +1,7 @@
 """Benchmark the fused map: TSDF mesh (build_map + label_map) against the voxel-averaged cloud (fuse_map).
 
 Usage:
-    .venv/bin/python tools/bench_map.py --data /tmp/map6000 [--scenes 3] [--seven 12]
+    .venv/bin/python tools/bench_map.py --data /tmp/map6000 [--scenes 3] [--seven 12] [--poses]
     .venv/bin/python tools/bench_map.py --data /tmp/map5000 --tune [--voxels 0.006,0.008 --truncs 3,4 \
         --depth-cuts 2,3]                                               # voxel size / truncation / depth cut
     (scenes from: supportmap synth --out /tmp/map6000 --scenes 3 --seed 6000)
@@ -17,6 +17,7 @@ measure the wait for a core. Sizes are those of the PLY files the result folder 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import json
 import tempfile
@@ -28,7 +29,7 @@ import open3d as o3d
 
 from supportmap.datasets.native import read_sequence
 from supportmap.registration.fusion import fuse_map
-from supportmap.registration.tsdf import DEPTH_MAX, TRUNC_VOXELS, VOXEL_SIZE, build_map, label_map
+from supportmap.registration.tsdf import DEPTH_MAX, TRUNC_VOXELS, VOXEL_SIZE, WEIGHT_THRESHOLD, build_map, label_map
 from supportmap.results import write_ply
 
 DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -91,8 +92,11 @@ def ply_sizes(fused, cloud) -> tuple[float, float, float]:
         return tuple(Path(tmp, n).stat().st_size / 1e6 for n in ("m.ply", "p.ply", "c.ply"))
 
 
-def bench(name: str, views: list, regions: list, surfaces=None, **params) -> dict:
-    """One row: times of fuse_map and of the TSDF map, sizes, and (with ``surfaces``) vertex accuracy."""
+def bench(name: str, views: list, regions: list, surfaces=None, circular: bool | None = None, **params) -> dict:
+    """One row: times of fuse_map and of the TSDF map, sizes, and (with ``surfaces``) vertex accuracy.
+
+    With ``circular`` (True/False, not None) also the CPU seconds of registering the views (register_sequence).
+    """
     poses = [v.pose for v in views]
     cloud, t_fuse, c_fuse = timed(fuse_map, views, poses, voxel_size=0.005, stride=3)
     fused, t_build, c_build = timed(build_map, views, poses, points=False, **params)
@@ -103,6 +107,11 @@ def bench(name: str, views: list, regions: list, surfaces=None, **params) -> dic
            "fuse_s": t_fuse, "fuse_cpu": c_fuse, "tsdf_s": t_build, "tsdf_cpu": c_build, "label_s": t_label,
            "label_cpu": c_label, "labelled": float((fused.regions > 0).mean()) if len(fused.regions) else 0.0}
     row["mesh_mb"], row["points_mb"], row["cloud_mb"] = ply_sizes(fused, cloud)
+    row["map_cpu"] = c_build + c_label + c_pts
+    if circular is not None:
+        from supportmap.registration import register_sequence
+
+        _, _, row["poses_cpu"] = timed(register_sequence, [dataclasses.replace(v, pose=None) for v in views], circular)
     if surfaces is not None:
         d = distances(surfaces, fused.vertices)
         row["median_mm"], row["p90_mm"] = 1000 * float(np.median(d)), 1000 * float(np.percentile(d, 90))
@@ -120,23 +129,26 @@ def bench(name: str, views: list, regions: list, surfaces=None, **params) -> dic
     return row
 
 
-def synthetic_rows(data: Path, scenes: int, **params) -> list[dict]:
+def synthetic_rows(data: Path, scenes: int, poses: bool = False, **params) -> list[dict]:
     rows = []
     for scene in sorted(p for p in data.iterdir() if (p / "simulation.json").is_file())[:scenes]:
         seq = read_sequence(scene)
         views = seq.views
-        rows.append(bench(scene.name, views, [v.labels for v in views], truth_surfaces(scene), **params))
+        rows.append(bench(scene.name, views, [v.labels for v in views], truth_surfaces(scene),
+                          seq.circular if poses else None, **params))
     return rows
 
 
-def seven_rows(n: int, **params) -> list[dict]:
+def seven_rows(n: int, poses: bool = False, **params) -> list[dict]:
     from supportmap.datasets.loaders.sevenscenes import load_sevenscenes
 
     views = load_sevenscenes(DATA / "sevenscenes-kitchen", max_views=n).views[:n]
-    return [bench(f"7-Scenes kitchen {len(views)}", views, [grid_regions(v) for v in views], **params)]
+    return [bench(f"7-Scenes kitchen {len(views)}", views, [grid_regions(v) for v in views],
+                  circular=False if poses else None, **params)]
 
 
 def print_table(rows: list[dict]) -> None:
+    """The rows as a markdown table; then, where measured, the map's CPU seconds against the poses'."""
     print("| scene | views | vertices | median mm | p90 mm | cover 1cm | fuse_map CPU s (wall) | TSDF CPU s (wall) "
           "| label CPU s (wall) | map.ply MB | map_points.ply MB | today's map.ply MB |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
@@ -146,6 +158,10 @@ def print_table(rows: list[dict]) -> None:
         print(f"| {r['name']} | {r['views']} | {r['vertices']} | {acc} | {r['fuse_cpu']:.2f} ({r['fuse_s']:.2f}) | "
               f"{r['tsdf_cpu']:.2f} ({r['tsdf_s']:.2f}) | {r['label_cpu']:.2f} ({r['label_s']:.2f}) | "
               f"{r['mesh_mb']:.1f} | {r['points_mb']:.1f} | {r['cloud_mb']:.1f} |")
+    for r in rows:
+        if "poses_cpu" in r:
+            print(f"{r['name']}: map (mesh + labels + points) {r['map_cpu']:.2f} CPU s, "
+                  f"register_sequence {r['poses_cpu']:.2f} CPU s")
 
 
 def tune(data: Path, scenes: int, voxels: list[float], truncs: list[float], cuts: list[float],
@@ -183,6 +199,7 @@ def main() -> None:
     ap.add_argument("--scenes", type=int, default=3)
     ap.add_argument("--seven", type=int, default=0, help="also the first N 7-Scenes kitchen frames")
     ap.add_argument("--tune", action="store_true", help="grid over voxel size / truncation / depth cut")
+    ap.add_argument("--poses", action="store_true", help="also time registering the views (register_sequence)")
     ap.add_argument("--voxels", default="0.004,0.006,0.008", help="--tune: voxel sizes (m)")
     ap.add_argument("--truncs", default="3,4,6", help="--tune: truncations (voxels)")
     ap.add_argument("--depth-cuts", default="2.0,2.5,3.0", help="--tune: depth cuts (m)")
@@ -190,15 +207,16 @@ def main() -> None:
     ap.add_argument("--voxel", type=float, default=VOXEL_SIZE)
     ap.add_argument("--trunc", type=float, default=TRUNC_VOXELS)
     ap.add_argument("--depth-max", type=float, default=DEPTH_MAX)
+    ap.add_argument("--weight", type=float, default=WEIGHT_THRESHOLD)
     a = ap.parse_args()
     if a.tune:
         floats = lambda text: [float(x) for x in text.split(",")]   # noqa: E731
         tune(a.data, a.scenes, floats(a.voxels), floats(a.truncs), floats(a.depth_cuts), floats(a.weights))
         return
-    params = {"voxel_size": a.voxel, "trunc_voxels": a.trunc, "depth_max": a.depth_max}
-    rows = synthetic_rows(a.data, a.scenes, **params) if a.data else []
+    params = {"voxel_size": a.voxel, "trunc_voxels": a.trunc, "depth_max": a.depth_max, "weight_threshold": a.weight}
+    rows = synthetic_rows(a.data, a.scenes, a.poses, **params) if a.data else []
     if a.seven:
-        rows += seven_rows(a.seven, **params)
+        rows += seven_rows(a.seven, a.poses, **params)
     print_table(rows)
 
 
