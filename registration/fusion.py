@@ -1,8 +1,8 @@
-"""The fused map: a voxel-downsampled coloured cloud of every registered view.
+"""The fused point cloud: a voxel-downsampled coloured cloud of every registered view.
 
-(Open3D's TSDF volumes integrate nothing in the open3d-cpu 0.20 build this project
-installs — both ScalableTSDFVolume and UniformTSDFVolume extract empty surfaces —
-so the map is the coloured cloud, voxel-averaged.)
+It is map_points.ply beside the TSDF mesh of :mod:`supportmap.registration.tsdf` (map.ply), and the
+coarse cloud the gravity step fits the support plane to. (The TSDF once looked empty with open3d-cpu
+0.20: metric float depth had been given with Open3D's default ``depth_scale=1000``, for millimetres.)
 """
 
 from __future__ import annotations

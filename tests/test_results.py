@@ -49,8 +49,8 @@ def small_results() -> Results:
 def test_round_trip(tmp_path):
     res = small_results()
     out = write_results(tmp_path / "out", res)
-    for name in ("poses.txt", "map.ply", "map_points.ply", "regions/000000.png", "regions/000001.png", "region_table.csv",
-                 "support.json", "order.json", "report.html", "overlays/000000.png", "config.yaml"):
+    for name in ("poses.txt", "map.ply", "map_points.ply", "regions/000000.png", "regions/000001.png",
+                 "region_table.csv", "support.json", "order.json", "report.html", "overlays/000000.png", "config.yaml"):
         assert (out / name).is_file(), name
     back = read_results(out)
     assert back.n_views == 2
