@@ -86,7 +86,7 @@ class Results:
     orders: list[dict]                              # order.json "orders"
     map_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.float32))
     map_colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
-    map: "FusedMap | None" = None                   # the TSDF mesh (map.ply); its points are map_points
+    map: FusedMap | None = None                     # the TSDF mesh (map.ply); its points are map_points
     overlays: list[np.ndarray] | None = None        # per view RGB pictures
     report_html: str | None = None
     config: dict = field(default_factory=dict)      # the resolved config (Config.model_dump)
@@ -176,7 +176,7 @@ def write_map(root: Path, res: Results) -> None:
         write_fused_map(root, res.map)
 
 
-def write_fused_map(root: Path, fused: "FusedMap") -> None:
+def write_fused_map(root: Path, fused: FusedMap) -> None:
     """map.ply (mesh with colour and region per vertex) and map_points.ply (its point cloud) into ``root``."""
     write_ply(root / "map.ply", fused.vertices, fused.colors, fused.regions, fused.triangles)
     write_ply(root / "map_points.ply", fused.points, fused.point_colors)
@@ -253,8 +253,8 @@ def write_ply(path: Path, points: np.ndarray, colors: np.ndarray, regions: np.nd
     """
     path = Path(path)
     pts = np.asarray(points, dtype="<f4").reshape(-1, 3)
-    col = np.clip(np.rint(np.asarray(colors, dtype=np.float64)), 0, 255).astype(np.uint8).reshape(-1, 3) \
-        if np.asarray(colors).dtype != np.uint8 else np.asarray(colors).reshape(-1, 3)
+    colors = np.asarray(colors)   # uint8, or 0..255 values of another type (rounded)
+    col = (colors if colors.dtype == np.uint8 else np.clip(np.rint(colors), 0, 255).astype(np.uint8)).reshape(-1, 3)
     if len(col) != len(pts):
         raise DataFormatError(path, f"{len(pts)} points but {len(col)} colours")
     fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
