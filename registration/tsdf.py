@@ -65,7 +65,6 @@ class FusedMap:
         if len(self.triangles) and (self.triangles.min() < 0 or self.triangles.max() >= n):
             raise SupportMapError(f"map: triangle indices outside the {n} vertices")
 
-
     @classmethod
     def empty(cls) -> "FusedMap":
         """A map of nothing (no view registered, or the map turned off)."""
