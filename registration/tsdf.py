@@ -24,9 +24,10 @@ from supportmap.datasets.errors import SupportMapError
 from supportmap.datasets.types import View
 
 # Chosen on generated seeds 5000-5002 with ground-truth poses (tools/bench_map.py --tune).
-VOXEL_SIZE = 0.008       # metres; 8 mm is as accurate as 4-6 mm on generated piles (median 0.9 mm) at half the cost
+VOXEL_SIZE = 0.008       # metres; on generated piles as accurate as 6 mm (median 1.5 mm against 2.0) at 60% of the cost
 TRUNC_VOXELS = 3.0       # truncation in voxels (24 mm): above the sensor noise at the pile, below thin props
-DEPTH_MAX = 2.5          # metres; farther readings (Kinect noise grows as z^2) are left out
+DEPTH_MAX = 2.5          # metres; farther readings (Kinect noise grows as z^2) are left out. 2.0 m is 0.5 mm better
+                         # on generated piles but drops 46% of the 7-Scenes kitchen's depth (2.5 m: 20%)
 WEIGHT_THRESHOLD = 0.0   # a vertex needs more than this many views: 0 keeps what one view alone sees (a frontal
                          # capture's whole surface; 99% of the seen surface within 1 cm against 83% for 1)
 LABEL_DEPTH_TOL = 0.02   # a vertex takes a view's region only where its depth agrees with that view's reading
