@@ -215,8 +215,8 @@ def _drop_unseen(freq: Counter, visible: list[set[int]], min_views: int) -> list
 
 def fuse_support(per_view: list[list[SupportRelation]], margin: float = 0.2,
                  known_ids: set[int] | None = None, visible: list[set[int]] | None = None,
-                 min_share: float = 0.0, keep_share: float = 0.35, side_factor: float = 0.5,
-                 min_views: int = 1) -> FusedSupport:
+                 min_share: float = 0.2, keep_share: float = 0.35, side_factor: float = 0.5,
+                 min_views: int = 2) -> FusedSupport:
     """Merge per-view relations (global ids) into one acyclic global support graph (thesis 4.4.2).
 
     ``visible``: per view, the global ids it shows (same order as ``per_view``); with it,
@@ -229,6 +229,8 @@ def fuse_support(per_view: list[list[SupportRelation]], margin: float = 0.2,
     the default 0.2; a pair one view alone infers is noise as often as not with segmented regions).
     With ``visible``, a pair that fewer than ``min_views`` views show together is dropped too (never
     more than the number of views, so one view alone keeps its relations; 1 = thesis: keep all).
+    The defaults are the measured ones of FusionConfig (supportmap/config.py), where each is sourced;
+    the thesis' own rule is ``min_share=0.0, min_views=1``.
     """
     if not 0.0 <= margin < 1.0:
         raise ConfigError(f"partial-support margin must be in [0, 1), got {margin}")

@@ -1,8 +1,11 @@
 """Typed configuration: one pydantic model per stage, nested in one root, loadable from YAML.
 
-Algorithms never see these objects: the pipeline turns each section into plain
-keyword arguments (``section.model_dump()``) for the stage's functions. Every
-result folder gets the resolved config written beside it (config.yaml).
+Algorithms never see these objects: the settings factories of supportmap/stages.py turn each
+section into the keyword arguments of one stage function, naming every keyword. Every tunable
+number of a stage is a field here with one default, equal to the function's own default
+(tests/test_config_defaults.py checks it), so the Python API and the CLI give the same answer.
+There is one seed, the top-level ``seed`` (a section's old ``seed:`` key is a ConfigError naming
+it). Every result folder gets the resolved config written beside it (config.yaml).
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from pathlib import Path
 from typing import Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from supportmap.datasets.errors import ConfigError
 
@@ -94,8 +97,20 @@ class RegistrationConfig(_Section):
         "stops with GravityError rather than infer support in a tilted frame)")
     camera_pose: str | None = Field(None, description="text file with a 4x4 camera-to-world pose of view 0 in a "
                                     "+z-up frame (`--camera-pose FILE`); the registered views are placed by it")
+    icp_stages: tuple[float, ...] = Field(
+        (4.0, 1.5), description="ICP correspondence distances per stage, in voxel sizes (coarse to fine); "
+        "registration/sequence.py's value, not re-measured here")
+    gravity_voxel_size: float = Field(0.04, description="voxel size of the cloud the support plane is searched "
+                                      "in for gravity, metres (registration/sequence.py's value)")
+    overlap_bridges: bool = Field(True, description="link views apart by SIFT overlap whatever their file order "
+                                  "(shuffled captures; registration/sequence.py)")
+    colour_factor: float = Field(4.0, ge=0, description="a pair whose aligned colours disagree by this factor "
+                                 "over the usual is failed (a wrong alignment or another scene's view; 0 = off; "
+                                 "registration/sequence.py's value)")
+    check_intrinsics: bool = Field(True, description="warn when another fx or fy explains the pairs better")
+    wide_angle_deg: float = Field(60.0, ge=0, description="pairs turned more than this count as wide-baseline "
+                                  "(registration/sequence.py's value)")
     map_voxel_size: float = Field(0.005, description="voxel size of the fused map.ply")
-    seed: int = 0
 
 
 class SegmentationConfig(_Section):
@@ -122,14 +137,19 @@ class SegmentationConfig(_Section):
                                  "most probable neighbour (edge fragments of 300-700 px, border slivers); "
                                  "0 = off (docs/segmentation.md)")
     fragment_threshold: float = Field(0.2, description="P(same object) a fragment's best neighbour needs")
-    seed: int = 0
+    plane_jump: float = Field(0.5, description="adjacent segments on a plane are never merged when more than "
+                              "this share of their boundary is a depth jump (inference/segmentation.py's value)")
+    min_boundary: int = Field(4, ge=1, description="adjacent segments sharing fewer boundary cells than this are "
+                              "never merged (inference/segmentation.py's value)")
 
     def segment_kwargs(self) -> dict:
-        """Keyword arguments of supportmap.inference.segmentation.segment_view (without ``model``)."""
+        """Keyword arguments of supportmap.inference.segmentation.segment_view (without ``model``, ``up`` and the
+        run's ``seed``): every tunable keyword, named."""
         return {"merge_threshold": self.merge_threshold, "merge_rounds": self.merge_rounds,
                 "min_pixels": self.min_region_pixels, "min_segment": self.min_segment, "chroma": self.chroma,
                 "factor": self.factor, "flat_height": self.flat_height, "fragment_pixels": self.fragment_pixels,
-                "fragment_threshold": self.fragment_threshold, "seed": self.seed}
+                "fragment_threshold": self.fragment_threshold, "plane_jump": self.plane_jump,
+                "min_boundary": self.min_boundary}
 
 
 class DetectionConfig(_Section):
@@ -151,7 +171,39 @@ class DetectionConfig(_Section):
                          "circular scenes: recall 0.26 -> 0.95 at precision 0.96, tools/bench_detection.py)")
     th_colour: float = Field(0.6, description="HSV-histogram Bhattacharyya coefficient a segment needs for the "
                              "colour cue (measured: present props >= 0.59, absent ones mostly < 0.53)")
-    seed: int = 0
+    ransac_px: float = Field(5.0, gt=0, description="RANSAC reprojection threshold, pixels (inference/detection.py's "
+                             "value)")
+    min_cover: float = Field(0.3, ge=0, le=1, description="a segment is dropped when under this share of its area "
+                             "lies inside the detection (inference/detection.py's value)")
+
+
+class RulesConfig(_Section):
+    """The thresholds of Procedure 2 (thesis 3.1.2; inference/rules.py ``rules_support``), by their names there.
+
+    Used when ``inference.method`` is ``rules``; the values are the thesis' as inference/rules.py has them.
+    """
+
+    overlap_min: float = Field(0.1, description="share of the supported footprint over the supporter for "
+                               "support from below (\"horzSupport\")")
+    gap_tol: float = Field(0.03, description="vertical slack for resting contact, metres (Kinect noise plus the "
+                           "hidden contact strip)")
+    prox_max: float = Field(1.5, description="proximity f_p under which regions are close (f_p < 1 means close, "
+                            "thesis 2.5.1; 1.5 leaves room for large supporters' radii)")
+    br_keep: float = Field(0.35, description="supporters below are kept when their f_br is at least this share "
+                           "of the best f_br (support by several objects)")
+    cnt_min: float = Field(0.25, description="f_cnt above which support is containment (a quarter: one view sees "
+                           "mostly the part of a contained object that sticks out of its container)")
+    depth_min: float = Field(0.5, description="f_depth above which two regions are in contact (side support)")
+    sink_min: float = Field(0.01, description="a region whose visible bottom lies this far (metres, about the rim "
+                            "noise) below a prop's rim comes out of it: contained")
+    sink_overlap: float = Field(0.8, description="... when this share of its footprint lies within the prop's")
+    beta1: float = Field(-150.0, description="beta_1 of the depth-boundary score f_depth (eq. 2.5)")
+    beta2: float = Field(4.5, description="beta_2 of the depth-boundary score f_depth (eq. 2.5)")
+    lean_planarity: float = Field(0.9, description="planarity of a flat slab that may lean on a touching region")
+    lean_tilt: tuple[float, float] = Field((0.15, 0.6), description="|n_z| range of a leaning slab's face normal "
+                                           "(about 9-37 degrees from vertical)")
+    lean_min: float = Field(0.015, description="metres its top lies further toward the touching region than its "
+                            "bottom for a slab to lean on it (measured on the leaning books of 20 generated scenes)")
 
 
 class InferenceConfig(_Section):
@@ -165,6 +217,7 @@ class InferenceConfig(_Section):
     models: str | None = Field(None, description="folder with structure.npz and support_mlp.npz; None = the "
                                "models shipped in supportmap/inference/models")
     max_points: int = Field(2000, description="3D points kept per region (speed; hulls use a quarter of them)")
+    rules: RulesConfig = Field(RulesConfig(), description="Procedure 2's thresholds (method: rules)")
 
 
 class MappingConfig(_Section):
@@ -188,6 +241,8 @@ class MappingConfig(_Section):
     covisible_points: int = Field(10, description="co-visible points (every second one) joining a region to "
                                   "another component in that check (as min_points)")
     voxel_size: float = Field(0.02, description="voxel edge for 3D overlap, metres")
+    orphan_gap: float = Field(0.02, ge=0, description="median 3D gap under which a region no view links joins "
+                              "a neighbouring view's region, metres; 0 = off (multiview/region_table.py's value)")
 
 
 class FusionConfig(_Section):
@@ -239,6 +294,10 @@ class OutputConfig(_Section):
     overlays: bool = True
     report: bool = True
     map: bool = Field(True, description="write the fused map.ply (an empty cloud when off)")
+    map_max_depth: float = Field(4.0, gt=0, description="map.ply ignores depth readings beyond this, metres "
+                                 "(registration/fusion.py's value)")
+    map_max_points: int = Field(2_000_000, ge=1, description="map.ply holds at most this many points "
+                                "(registration/fusion.py's value)")
     map_stride: int = Field(3, ge=1, description="use every n-th pixel for map.ply: at 1 m a Kinect pixel "
                             "covers ~2 mm, so 3 (~6 mm) with overlapping views about fills the 5 mm voxels of "
                             "registration.map_voxel_size from a ninth of the pixels")
@@ -286,7 +345,19 @@ class Config(_Section):
     pipeline: PipelineConfig = PipelineConfig()
     output: OutputConfig = OutputConfig()
     verify: VerifyConfig = VerifyConfig()
-    seed: int = 0
+    seed: int = Field(0, description="the run's one seed: registration's RANSAC, segmentation, target detection, "
+                      "region mapping and the label shuffle of --regions labels all draw from it")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _one_seed(cls, data):
+        """A section's own ``seed`` (older configs) is an error naming the one top-level ``seed`` key."""
+        if isinstance(data, dict):
+            old = [f"{name}.seed" for name, values in data.items() if isinstance(values, dict) and "seed" in values]
+            if old:
+                raise ValueError(f"{', '.join(old)}: a run has one seed now, the top-level 'seed:' key; "
+                                 "move the value there")
+        return data
 
 
 def load_config(path: str | Path | None = None, **overrides: dict) -> Config:
@@ -315,7 +386,8 @@ def load_config(path: str | Path | None = None, **overrides: dict) -> Config:
         return Config.model_validate(data)
     except ValidationError as exc:
         where = f"{path}: " if path else ""
-        problems = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
+        problems = "; ".join((f"{'.'.join(str(p) for p in e['loc'])}: " if e["loc"] else "")
+                             + str(e["msg"]).removeprefix("Value error, ") for e in exc.errors())
         raise ConfigError(f"{where}invalid config: {problems}") from None
 
 

@@ -149,7 +149,7 @@ def test_pair_shown_together_by_one_view_only_dropped_with_min_views():
     # a fragment (9) that one view of ten cut off the box (2) and saw on the table (1)
     views = [[R(2, 1, B)] + ([R(9, 1, B)] if v == 0 else []) for v in range(10)]
     shown = [{1, 2, 9} if v == 0 else {1, 2} for v in range(10)]
-    kept = fuse_support(views, visible=shown, min_share=0.2)
+    kept = fuse_support(views, visible=shown, min_share=0.2, min_views=1)
     assert kept.support == [R(2, 1, B), R(9, 1, B)]  # 1 of the 1 views showing both: not rare
     fused = fuse_support(views, visible=shown, min_share=0.2, min_views=2)
     assert fused.support == [R(2, 1, B)]
