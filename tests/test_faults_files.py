@@ -23,7 +23,8 @@ import pytest
 from supportmap.config import load_config
 from supportmap.datasets.errors import DataFormatError
 from supportmap.datasets.native import parse_scene, read_poses, read_scene, read_sequence
-from supportmap.pipeline import _Cache, run_pipeline
+from supportmap.pipeline import run_pipeline
+from supportmap.stages import Cache
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +76,7 @@ def test_corrupt_cache_entries_are_recomputed(scene, tmp_path, caplog):
 
     # the broken entries were replaced by entries equal in content to fresh ones, and now hit
     for f in npz:
-        got, want = _Cache(cache).load(f.stem), _Cache(fresh_dir).load(f.stem)
+        got, want = Cache(cache).load(f.stem), Cache(fresh_dir).load(f.stem)
         assert got is not None and got[1] == want[1]
         assert got[0].keys() == want[0].keys() and all(np.array_equal(got[0][k], want[0][k]) for k in got[0])
     assert run_pipeline(seq, cfg, cache_dir=cache, resume=True).cache == {"hits": 3, "misses": 0}
@@ -84,15 +85,15 @@ def test_corrupt_cache_entries_are_recomputed(scene, tmp_path, caplog):
 def test_cache_entry_checks(tmp_path):
     labels = np.arange(12, dtype=np.uint16).reshape(3, 4)
     info = {"classes": {"1": "prop"}, "relations": [{"supported": 2, "supporter": 1, "type": "below"}]}
-    c = _Cache(tmp_path)
+    c = Cache(tmp_path)
     c.store("k", {"labels": labels}, info)
     assert c.load("k", arrays=("labels",), keys=("classes", "relations"))[1] == info
 
     def broken(problem: str, path: Path, **required) -> None:
-        cache = _Cache(tmp_path)
+        cache = Cache(tmp_path)
         assert cache.load("k", **required) is None and cache.misses == 1
         assert len(cache.warnings) == 1 and str(path) in cache.warnings[0] and problem in cache.warnings[0]
-        _Cache(tmp_path).store("k", {"labels": labels}, info)   # repaired for the next case
+        Cache(tmp_path).store("k", {"labels": labels}, info)   # repaired for the next case
 
     js, npz = tmp_path / "k.json", tmp_path / "k.npz"
     entry = json.loads(js.read_text())
@@ -109,7 +110,7 @@ def test_cache_entry_checks(tmp_path):
     broken("version", js)
     npz.unlink()
     broken("missing", npz)
-    assert _Cache(tmp_path).load("k", arrays=("poses",)) is None
+    assert Cache(tmp_path).load("k", arrays=("poses",)) is None
     broken("no array 'poses'", js, arrays=("poses",))
     broken("no key 'pairs'", js, keys=("pairs",))
     assert not list(tmp_path.glob(".*"))                      # no temporary files left

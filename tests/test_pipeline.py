@@ -9,7 +9,9 @@ from supportmap.config import OutputConfig, load_config
 from supportmap.datasets.errors import ConfigError
 from supportmap.datasets.types import SupportRelation, SupportType
 from supportmap.evaluation.metrics import majority_labels
-from supportmap.pipeline import _Cache, _to_global, local_labels
+from supportmap.datasets.labels import local_labels
+from supportmap.multiview.global_regions import to_global
+from supportmap.stages import Cache
 from supportmap.results import read_results, write_results
 
 FORMAT_FILES = ("poses.txt", "map.ply", "region_table.csv", "support.json", "order.json", "report.html",
@@ -40,18 +42,18 @@ def test_relations_relabelled_through_table():
     luts = [np.array([0, 8, 5]), np.array([0, 9, 0, 8])]    # local id -> global id, per view
     rels = [SupportRelation(2, 1, SupportType.BELOW), SupportRelation(1, 0, SupportType.BELOW),
             SupportRelation(2, 2, SupportType.SIDE)]
-    assert _to_global(rels, luts[0]) == [SupportRelation(5, 8, SupportType.BELOW)]
-    assert _to_global([SupportRelation(3, 1, SupportType.SIDE), SupportRelation(2, 1, SupportType.SIDE)],
+    assert to_global(rels, luts[0]) == [SupportRelation(5, 8, SupportType.BELOW)]
+    assert to_global([SupportRelation(3, 1, SupportType.SIDE), SupportRelation(2, 1, SupportType.SIDE)],
                       luts[1]) == [SupportRelation(8, 9, SupportType.SIDE)]
 
 
 def test_cache_round_trip_and_no_read_without_resume(tmp_path):
-    c = _Cache(tmp_path / "c")
+    c = Cache(tmp_path / "c")
     assert c.load("k") is None and c.misses == 1
     c.store("k", {"labels": np.arange(6, dtype=np.uint16).reshape(2, 3)}, {"relations": [1]})
     arrays, info = c.load("k")
     assert c.hits == 1 and info == {"relations": [1]} and arrays["labels"][1, 2] == 5
-    assert _Cache(tmp_path / "c", read=False).load("k") is None
+    assert Cache(tmp_path / "c", read=False).load("k") is None
     assert not list((tmp_path / "c").glob(".*"))       # no temporary files left
 
 

@@ -38,6 +38,7 @@ from supportmap.datasets.native import read_sequence
 from supportmap.evaluation.metrics import region_mapping_scores
 from supportmap.evaluation.scene import multi_view_objects
 from supportmap.multiview.region_table import build_region_table
+from supportmap.stages import Runner
 
 
 def perturb(pose: np.ndarray, rng: np.random.Generator, metres: float, degrees: float) -> np.ndarray:
@@ -61,12 +62,11 @@ def scene_inputs(root: Path, regions: str = "labels", poses: str = "gt", cache: 
     config.segmentation.regions = regions
     config.pipeline.use_given_poses = poses == "gt"
     seq = read_sequence(root)
-    c = pipeline._Cache(None if cache is None else cache / root.name)
-    ids, views, _ = pipeline.screen_views(list(seq.views), list(range(len(seq))))
-    est, _, _ = pipeline._register(views, seq.circular and len(ids) == len(seq), config, c)
-    keep = [k for k, p in enumerate(est) if p is not None]
-    views = [dataclasses.replace(views[k], pose=est[k]) for k in keep]
-    local = [pipeline._view_stage(v, ids[k], config, c)[0] for k, v in zip(keep, views)]
+    runner = Runner.for_config(config, None if cache is None else cache / root.name)
+    run = pipeline.register(seq, config, runner)       # screening and registration, as `supportmap run`
+    views = run.views
+    local = [out[0] for out in runner.each(pipeline.view_stage(config), [(v, i) for i, v in zip(run.ids, views)],
+                                           [v.name or str(i) for i, v in zip(run.ids, views)])]
     truth = [v.labels for v in views]
     return [dataclasses.replace(v, labels=None) for v in views], local, truth
 

@@ -92,7 +92,8 @@ def run_once(path: Path, regions: str, per_view: str | None, method: str | None 
         from supportmap.startup import prewarm
     except ImportError:  # a checkout from before it
         prewarm = None
-    if not hasattr(pipeline._Timer, "add"):
+    old_timer = getattr(pipeline, "_Timer", None)   # a checkout from before supportmap/stages.py
+    if old_timer is not None and not hasattr(old_timer, "add"):
         if not hasattr(pipeline, "LAST_CPU"):
             _cpu_timer(pipeline)
         pipeline.LAST_CPU.clear()

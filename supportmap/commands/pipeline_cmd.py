@@ -60,10 +60,13 @@ def parse_targets(target: int | None, pixel: str | None, template: Path | None) 
 
 def run_and_write(seq_path: Path, out: Path, config: "Config", targets: list | None = None,
                   views: list[int] | None = None, resume: bool = False, fmt: str | None = None,
-                  as_json: bool = False, frames: dict | None = None, rerun: Path | None = None) -> Path:
+                  as_json: bool = False, frames: dict | None = None, rerun: Path | None = None,
+                  until: str | None = None) -> Path:
     """Load, run, write atomically; an interrupt leaves an earlier OUT untouched. Returns OUT.
 
     ``frames`` (start, stride, max_views) picks the input's frames; only ``views`` of them are decoded.
+    ``until`` stops after that stage (supportmap.stages.UNTIL): after registration OUT is what
+    ``supportmap register`` writes, after mapping or fusion a result folder without orders.
     """
     import time
 
@@ -76,6 +79,13 @@ def run_and_write(seq_path: Path, out: Path, config: "Config", targets: list | N
     from supportmap.datasets.atomic import RESULT, check_output
 
     check_output(out, RESULT, inputs=[seq_path])
+    if until is not None:
+        from supportmap.stages import UNTIL
+
+        if until not in UNTIL:
+            raise ConfigError(f"--until: expected one of {', '.join(UNTIL)}, got {until!r}")
+        if rerun is not None and until != "order":
+            raise ConfigError("--rerun records a whole run: leave out --until")
     if rerun is not None:
         from supportmap.datasets.atomic import check_output_file
         from supportmap.viz import _rerun
@@ -89,9 +99,22 @@ def run_and_write(seq_path: Path, out: Path, config: "Config", targets: list | N
             seq = load_sequence(seq_path, fmt, views=views, **(frames or {}))
             n = len(seq) if views is None else len(views)
             cache = cache_dir_for(out)
+            if until == "registration":   # the folder `supportmap register` writes, by the same stage
+                from supportmap.commands.register import write_registration
+                from supportmap.pipeline import register
+                from supportmap.stages import Runner
+
+                with progress_bar(f"supportmap run {seq_path} --until registration", n + 1) as advance:
+                    run = register(seq, config, Runner.for_config(config, cache, resume, lambda label: advance(),
+                                                                  until), views, targets)
+                report, _ = write_registration(out, run, config)
+                typer.echo(f"registered {len(run.ids)}/{len(run.screened_ids)} views -> {out}")
+                for w in run.warnings:
+                    typer.secho(f"warning: {w}", err=True, fg="yellow")
+                return Path(out)
             with progress_bar(f"supportmap run {seq_path}", n_steps(n)) as advance:
                 res = run_pipeline(seq, config, targets=targets, views=views, progress=lambda label: advance(),
-                                   cache_dir=cache, resume=resume)
+                                   cache_dir=cache, resume=resume, until=until)
             res.timestamps = [seq.views[i].timestamp for i in res.view_ids]   # trajectory_tum.txt
             t = time.perf_counter()
             write_results(out, res)
@@ -105,6 +128,12 @@ def run_and_write(seq_path: Path, out: Path, config: "Config", targets: list | N
         typer.secho(f"interrupted: {where}; finished views are cached in {cache_dir_for(out)} "
                     f"(rerun with --resume)", err=True, fg="red")
         raise SystemExit(130) from None  # typer.Exit would be swallowed by cli.main's non-standalone mode
+    if until not in (None, "order"):   # no orders to answer with
+        typer.echo(f"stopped after {until}: {len(res.view_ids)} views, {len(res.region_ids)} regions, "
+                   f"{len(res.support['global'])} support relations -> {out}")
+        for w in res.warnings:
+            typer.secho(f"warning: {w}", err=True, fg="yellow")
+        return Path(out)
     show_answer(res, out, targets is not None, as_json, time.perf_counter() - t)
     return Path(out)
 
@@ -239,6 +268,9 @@ def add_commands(app: typer.Typer) -> None:
         verify: Optional[str] = typer.Option(None, "--verify", help="physics: simulate the reconstruction in "
                                              "MuJoCo, confirm/reject/add support relations and replay (and repair) "
                                              "every order; writes physics.xml (docs/physics.md)."),
+        until: Optional[str] = typer.Option(None, "--until", help="Stop after this stage: registration (OUT as "
+                                            "`supportmap register` writes it), mapping (regions and region "
+                                            "table), fusion (support relations, no orders) or order (all)."),
     ) -> None:
         """Run the full pipeline on a sequence and write the result folder."""
         from supportmap.config import load_config
@@ -266,10 +298,12 @@ def add_commands(app: typer.Typer) -> None:
             if target is not None or target_pixel is not None or target_template is not None:
                 raise ConfigError("--each runs every view alone: give the target per view with --views and "
                                   "--target-pixel instead")
+            if until is not None:
+                raise ConfigError("--until stops one run: leave out --each")
             run_each_and_write(seq, out, cfg, parse_views(views), fmt, frames)
             return
         run_and_write(seq, out, cfg, parse_targets(target, target_pixel, target_template), parse_views(views),
-                      resume, fmt, as_json, frames, rerun)
+                      resume, fmt, as_json, frames, rerun, until)
 
     @app.command()
     def view(

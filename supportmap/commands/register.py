@@ -37,16 +37,17 @@ def gravity_overrides(gravity: str | None, camera_pose: Path | None) -> dict:
 
 def run_register(seq_path: Path, out: Path, backend: str | None = None, config: Path | None = None,
                  gravity: str | None = None, camera_pose: Path | None = None, frames: dict | None = None,
-                 rerun: Path | None = None) -> dict:
-    """Register a sequence and write poses.txt, map.ply and registration.json into ``out`` (atomically)."""
-    import open3d as o3d
+                 rerun: Path | None = None, resume: bool = False) -> dict:
+    """Register a sequence and write poses.txt, map.ply and registration.json into ``out`` (atomically).
 
-    from supportmap.config import dump_config, load_config
-    from supportmap.datasets.native import write_poses
-    from supportmap.registration import fuse_map, register_sequence
-    from supportmap.results import printable_data, write_trajectories
-
-    from supportmap.datasets.atomic import RESULT, atomic_folder, check_output
+    The registration stage of ``supportmap run`` on the same Runner: the same screening, the same cache
+    (``--resume`` reuses a registration of the same views and settings) and ``pipeline.use_given_poses``.
+    """
+    from supportmap.commands.pipeline_cmd import cache_dir_for
+    from supportmap.config import load_config
+    from supportmap.datasets.atomic import RESULT, check_output
+    from supportmap.pipeline import register
+    from supportmap.stages import Runner
 
     check_output(out, RESULT, inputs=[seq_path])
     if rerun is not None:
@@ -59,27 +60,46 @@ def run_register(seq_path: Path, out: Path, backend: str | None = None, config: 
     if gravity is not None or camera_pose is not None:
         overrides.setdefault("registration", {}).update(gravity_overrides(gravity, camera_pose))
     cfg = load_config(config, **overrides)
-    params = cfg.registration.model_dump()
-    name = params.pop("backend")
-    map_voxel = params.pop("map_voxel_size")
     seq = _load(seq_path, frames)
-    result = register_sequence(seq.views, seq.circular, name, **params)
+    runner = Runner.for_config(cfg, cache_dir_for(out), resume=resume, until="registration")
+    run = register(seq, cfg, runner)
+    report, cloud = write_registration(out, run, cfg)
+    if rerun is not None:
+        write_register_recording(rerun, run.screened_views, run.registered.poses, cloud)
+    return report
+
+
+def write_registration(out: Path, run, config) -> tuple[dict, object]:
+    """The folder of a registration (``supportmap register``, ``supportmap run --until registration``), replaced
+    atomically: poses.txt, trajectory_tum.txt, map.ply, registration.json and config.yaml. Returns the report
+    written as registration.json and the map's point cloud.
+
+    ``run`` is :func:`supportmap.pipeline.register`'s RegisteredViews.
+    """
+    import open3d as o3d
+
+    from supportmap.config import dump_config
+    from supportmap.datasets.atomic import atomic_folder
+    from supportmap.datasets.native import write_poses
+    from supportmap.registration.fusion import fuse_map
+    from supportmap.results import printable_data, write_trajectories
+    from supportmap.stages import map_settings
+
+    poses = run.registered.poses
     with atomic_folder(out) as tmp:
-        write_poses(tmp / "poses.txt", result.poses)
-        write_trajectories(tmp, result.poses, list(range(len(seq))), [v.timestamp for v in seq.views],
-                           redwood_log=cfg.output.redwood_log)
+        write_poses(tmp / "poses.txt", dict(zip(run.screened_ids, poses)))
+        write_trajectories(tmp, poses, run.screened_ids, [v.timestamp for v in run.screened_views],
+                           redwood_log=config.output.redwood_log)
         # the map as the pipeline builds it (output.map_stride pixels, empty when output.map is off): at every
         # pixel, 12 views are 3.7 million points and the map cost more than the poses
-        cloud = (fuse_map(seq.views, result.poses, voxel_size=map_voxel, stride=cfg.output.map_stride)
-                 if cfg.output.map else o3d.geometry.PointCloud())
+        cloud = (fuse_map(run.views, [v.pose for v in run.views], **map_settings(config)) if config.output.map
+                 else o3d.geometry.PointCloud())
         o3d.io.write_point_cloud(str(tmp / "map.ply"), cloud)
-        report = result.as_json()
-        report["views"] = [v.name for v in seq.views]
+        report = dict(run.registered.report)
+        report["views"] = [v.name for v in run.screened_views]
         (tmp / "registration.json").write_text(json.dumps(printable_data(report), indent=1) + "\n")
-        dump_config(cfg, tmp / "config.yaml")
-    if rerun is not None:
-        write_register_recording(rerun, seq.views, result.poses, cloud)
-    return report
+        dump_config(config, tmp / "config.yaml")
+    return report, cloud
 
 
 def write_register_recording(path: Path, views: list, poses: list, cloud) -> Path:
@@ -112,10 +132,12 @@ def add_commands(app: typer.Typer) -> None:
         max_views: int = typer.Option(None, "--max-views", help="At most N frames (after --stride)."),
         rerun: Path = typer.Option(None, "--rerun", help="Also write a rerun recording (.rrd) of the map and the "
                                    "cameras with their images (needs supportmap[viz])."),
+        resume: bool = typer.Option(False, "--resume", help="Reuse a finished registration of the same views and "
+                                    "settings from the cache of OUT (the one `supportmap run` keeps)."),
     ) -> None:
         """Register every view into one gravity-aligned frame."""
         report = run_register(seq, out, backend, config, gravity, camera_pose,
-                              {"start": start, "stride": stride, "max_views": max_views}, rerun)
+                              {"start": start, "stride": stride, "max_views": max_views}, rerun, resume)
         n_pairs = len(report["pairs"])
         typer.echo(f"registered {len(report['views']) - len(report['failed_views'])}/{len(report['views'])} views "
                    f"({n_pairs - len(report['failed_pairs'])}/{n_pairs} pairs) in {report['seconds']['total']:.2f} s "
