@@ -151,16 +151,17 @@ class Pipeline:
             self.config = load_config(config, **overrides)
 
     def run(self, sequence: Sequence | str | Path, targets: list | None = None, views: list[int] | None = None,
-            cache_dir: str | Path | None = None, progress: Callable[[str], None] | None = None) -> RunResult:
+            cache_dir: str | Path | None = None, progress: Callable[[str], None] | None = None,
+            until: str | None = None) -> RunResult:
         """Run every stage on ``sequence`` (a Sequence or a folder in any supported format).
 
         ``targets``: global region ids, :class:`supportmap.pipeline.PixelTarget` or ``TemplateTarget``; without,
         every prop gets its order. ``views``: only these input views. ``cache_dir``: keep (and reuse) stage
-        outputs there.
+        outputs there. ``until``: stop after that stage (``supportmap.stages.UNTIL``), as ``supportmap run --until``.
         """
         from supportmap.datasets.registry import load_sequence
         from supportmap.pipeline import run_pipeline
 
         seq = sequence if isinstance(sequence, Sequence) else load_sequence(sequence)
         return RunResult(run_pipeline(seq, self.config, targets=targets, views=views, progress=progress,
-                                      cache_dir=cache_dir, resume=cache_dir is not None))
+                                      cache_dir=cache_dir, resume=cache_dir is not None, until=until))

@@ -41,7 +41,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["run_pipeline", "register", "n_steps", "PixelTarget", "TemplateTarget", "Target", "Registered",
            "RegisteredViews", "compute_view", "register_views", "registration_stage", "view_stage", "map_stage",
-           "screen_views", "select_views", "content_hash", "local_labels", "read_templates", "STAGES", "UNTIL"]
+           "screen_views", "select_views", "content_hash", "view_key", "local_labels", "read_templates", "STAGES", "UNTIL"]
 
 FIXED_STEPS = 5  # registration, mapping, fusion, order, outputs (plus one step per view)
 
@@ -245,7 +245,7 @@ def compute_view(view: View, index: int, settings: ViewSettings) -> tuple[np.nda
     return labels, classes, sorted(set(vs.relations))
 
 
-def _view_key(view: View, index: int, settings: ViewSettings) -> str:
+def view_key(view: View, index: int, settings: ViewSettings) -> str:
     """The cache key of a view's per-view outputs (input content and the settings that shape them)."""
     return "view-" + content_hash(view, index, settings.key)
 
@@ -264,7 +264,7 @@ def _view_load(arrays: dict, info: dict) -> tuple[np.ndarray, dict, list]:
 def view_stage(config: Config) -> Stage[tuple[np.ndarray, dict, list]]:
     """The per-view stage: ``run(view, index, settings)`` -> (local labels, classes, relations); cached per view."""
     return Stage("per_view", compute_view, view_settings(config),
-                 Saved(_view_key, _view_save, _view_load, arrays=("labels",), keys=("classes", "relations")))
+                 Saved(view_key, _view_save, _view_load, arrays=("labels",), keys=("classes", "relations")))
 
 
 def _warm_view_stage(settings: ViewSettings):

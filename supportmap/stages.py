@@ -90,9 +90,7 @@ class Cache:
         self.read = read
         self.hits = 0
         self.misses = 0
-        self.warnings: list[str] = []
-        if self.root is not None:
-            self.root.mkdir(parents=True, exist_ok=True)
+        self.warnings: list[str] = []   # the folder is made by the first store: a run refused early leaves none
 
     def load(self, key: str, arrays: tuple[str, ...] = (), keys: tuple[str, ...] = ()
              ) -> tuple[dict[str, np.ndarray], dict] | None:
@@ -158,6 +156,7 @@ class Cache:
         """Write an entry atomically (json last, so a crash never leaves a readable half entry)."""
         if self.root is None:
             return
+        self.root.mkdir(parents=True, exist_ok=True)
         buf = io.BytesIO()
         np.savez(buf, **arrays)   # uncompressed: 8x cheaper than savez_compressed, entries stay small
         data = buf.getvalue()

@@ -109,7 +109,7 @@ def test_a_section_seed_names_the_one_seed(tmp_path):
 
 
 def test_a_rule_threshold_from_yaml_reaches_the_view_stage_and_its_cache_key(tmp_path):
-    from supportmap.pipeline import _view_key  # noqa: PLC2701 - the key itself is what is tested
+    from supportmap.pipeline import view_key
     from supportmap.datasets.types import CameraIntrinsics, View
 
     f = tmp_path / "rules.yaml"
@@ -118,7 +118,7 @@ def test_a_rule_threshold_from_yaml_reaches_the_view_stage_and_its_cache_key(tmp
     assert view_settings(cfg).rule_thresholds["gap_tol"] == 0.05
     assert view_settings(cfg).rule_thresholds["overlap_min"] == 0.1
     view = View(np.zeros((4, 4, 3), np.uint8), np.ones((4, 4), np.float32), CameraIntrinsics(4, 4, 4, 4, 2, 2))
-    assert _view_key(view, 0, view_settings(cfg)) != _view_key(view, 0, view_settings(load_config()))
+    assert view_key(view, 0, view_settings(cfg)) != view_key(view, 0, view_settings(load_config()))
 
 
 def test_a_rule_threshold_from_yaml_is_in_the_results_config(circular_scene, tmp_path, monkeypatch, capsys):
@@ -175,3 +175,17 @@ def test_display_names_follow_the_ground_truth_through_the_shuffle():
     ann = SceneAnnotations(objects=[ObjectInfo(7, "mug", StructureClass.PROP), ObjectInfo(42, "box", StructureClass.PROP)])
     assert display_names(ann, table, [1, 2], truth, local) == {1: "mug", 2: "box"}
     assert display_names(None, table, [1, 2], truth, local) == {}
+
+
+def test_per_view_stage_the_same_serial_and_in_processes(circular_scene):
+    from supportmap.datasets.native import read_sequence
+    from supportmap.pipeline import view_stage
+
+    seq = read_sequence(circular_scene)
+    cfg = load_config(segmentation={"regions": "labels"}, inference={"method": "rules"})
+    items = [(seq.views[i], i) for i in (0, 1)]
+    got = {mode: Runner(workers=2, mode=mode).each(view_stage(cfg), items, ["0", "1"])
+           for mode in ("serial", "processes")}
+    for (lab_a, cls_a, rel_a), (lab_b, cls_b, rel_b) in zip(got["serial"], got["processes"]):
+        np.testing.assert_array_equal(lab_a, lab_b)
+        assert cls_a == cls_b and rel_a == rel_b and len(cls_a) > 3
