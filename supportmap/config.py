@@ -241,6 +241,12 @@ class MappingConfig(_Section):
     covisible_points: int = Field(10, description="co-visible points (every second one) joining a region to "
                                   "another component in that check (as min_points)")
     voxel_size: float = Field(0.02, description="voxel edge for 3D overlap, metres")
+    ratio: float = Field(0.75, description="Lowe's ratio test of the SIFT evidence (evidence: sift or both; "
+                         "multiview/mapping.py's value)")
+    inlier_threshold: float = Field(0.03, description="3D distance under which a SIFT match between two views "
+                                    "agrees with their poses, metres (multiview/mapping.py's value)")
+    behind: float = Field(0.0, ge=0, description="a point up to this far behind the other view's surface still "
+                          "votes for the region seen there, metres; 0 = only on it (multiview/mapping.py's value)")
     orphan_gap: float = Field(0.02, ge=0, description="median 3D gap under which a region no view links joins "
                               "a neighbouring view's region, metres; 0 = off (multiview/region_table.py's value)")
 

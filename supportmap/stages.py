@@ -378,7 +378,8 @@ def mapping_settings(config: Config) -> MappingSettings:
     keywords = dict(
         evidence=m.evidence, nonadjacent=m.nonadjacent, min_overlap=m.min_overlap, max_gap=m.max_gap,
         voxel_size=m.voxel_size, min_matches=m.min_matches, min_points=m.min_points, min_share=m.min_share,
-        depth_tolerance=m.depth_tolerance, split_share=m.split_share, search=m.search, seed=config.seed,
+        depth_tolerance=m.depth_tolerance, split_share=m.split_share, search=m.search, ratio=m.ratio,
+        inlier_threshold=m.inlier_threshold, behind=m.behind, seed=config.seed,
         orphan_gap=m.orphan_gap, covisible=m.covisible, covisible_points=m.covisible_points,
         workers=config.pipeline.workers)
     return MappingSettings(keywords, config.fusion.split_mixed_min_views, config.fusion.split_stacked_min_views)

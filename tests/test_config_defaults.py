@@ -18,6 +18,7 @@ from supportmap.inference.rules import rules_support
 from supportmap.inference.segmentation import segment_view
 from supportmap.inference.support import infer_view_support
 from supportmap.multiview.fusion import fuse_support
+from supportmap.multiview.mapping import map_two_views
 from supportmap.multiview.physics import check_support
 from supportmap.multiview.region_table import build_region_table
 from supportmap.multiview.unmerge import split_mixed_regions, split_stacked_regions
@@ -48,6 +49,9 @@ RENAMED = [  # (config field, function, keyword) where the names differ or one f
     ("output.map_stride", fuse_map, "stride"),
     ("output.map_max_depth", fuse_map, "max_depth"),
     ("output.map_max_points", fuse_map, "max_points"),
+    ("mapping.ratio", map_two_views, "ratio"),                 # build_region_table passes them on (**params)
+    ("mapping.inlier_threshold", map_two_views, "inlier_threshold"),
+    ("mapping.behind", map_two_views, "behind"),
     ("inference.method", infer_view_support, "method"),
     ("inference.max_points", infer_view_support, "max_points"),
     ("pipeline.workers", register_sequence, "workers"),

@@ -83,7 +83,9 @@ def test_factories_name_only_real_keywords():
 
     cfg = load_config()
     # build_region_table takes **params: a renamed keyword would vanish there silently, so it is checked here
-    assert set(mapping_settings(cfg).keywords) <= _named(build_region_table)
+    from supportmap.multiview.mapping import map_two_views
+
+    assert set(mapping_settings(cfg).keywords) <= _named(build_region_table) | _named(map_two_views)
     assert set(registration_settings(cfg).keywords) <= _named(register_sequence)
     assert set(view_settings(cfg).segment) <= _named(segment_view)
     assert set(fusion_settings(cfg)) <= _named(fuse_support)
