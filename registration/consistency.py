@@ -123,6 +123,22 @@ def focal_scale_fit(feats: list[ViewFeatures], pairs: list[PairReport], ratio_te
     return out
 
 
+def focal_scale_findings(feats: list[ViewFeatures], pairs: list[PairReport], ratio_test: float = 0.75,
+                         ransac_threshold: float = 0.02, seed: int = 0, min_gain: float = 1.25,
+                         min_inliers: int = 30, max_pairs: int = 2) -> list[tuple[str, float, int, int]]:
+    """(fx or fy, scale, inliers at it, inliers at 1) where the SIFT matches fit a rigid motion clearly better
+    with that focal length scaled than with camera.json's (``focal_scale_fit``); [] when the intrinsics fit."""
+    out = []
+    # 2 pairs (the two with most matches): the same peak as 4 on 7-Scenes and generated scenes, half the cost
+    for name, (scale, best, at_one) in focal_scale_fit(feats, pairs, ratio_test, ransac_threshold=ransac_threshold,
+                                                       max_pairs=max_pairs, seed=seed).items():
+        # measured: fx off by 1.3 gives 1.5-2x the inliers at the right scale; correct intrinsics (synthetic,
+        # 7-Scenes) peak at 1.0 or within 1 % of its count
+        if scale != 1.0 and best >= min_inliers and best >= min_gain * max(at_one, 1):
+            out.append((name, scale, best, at_one))
+    return out
+
+
 def match_agreement(feats_i: ViewFeatures, feats_j: ViewFeatures, transform: np.ndarray, ratio_test: float = 0.9,
                     distance: float = 0.04) -> tuple[int, int]:
     """How many SIFT matches of j into i land within ``distance`` of their partner under ``transform``.

@@ -2,13 +2,30 @@
 
 from __future__ import annotations
 
+import logging
 from collections import Counter
+from dataclasses import dataclass
 
 import numpy as np
 
 from supportmap.datasets.errors import RegistrationError
 from supportmap.datasets.types import View
+from supportmap.registration.metrics import rotation_angle_deg
 from supportmap.registration.pairwise import PairReport
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ViewEvidence:
+    """What each view brings to registration, measured once when the views are prepared."""
+
+    problems: list[str]        # why the view cannot take part at all ("" when it can; ``view_problems``)
+    cloud_points: list[int]    # points in its registration cloud
+    n_features: list[int]      # SIFT keypoints with depth
+    judged: list[int]          # views with the depth and features for SIFT to judge them by
+    min_view_points: int       # the cloud points a view needs
+    min_features: int          # the SIFT keypoints a view needs to be judged
 
 
 def view_problems(views: list[View], cloud_points: list[int], min_points: int) -> list[str]:
@@ -158,3 +175,79 @@ def unrelated_error(views: list[View], related: list[int], pairs: list[PairRepor
         f"registration can verify{measured}. They seem to be unrelated captures (or views too far apart to "
         "overlap), not one scene seen from several sides; to process them one by one, run "
         "`supportmap run DIR --each`")
+
+
+def registration_warnings(views: list[View], circular: bool, pairs: list[PairReport],
+                          graph_poses: list[np.ndarray | None], poses: list[np.ndarray | None], *,
+                          evidence: ViewEvidence | None, min_inliers: int, wide_angle_deg: float,
+                          focal: list[tuple[str, float, int, int]] = (),
+                          colmap_notes: list[str] = ()) -> list[str]:
+    """Every user-facing warning of a registration, from what it measured, in the order a reader needs them.
+
+    ``graph_poses``: the pose graph's poses, before COLMAP filled any gap; ``poses``: the final ones;
+    ``evidence``: the views' (None for the colmap backend, which has no pairs); ``focal``:
+    ``consistency.focal_scale_findings``; ``colmap_notes``: what ``colmap.colmap_fill`` added. A
+    registration that keeps less than half its views says so, with the measured cause, first.
+    """
+    n = len(views)
+    out: list[str] = []
+    if evidence is not None:
+        # "too far apart" is judged on the pairs of views with the depth and features to register: near-identical
+        # views without them fail as well, for another reason
+        judged = set(evidence.judged)
+        adjacent = [p for p in pairs if (p.j == p.i + 1 or (circular and (p.i, p.j) == (n - 1, 0)))
+                    and p.i in judged and p.j in judged]
+        # one vote per neighbour pair: lost when no method registered it (SIFT, levelled or FPFH)
+        registered = {(p.i, p.j) for p in adjacent if not p.failed}
+        adjacent = [p for p in adjacent if not p.failed or (p.i, p.j) not in registered]
+        adjacent = list({(p.i, p.j): p for p in adjacent}.values())
+        lost_adjacent = sum(p.failed for p in adjacent)
+        sparse = lost_adjacent * 2 >= len(adjacent) >= 3
+        if any(r is None for r in graph_poses) and sparse:
+            # most neighbours fail: a capture too sparse, not a foreign view (measured: 4 views 90 degrees apart)
+            step = f"; {n} views around a pile are about {360 // n} degrees apart" if circular else ""
+            out.append(f"{lost_adjacent} of {len(adjacent)} neighbouring view pairs could not be registered: "
+                       "the views are probably too far apart (SIFT matching needs less than about 45 degrees "
+                       f"between neighbours{step}); capture more views")
+        for p in (p for p in adjacent if not p.failed):
+            deg = float(rotation_angle_deg(p.transform[:3, :3]))
+            if deg > wide_angle_deg:
+                out.append(f"views {_name(views, p.i)} and {_name(views, p.j)} are {deg:.0f} degrees "
+                           "apart: registration of views more than about 45 degrees apart is unreliable "
+                           "(measured: 1-5 cm errors at 70-115 degrees); capture more views")
+        for k in range(n):
+            if sparse:
+                break
+            disagree = any(p.reason.startswith("colours disagree") for p in pairs if k in (p.i, p.j))
+            if graph_poses[k] is None and disagree:
+                out.append(f"view {_name(views, k)} does not match the views it aligns to (their colours "
+                           "disagree): a view of another scene? It is left out")
+    for name, scale, best, at_one in focal:
+        out.append(f"camera intrinsics look wrong: registration residuals are lowest with {name} x {scale:.2f} "
+                   f"({best} RANSAC inliers against {at_one} with the given {name}); check camera.json")
+    out += colmap_notes
+    for p in pairs:
+        if p.failed:
+            out.append(f"pair {_name(views, p.i)} -> {_name(views, p.j)} failed: {p.reason}")
+    failed = [k for k in range(n) if poses[k] is None]
+    for k in failed:
+        if evidence is not None and evidence.problems[k]:
+            msg = f"view {_name(views, k)} {evidence.problems[k]}; it is left out of the map"
+        else:
+            msg = f"view {_name(views, k)} could not be registered and is left out of the map"
+        out.append(msg)
+        log.warning(msg)
+    kept = [k for k in range(n) if poses[k] is not None]
+    if 2 * len(kept) < n:
+        if evidence is None:
+            causes = [f"{len(failed)} views were not registered by pycolmap structure-from-motion (too few verified "
+                      "feature matches with the registered views)"]
+            alone = False
+        else:
+            alone = len(kept) == 1 and not any(not p.failed for p in pairs)
+            e = evidence
+            causes = lost_view_causes(views, failed + (kept if alone else []), e.problems, e.cloud_points,
+                                      e.n_features, pairs, e.min_view_points, e.min_features, min_inliers)
+        out.insert(0, loss_summary(views, kept, alone, causes))
+        log.warning(out[0])
+    return out

@@ -21,7 +21,7 @@ from supportmap.datasets.types import View
 from supportmap.registration.gravity import find_support_plane, rotation_between
 from supportmap.registration.icp import IcpTarget, icp_target
 from supportmap.registration.metrics import rotation_angle_deg
-from supportmap.registration.pairwise import (PairReport, _finish, free_space_violation, organised_grid,
+from supportmap.registration.pairwise import (PairReport, finish_pair, free_space_violation, organised_grid,
                                              overlap_fraction)
 
 # height bands above the support plane (metres): what stands on the table, sliced so that a box top
@@ -317,8 +317,8 @@ def register_pair_levelled(i: int, j: int, view_i: View, view_j: View, li: Level
         t = levelled_icp(src_pts, src_nrm, target_icp, cands[k], up_i)
         t = projective_refine(grid_i, grid_j, t, up_i)
         # scored (fitness, RMSE, information, free space) at the fine distance, without moving it again
-        r = _finish(PairReport(i, j, method="levelled"), ci, cj_source, t, voxel_size, False,
-                    min_fitness, "open3d", (1.5,), view_i, max_violation, 0, target_icp, icp_tolerance)
+        r = finish_pair(PairReport(i, j, method="levelled"), ci, cj_source, t, voxel_size, False,
+                        min_fitness, "open3d", (1.5,), view_i, max_violation, 0, target_icp, icp_tolerance)
         refined.append((two_way_score(view_i, view_j, pi, pj, r.transform), r))
     refined.sort(key=lambda x: -x[0])
     best_score, best = refined[0]

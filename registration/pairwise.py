@@ -139,8 +139,8 @@ def register_pair_from_poses(i: int, j: int, ci: o3d.geometry.PointCloud, cj: o3
                              icp_tolerance: tuple[float, float] = (1e-6, 1e-6)) -> PairReport:
     """An extra pose-graph edge between overlapping views: ICP started from the current pose estimate."""
     report = PairReport(i, j, method="overlap-icp")
-    return _finish(report, ci, cj, init, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages, view_i,
-                   max_violation, icp_iterations, target_icp, icp_tolerance)
+    return finish_pair(report, ci, cj, init, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages, view_i,
+                       max_violation, icp_iterations, target_icp, icp_tolerance)
 
 
 def refine_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, init: np.ndarray,
@@ -189,11 +189,11 @@ def information_from_correspondences(target: o3d.geometry.PointCloud, correspond
     return g.T @ g
 
 
-def _finish(report: PairReport, ci: o3d.geometry.PointCloud, cj: o3d.geometry.PointCloud, init: np.ndarray,
-            voxel_size: float, colored: bool, min_fitness: float, icp_backend: str,
-            icp_stages: tuple[float, ...] = (4.0, 1.5), view_i: View | None = None,
-            max_violation: float = 0.15, icp_iterations: int = 30, target_icp: IcpTarget | None = None,
-            icp_tolerance: tuple[float, float] = (1e-6, 1e-6)) -> PairReport:
+def finish_pair(report: PairReport, ci: o3d.geometry.PointCloud, cj: o3d.geometry.PointCloud, init: np.ndarray,
+                voxel_size: float, colored: bool, min_fitness: float, icp_backend: str,
+                icp_stages: tuple[float, ...] = (4.0, 1.5), view_i: View | None = None,
+                max_violation: float = 0.15, icp_iterations: int = 30, target_icp: IcpTarget | None = None,
+                icp_tolerance: tuple[float, float] = (1e-6, 1e-6)) -> PairReport:
     """ICP-refine ``init`` (view j into view i), fill fitness, RMSE and information, decide failure.
 
     ``target_icp``: view i's cached ICP target (``icp.icp_target``); ``icp_tolerance``: ICP's
@@ -275,8 +275,8 @@ def register_pair(i: int, j: int, fi: ViewFeatures, fj: ViewFeatures, ci: o3d.ge
         models = [models[int(np.argmax(scores))]]
     t0, mask = models[0]
     report.inliers = int(mask.sum())
-    return _finish(report, ci, cj, t0, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages, view_i,
-                   max_violation, icp_iterations, target_icp, icp_tolerance)
+    return finish_pair(report, ci, cj, t0, voxel_size, colored_icp, min_fitness, icp_backend, icp_stages, view_i,
+                       max_violation, icp_iterations, target_icp, icp_tolerance)
 
 
 def fpfh(cloud: o3d.geometry.PointCloud, voxel_size: float) -> reg.Feature:
@@ -311,8 +311,8 @@ def register_pair_global(i: int, j: int, ci: o3d.geometry.PointCloud, cj: o3d.ge
         [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
         reg.RANSACConvergenceCriteria(max_iterations, 0.999))
     report.inliers = len(res.correspondence_set)
-    return _finish(report, ci, cj, np.asarray(res.transformation), voxel_size, colored_icp, min_fitness, "open3d",
-                   view_i=view_i, max_violation=max_violation)
+    return finish_pair(report, ci, cj, np.asarray(res.transformation), voxel_size, colored_icp, min_fitness, "open3d",
+                       view_i=view_i, max_violation=max_violation)
 
 
 def _rgbd_image(view: View, max_depth: float, scale: float = 1.0) -> o3d.geometry.RGBDImage:

@@ -1,0 +1,218 @@
+"""Registration stages one by one: each on a small generated scene or on pairs with a known pose."""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+
+import numpy as np
+import pytest
+
+from supportmap.datasets.errors import ConfigError
+from supportmap.datasets.native import read_sequence
+from supportmap.registration.diagnosis import ViewEvidence, registration_warnings
+from supportmap.registration.fallbacks import fallback_pairs
+from supportmap.registration.gravity import find_support_plane, rotation_between
+from supportmap.registration.metrics import rotation_angle_deg
+from supportmap.registration.pairwise import PairReport
+from supportmap.registration.posegraph import pose_graph_poses
+from supportmap.registration.prepare import prepare_views
+from supportmap.registration.refine import refine_pairs
+from supportmap.registration.sequence import align_gravity, candidate_pairs, register_pairs, register_sequence
+from supportmap.registration.settings import RegistrationSettings, pair_keywords
+
+
+def rigid(rotvec, t) -> np.ndarray:
+    """4x4 rigid transform from a rotation vector (radians) and a translation."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def error(est: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(rotation degrees, translation metres) of ``est`` relative to ``truth``."""
+    e = np.linalg.inv(truth) @ est
+    return float(rotation_angle_deg(e[:3, :3])), float(np.linalg.norm(e[:3, 3]))
+
+
+def truth(views, i: int, j: int) -> np.ndarray:
+    """The ground-truth pose of view j in view i's camera frame."""
+    return np.linalg.inv(views[i].pose) @ views[j].pose
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """The first 3 views of a generated 10-view circle, 36 degrees apart (ground-truth poses known)."""
+    from supportmap.datasets.synthetic import generate_sequence
+
+    out = generate_sequence(tmp_path_factory.mktemp("stages") / "scene", seed=1, n_views=10, templates=0)
+    return read_sequence(out).views[:3]
+
+
+@pytest.fixture(scope="module")
+def prepared(scene):
+    return prepare_views(scene, RegistrationSettings(workers=1))
+
+
+# settings
+
+
+def test_settings_factory_refuses_an_unknown_keyword_and_names_the_near_one():
+    with pytest.raises(ConfigError, match=r"'voxel_sise' \(did you mean 'voxel_size'\?\)"):
+        RegistrationSettings.from_keywords(voxel_sise=0.02)
+    with pytest.raises(ConfigError, match="unknown keyword 'voxel_sise'"):
+        register_sequence([], False, voxel_sise=0.02)
+    assert RegistrationSettings.from_keywords(voxel_size=0.02).voxel_size == 0.02
+
+
+def test_settings_refuse_a_backend_or_solver_that_does_not_exist():
+    with pytest.raises(ConfigError, match="unknown registration backend 'nope'"):
+        RegistrationSettings(backend="nope")
+    with pytest.raises(ConfigError, match="photometric must be true, false or 'auto'"):
+        RegistrationSettings(photometric="sometimes")
+
+
+def test_register_sequence_shows_every_setting_as_a_keyword_with_its_default():
+    params = inspect.signature(register_sequence).parameters
+    for f in dataclasses.fields(RegistrationSettings):
+        assert params[f.name].default == f.default, f.name
+    assert list(params)[:3] == ["views", "circular", "backend"]
+
+
+def test_pair_keywords_name_the_settings_they_come_from():
+    kw = pair_keywords(RegistrationSettings(ratio_test=0.6, min_inliers=7, backend="kiss-icp"))
+    assert kw["ratio_test"] == 0.6 and kw["min_inliers"] == 7 and kw["icp_backend"] == "kiss-icp"
+
+
+# 1. per-view preparation
+
+
+def test_prepare_views_measures_what_each_view_brings(scene):
+    blank = dataclasses.replace(scene[1], depth=np.zeros_like(scene[1].depth))
+    prep = prepare_views([scene[0], blank], RegistrationSettings(workers=1))
+    e = prep.evidence
+    assert e.cloud_points[0] > 1000 and e.cloud_points[1] == 0
+    assert e.problems[0] == "" and "too few valid depth points" in e.problems[1]
+    assert prep.unusable == {1} and e.judged == [0]
+    assert e.n_features[0] >= e.min_features == 30
+
+
+# 2. candidate pairs and pairwise registration
+
+
+def test_candidate_pairs_close_the_loop():
+    assert candidate_pairs(4, False, extra_edges=0) == [(0, 1), (1, 2), (2, 3)]
+    assert candidate_pairs(4, True, extra_edges=0) == [(0, 1), (1, 2), (2, 3), (3, 0)]
+    assert candidate_pairs(4, True, extra_edges=1) == [(0, 1), (1, 2), (2, 3), (0, 2), (1, 3), (3, 0), (2, 0), (3, 1)]
+
+
+def test_register_pairs_recovers_the_known_relative_poses(scene, prepared):
+    pairs, cache = register_pairs(scene, prepared, False, RegistrationSettings(workers=1))
+    assert [(p.i, p.j) for p in pairs] == [(0, 1), (1, 2)]
+    for p in pairs:
+        assert not p.failed, p.reason
+        deg, metres = error(p.transform, truth(scene, p.i, p.j))
+        assert deg < 1.0 and metres < 0.01, (p.i, p.j, deg, metres)
+    assert {id(p) for p in pairs} == set(cache)   # colour scores computed as the pairs registered
+
+
+# 3. fallbacks
+
+
+def test_fallbacks_recover_a_failed_neighbour_by_relaxed_matching(scene, prepared):
+    failed = [PairReport(0, 1, reason="no match"), PairReport(1, 2, reason="no match")]
+    s = RegistrationSettings(workers=1, global_fallback=False, levelled_views=0)
+    pairs = fallback_pairs(scene, prepared, failed, False, s)
+    got = {(p.i, p.j): p for p in pairs if not p.failed}
+    assert (0, 1) in got and got[0, 1].method == "sift-icp-relaxed"
+    deg, metres = error(got[0, 1].transform, truth(scene, 0, 1))
+    assert deg < 1.0 and metres < 0.01, (deg, metres)
+
+
+# 4. refinement
+
+
+def test_refinement_pulls_a_perturbed_neighbour_back_to_the_truth(scene, prepared):
+    t = truth(scene, 0, 1)
+    off = t @ rigid([0.0, 0.004, 0.0], [0.006, -0.004, 0.0])
+    p = PairReport(0, 1, transform=off, failed=False)
+    s = RegistrationSettings(workers=1, photometric=True, levelled_views=0)
+    prep = prepare_views(scene[:2], s)
+    refine_pairs(scene[:2], prep, [p], s)
+    before, after = error(off, t), error(p.transform, t)
+    assert p.method.endswith("-photometric")
+    assert after[1] < 0.5 * before[1] and after[1] < 0.003, (before, after)
+
+
+# 5. pose graph with the edge check
+
+
+def test_pose_graph_fails_the_one_wrong_edge_and_keeps_the_true_poses():
+    poses = [rigid([0, 0.3 * k, 0], [0.4 * k, 0, 0.05 * k]) for k in range(4)]
+    info = np.diag([1e4] * 3 + [1e5] * 3)
+
+    def edge(i, j, wrong=None, fitness=0.4):
+        t = np.linalg.inv(poses[i]) @ poses[j]
+        return PairReport(i, j, transform=t if wrong is None else t @ wrong, information=info, failed=False,
+                          fitness=fitness)
+
+    pairs = [edge(0, 1), edge(1, 2), edge(2, 3), edge(0, 2), edge(1, 3),
+             edge(0, 3, wrong=rigid([0, 0.17, 0], [0.05, 0, 0]), fitness=0.2)]
+    raw, out = pose_graph_poses([None] * 4, pairs, [], [], overlap_edges=0)
+    assert [(p.i, p.j) for p in out if p.failed] == [(0, 3)]
+    assert out[-1].reason.startswith("disagrees with the other pairs by")
+    for k in range(4):
+        deg, metres = error(raw[k], poses[k])
+        assert deg < 0.1 and metres < 0.001, (k, deg, metres)
+
+
+# 6. gravity
+
+
+def test_gravity_finder_levels_a_tilted_plane_with_boxes_on_it():
+    rng = np.random.default_rng(0)
+    table = np.c_[rng.uniform(-0.5, 0.5, (6000, 2)), rng.normal(0, 0.002, 6000)]
+    box = np.c_[rng.uniform(-0.1, 0.1, (1500, 2)), rng.uniform(0.0, 0.2, 1500)]   # a column on the table
+    world = np.r_[table, box]
+    tilt = rigid([0.35, 0.0, 0.1], [0.0, 0.0, 1.5])[:3, :3]      # about 20 degrees off the camera's up
+    up = np.array([0.0, -1.0, 0.0])                             # the camera's image up
+    to_cam = rotation_between(np.array([0.0, 0.0, 1.0]), up)
+    pts = world @ (tilt @ to_cam).T + np.array([0.0, 0.3, 1.5])
+    true_up = tilt @ to_cam @ np.array([0.0, 0.0, 1.0])
+    found = find_support_plane(pts, up, np.zeros(3))
+    assert found is not None and found.area > 0.5
+    n = found.plane[:3]
+    assert np.degrees(np.arccos(np.clip(n @ true_up, -1, 1))) < 1.0
+    level = rotation_between(n, np.array([0.0, 0.0, 1.0]))
+    assert np.allclose(level @ n, [0.0, 0.0, 1.0], atol=1e-9)
+
+
+def test_align_gravity_from_a_given_down_vector_and_off():
+    raw = [np.eye(4), rigid([0, 0.5, 0], [1, 0, 0])]
+    g = align_gravity([], raw, gravity_vector=(0.0, 1.0, 0.0))   # down is the camera's +y
+    assert np.allclose(g[:3, :3] @ np.array([0.0, -1.0, 0.0]), [0.0, 0.0, 1.0])
+    assert np.array_equal(align_gravity([], raw, enabled=False), np.eye(4))
+
+
+# warnings
+
+
+def test_warnings_are_written_from_the_measured_facts(scene):
+    turned = PairReport(0, 1, transform=rigid([0, np.radians(80), 0], [0.5, 0, 0]), failed=False)
+    lost = PairReport(1, 2, reason="too few RANSAC inliers (3 of 40 matches, 10 needed)", matches=40, inliers=3)
+    evidence = ViewEvidence(["", "", ""], [5000] * 3, [500] * 3, [0, 1, 2], 100, 30)
+    graph = [np.eye(4), np.eye(4), None]
+    w = registration_warnings(scene, False, [turned, lost], graph, graph, evidence=evidence, min_inliers=10,
+                              wide_angle_deg=60.0, focal=[("fx", 1.3, 90, 40)])
+    assert any(x.startswith(f"views {scene[0].name} and {scene[1].name} are 80 degrees apart") for x in w)
+    assert any(x.startswith("camera intrinsics look wrong: registration residuals are lowest with fx x 1.30")
+               for x in w)
+    assert f"pair {scene[1].name} -> {scene[2].name} failed: too few RANSAC inliers (3 of 40 matches, 10 needed)" in w
+    assert f"view {scene[2].name} could not be registered and is left out of the map" in w
+    assert not any(x.startswith("kept ") for x in w)          # 2 of 3 kept: no loss summary
+    w = registration_warnings(scene, False, [lost], [np.eye(4), None, None], [np.eye(4), None, None],
+                              evidence=evidence, min_inliers=10, wide_angle_deg=60.0)
+    assert w[0].startswith("kept 1 of 3 views"), w[0]
