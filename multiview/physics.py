@@ -25,7 +25,7 @@ import numpy as np
 from supportmap.datasets.synthetic.physics import free_poses
 from supportmap.datasets.types import SupportType, View
 from supportmap.multiview.fusion import FusedRelation, FusedSupport
-from supportmap.multiview.physics_model import build_model, model_xml
+from supportmap.multiview.physics_model import FRAGMENT_LEVEL, FRAGMENT_THICK, build_model, cut_overlaps, model_xml
 from supportmap.multiview.physics_sim import SimModel, deep_overlaps, inside, settle, surface_groups
 
 log = logging.getLogger(__name__)
@@ -79,6 +79,28 @@ def _support_type(a: int, b: int, touch: dict, shapes: dict, rest: dict) -> Supp
     return SupportType.SIDE
 
 
+def _with_fragments(groups: dict[int, tuple[int, ...]], merged: dict[int, int]) -> dict[int, tuple[int, ...]]:
+    """Surface groups with each table fragment (physics_model.surface_fragment) joined to its surface's group:
+    taken away together, so what stands on both leaves the table only with the fragment."""
+    sets = {g: {g, *v} for g, v in groups.items()}
+    for frag, surface in merged.items():
+        joined = sets.get(frag, {frag}) | sets.get(surface, {surface})
+        for g in list(joined):
+            joined |= sets.get(g, set())
+        for g in joined:
+            sets[g] = joined
+    return {g: tuple(sorted(v - {g})) for g, v in sets.items() if len(v) > 1}
+
+
+def _coplanar_piece(a: int, b: int, shapes: dict) -> bool:
+    """True when ``a`` is a thin piece lying in ``b``'s top (a fragment of it, not something resting on it)."""
+    sa, sb = shapes.get(a), shapes.get(b)
+    if sa is None or sb is None or sa.top_z - sa.bottom_z > FRAGMENT_THICK:
+        return False
+    tops = [float(c[2] + h[2]) for c, h, _ in sb.boxes] if not sb.free else [sb.top_z]
+    return any(abs(t - sa.top_z) <= FRAGMENT_LEVEL for t in tops)
+
+
 def _entry(r: FusedRelation | tuple, verdict: str) -> dict:
     if isinstance(r, FusedRelation):
         return {"supported": int(r.supported), "supporter": int(r.supporter), "type": r.type.label,
@@ -98,16 +120,21 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
                   orders: list[dict], make_orders: Callable[[FusedSupport], list[dict]], density: float = 400.0,
                   friction: float = 1.0, settle_seconds: float = 1.0, test_seconds: float = 0.6,
                   move_tol: float = 0.01, turn_tol_deg: float = 5.0, max_adjust: float = 0.005,
-                  rest_turn_deg: float = 10.0, keep_frequency: float = 1.0, timestep: float = 0.004) -> PhysicsCheck:
+                  rest_turn_deg: float = 10.0, keep_frequency: float = 1.0, timestep: float = 0.004,
+                  robust: bool = True, resettle: float = 0.02, resettle_turn_deg: float = 15.0) -> PhysicsCheck:
     """The physics check of one reconstruction (support.json ``regions`` give the classes).
 
     ``make_orders(graph)`` returns order.json entries for a support graph (the pipeline's own order
     step); ``keep_frequency``: a fused relation inferred by at least this share of the views is kept
-    (confirmed or not) even when physics does not see it; 1.0 = physics decides alone.
+    (confirmed or not) even when physics does not see it; 1.0 = physics decides alone. ``robust`` makes the
+    model robust to the segmentation's errors (physics_model.build_model; overlapping hulls cut apart at the
+    plane between their points instead of kept from colliding; no relation added for a thin piece lying in its
+    supporter's top) and lets props that cannot rest within ``max_adjust`` / ``rest_turn_deg`` re-settle within
+    ``resettle`` metres / ``resettle_turn_deg`` before they are held fixed; False = the first check.
     """
     classes = {int(r["id"]): str(r.get("class", "prop")) for r in support_regions}
     containment = {(r.supported, r.supporter) for r in fused.relations if r.type == SupportType.CONTAINMENT}
-    model = build_model(views, regions, classes, containment, density, friction, timestep)
+    model = build_model(views, regions, classes, containment, density, friction, timestep, robust=robust)
     try:
         m = SimModel(model, move_tol, turn_tol_deg, test_seconds)
     except ValueError as exc:   # MuJoCo refused the model
@@ -115,18 +142,38 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
     if not m.sim.qadr:
         return _unchecked(fused, orders, "physics check unavailable: no prop has enough points for a shape",
                           model.xml)
-    # shapes that overlap by more than the noise (two pieces of one object, hulls bridging a gap) do not collide:
-    # pushed apart they would fly off; their relation stays untested
-    model.exclude = deep_overlaps(m.sim, 2 * max_adjust)
+    # shapes that overlap by more than the noise (two pieces of one object, hulls bridging a gap) would fly off
+    # pushed apart: cut apart where a plane separates their points, else kept from colliding (relation untested)
+    deep = deep_overlaps(m.sim, 2 * max_adjust)
+    if deep and robust:   # cut apart at the plane between their points where a plane separates them
+        cut_overlaps(model, deep)
+        model.xml = model_xml(model.bodies, density, friction, timestep)
+        m = SimModel(model, move_tol, turn_tol_deg, test_seconds)
+        deep = deep_overlaps(m.sim, 2 * max_adjust)
+    model.exclude = deep
     if model.exclude:
         model.xml = model_xml(model.bodies, density, friction, timestep, model.exclude)
         m = SimModel(model, move_tol, turn_tol_deg, test_seconds)
     # 2. settle: at rest as reconstructed; props that cannot rest are held fixed and the rest settled again
     n_props = len(m.sim.qadr)
-    moved, unstable, warnings = {}, [], []
+    moved, unstable, warnings, resettled = {}, [], [], set()
     for _ in range(3):
+        start = m.rest.copy()
         now, bad = settle(m, settle_seconds, max_adjust, rest_turn_deg)
         log.debug("settle round: moved %s, cannot rest %s", now, bad)
+        if bad and robust and resettle > max_adjust:
+            # a small re-settle before holding them fixed: lifted out of or lowered onto what is under them by
+            # up to ``resettle`` (a completed hull a little too long or short, a hull cut at a slant), they may
+            # rest close to where they were seen; kept when fewer props then fail
+            strict = m.rest.copy()
+            m.rest = start
+            again, worse = settle(m, settle_seconds, resettle, resettle_turn_deg)
+            log.debug("re-settle: moved %s, cannot rest %s", again, worse)
+            if len(worse) < len(bad):
+                resettled.update(g for g in bad if g not in worse)
+                now, bad = again, worse
+            else:
+                m.rest = strict
         moved.update(now)
         if not bad:
             break
@@ -150,6 +197,10 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
         warnings.append(f"physics check: props {unstable} cannot rest as reconstructed (they move more than "
                         f"{1000 * max_adjust:.0f} mm or turn more than {rest_turn_deg:g} degrees); held fixed, "
                         "their relations untested")
+    resettled = sorted(g for g in resettled if g not in unstable)
+    if resettled:
+        warnings.append(f"physics check: props {resettled} rest only {1000 * max_adjust:.0f}-{1000 * resettle:.0f} mm "
+                        "from where they were seen (re-settled); tested from there")
     big = {k: v for k, v in moved.items() if v > 0.001}
     if big:
         log.info("physics check: settling moved %s", {k: round(1000 * v, 1) for k, v in sorted(big.items())})
@@ -157,7 +208,7 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
     known = set(m.sim.body_of)
     # 3. removal tests: every body that touches a prop is taken away once
     touch = m.touching()
-    groups = surface_groups(m.shapes)
+    groups = _with_fragments(surface_groups(m.shapes), model.merged)
     for (lo, hi), stats in list(touch.items()):   # a prop on one piece of a split surface is on all of them
         for prop, s, flip in ((lo, hi, False), (hi, lo, True)):
             for other in groups.get(s, ()):
@@ -206,6 +257,8 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
             if (a, b) in inferred_pairs or a not in free:
                 continue
             t = physics_says(a, b)
+            if robust and _coplanar_piece(a, b, m.shapes):
+                continue   # a piece of its supporter's top (a table fragment), not something resting on it
             if t is not None and (b not in free or physics_says(b, a) is None):
                 added.append((a, b, t))
     relations += [_entry(x, "added") for x in added]

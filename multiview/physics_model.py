@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
+from scipy import ndimage
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from supportmap.datasets.types import View
 from supportmap.multiview.objects import region_points
@@ -36,6 +37,18 @@ WALL = 0.006             # metres: wall and bottom thickness of an open containe
 UPRIGHT_DEG = 10.0       # degrees: a flattest direction this close to vertical or horizontal = standing upright
 PLANAR = 0.03            # metres: a static region this thin across its flattest direction is a wall or panel
 MIN_SIZE = 0.004         # metres: a flat hull is thickened to this
+SNAP_VERTICAL_DEG = 30.0  # degrees: a cut between two overlapping hulls this close to horizontal is made horizontal
+SNAP_HORIZONTAL_DEG = 15.0  # degrees: ... this close to vertical, vertical
+CUT_WRONG = 0.25         # overlapping hulls whose points this share cannot separate by a plane are not cut
+NOISE = 0.005            # metres: the depth noise of a fused point, kept below a support level
+PART_VOXEL = 0.015       # metres: voxels of the connected pieces of a prop's points (at least; ...
+PART_SPACING = 3.0       # ... or this many times the points' median spacing) ...
+PART_SHARE = 0.2         # ... a piece with fewer points than this share of the largest is left out
+SLAB_REACH = 0.01        # metres: a static slab within this of a prop's points ...
+SLAB_SHARE = 0.25        # ... under this share of them is what the prop stands on
+FRAGMENT_THICK = 0.015   # metres: a "prop" no thicker than this (2nd-98th percentile of z) ...
+FRAGMENT_LEVEL = 0.006   # metres: ... whose top is this close to a static level's top ...
+FRAGMENT_REACH = 0.02    # metres: ... and whose footprint lies within this of that level's slab is part of it
 
 
 @dataclass
@@ -70,6 +83,8 @@ class ReconstructionModel:
     bodies: dict[int, BodyShape]
     xml: str
     skipped: list[int] = field(default_factory=list)   # regions too sparse for a shape
+    merged: dict[int, int] = field(default_factory=dict)   # table fragment classed as a prop -> its static surface
+    points: dict[int, np.ndarray] = field(default_factory=dict)   # the trimmed world points of each region
     exclude: list[tuple[int, int]] = field(default_factory=list)   # pairs that do not collide (deep overlaps)
 
     @property
@@ -84,6 +99,31 @@ def _trim(p: np.ndarray) -> np.ndarray:
     lo, hi = np.percentile(p, [TRIM, 100.0 - TRIM], axis=0)
     keep = np.all((p >= lo - 0.003) & (p <= hi + 0.003), axis=1)
     return p[keep] if keep.sum() >= 10 else p
+
+
+def main_part(p: np.ndarray) -> np.ndarray:
+    """The points of a prop's region without its small detached pieces (26-connected voxels of PART_VOXEL or
+    PART_SPACING times the points' spacing, whichever is larger):
+    pixels of another object or of the table the segmentation gave the region, which would stretch its hull
+    over them; pieces of at least PART_SHARE of the largest one stay (an object seen in parts behind another)."""
+    if len(p) < 50:
+        return p
+    q = _thin(p, 2000)
+    spacing = float(np.median(cKDTree(q).query(q, k=2)[0][:, 1]))   # sparse points need larger voxels
+    voxel = max(PART_VOXEL, PART_SPACING * spacing)
+    idx = np.floor((p - p.min(axis=0)) / voxel).astype(np.int64)
+    if np.any(idx.max(axis=0) > 400):   # a region metres across: not a prop's, left as it is
+        return p
+    grid = np.zeros(tuple(idx.max(axis=0) + 1), bool)
+    grid[tuple(idx.T)] = True
+    lab, n = ndimage.label(grid, structure=np.ones((3, 3, 3), bool))
+    if n <= 1:
+        return p
+    of = lab[tuple(idx.T)]
+    counts = np.bincount(of, minlength=n + 1)
+    keep = counts >= PART_SHARE * counts[1:].max()
+    out = p[keep[of]]
+    return out if len(out) >= 30 else p
 
 
 def _thin(p: np.ndarray, n: int) -> np.ndarray:
@@ -182,14 +222,16 @@ def _height_under(p: np.ndarray, foot: np.ndarray, gid: int, pts: dict[int, np.n
                   static: dict[int, BodyShape], inside_of: int | None, bodies: dict[int, BodyShape]) -> float | None:
     """Top of what lies under a prop: static levels and other props' points inside its footprint, below it."""
     z_low = float(p[:, 2].min())
-    centre = foot.mean(axis=0)
+    xy = _thin(p, 400)[:, :2]
     best: float | None = None
     for s in static.values():
         tops = []
         if s.plane_z is not None:
             tops.append(s.plane_z)
         for c, half, yaw in s.boxes:
-            if _in_rect(centre[None], c[:2], yaw, half[0], half[1])[0]:
+            # a slab under a share of the footprint (near its edge: a split table's piece, its part under the
+            # prop unseen) holds the prop up: it is not completed through the slab to the floor
+            if np.mean(_in_rect(xy, c[:2], yaw, half[0] + SLAB_REACH, half[1] + SLAB_REACH)) >= SLAB_SHARE:
                 tops.append(float(c[2] + half[2]))
         for t in tops:
             if t <= z_low + 0.01 and (best is None or t > best):
@@ -215,6 +257,40 @@ def _height_under(p: np.ndarray, foot: np.ndarray, gid: int, pts: dict[int, np.n
             if best is None or t > best:
                 best = t
     return best
+
+
+def above_support(p: np.ndarray, static: dict[int, BodyShape]) -> np.ndarray:
+    """A prop's points without those below the static level it stands on (the highest slab with most of the
+    points above its top and a share of them over it): pixels of the table's edge or legs the segmentation
+    joined to an object standing on it, which would stretch its hull down through the table to the floor."""
+    best = None
+    xy = p[:, :2]
+    for s in static.values():
+        for c, half, yaw in s.boxes:
+            level = float(c[2] + half[2])
+            above = p[:, 2] >= level - NOISE
+            if above.all() or above.mean() < 0.5 or (best is not None and level <= best):
+                continue
+            if np.mean(_in_rect(xy[above], c[:2], yaw, half[0] + SLAB_REACH, half[1] + SLAB_REACH)) >= SLAB_SHARE:
+                best = level
+    return p if best is None else p[p[:, 2] >= best - NOISE]
+
+
+def surface_fragment(p: np.ndarray, static: dict[int, BodyShape]) -> int | None:
+    """The static surface a thin "prop" is a fragment of (its top coplanar with a level, its footprint on that
+    level's slab), else None. The segmentation splits a table's top in pieces and may class one as a prop; as
+    a prop it "rests on the table" (an object on itself) and holds what stands on it away from the table."""
+    lo, top = np.percentile(p[:, 2], [2, 98])
+    if top - lo > FRAGMENT_THICK:
+        return None
+    xy = _thin(p, 400)[:, :2]
+    for gid, s in sorted(static.items()):
+        for c, half, yaw in s.boxes:
+            if abs(float(c[2] + half[2]) - float(top)) > FRAGMENT_LEVEL:
+                continue
+            if np.mean(_in_rect(xy, c[:2], yaw, half[0] + FRAGMENT_REACH, half[1] + FRAGMENT_REACH)) > 0.9:
+                return gid
+    return None
 
 
 def _containers(pts: dict[int, np.ndarray], containment: set[tuple[int, int]]) -> dict[int, int]:
@@ -270,8 +346,13 @@ def _prop_shape(gid: int, p: np.ndarray, z0: float | None) -> BodyShape:
 
 def build_model(views: list[View], regions: list[np.ndarray], classes: dict[int, str],
                 containment: set[tuple[int, int]] = frozenset(), density: float = 400.0, friction: float = 1.0,
-                timestep: float = 0.002, min_points: int = 30) -> ReconstructionModel:
-    """The reconstruction as rigid bodies: static support surfaces, props as completed convex hulls."""
+                timestep: float = 0.002, min_points: int = 30, robust: bool = True) -> ReconstructionModel:
+    """The reconstruction as rigid bodies: static support surfaces, props as completed convex hulls.
+
+    ``robust``: made robust to the segmentation's errors (a prop's points below the table it stands on and its
+    small detached pieces left out, table fragments classed as props made static pieces of their table);
+    False = the first model (one hull per region's points).
+    """
     raw, gids = region_points(views, regions)
     pts: dict[int, np.ndarray] = {}
     skipped = []
@@ -286,6 +367,17 @@ def build_model(views: list[View], regions: list[np.ndarray], classes: dict[int,
         pts[g] = p
     static = {g: _static_shape(g, classes[g], p) for g, p in pts.items() if classes[g] in STATIC_CLASSES}
     props = sorted(g for g in pts if classes[g] not in STATIC_CLASSES)
+    merged = {}
+    for g in props if robust else ():   # robust subsets: what lies below its table and detached pieces left out
+        pts[g] = main_part(above_support(pts[g], static))
+    for g in props:   # table fragments classed as props become static pieces of the level they lie in
+        surface = surface_fragment(pts[g], static) if robust else None
+        if surface is not None:
+            merged[g] = surface
+            slab = _fragment_slab(pts[g], static[surface])
+            static[g] = BodyShape(g, "furniture", False, boxes=[slab], top_z=float(slab[0][2] + SLAB / 2),
+                                  bottom_z=float(slab[0][2] - SLAB / 2))
+    props = [g for g in props if g not in merged]
     inside = _containers({g: pts[g] for g in props}, set(containment))
     bodies: dict[int, BodyShape] = dict(static)
     # lowest first, containers before their contents: each prop is completed down to what is under it
@@ -310,7 +402,15 @@ def build_model(views: list[View], regions: list[np.ndarray], classes: dict[int,
             del bodies[g]
             skipped.append(g)
     xml = model_xml(bodies, density, friction, timestep)
-    return ReconstructionModel(bodies, xml, sorted(skipped))
+    return ReconstructionModel(bodies, xml, sorted(skipped), merged=merged, points=pts)
+
+
+def _fragment_slab(p: np.ndarray, surface: BodyShape) -> tuple[np.ndarray, np.ndarray, float]:
+    """A slab under a table fragment's footprint, its top at the level of the surface it is a piece of."""
+    top = float(np.percentile(p[:, 2], 98))
+    level = min((float(c[2] + h[2]) for c, h, _ in surface.boxes), key=lambda z: abs(z - top))
+    c, yaw, hx, hy = _rect(p[:, :2])
+    return np.array([c[0], c[1], level - SLAB / 2]), np.array([hx, hy, SLAB / 2]), yaw
 
 
 def _f(v) -> str:
@@ -353,3 +453,80 @@ def model_xml(bodies: dict[int, BodyShape], density: float, friction: float, tim
     if exclude:
         tail += ["  <contact>"] + [f'    <exclude body1="b{a}" body2="b{b}"/>' for a, b in exclude] + ["  </contact>"]
     return "\n".join(head + world + tail + ["</mujoco>"]) + "\n"
+
+
+def separating_plane(pa: np.ndarray, pb: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """The plane between two point sets: unit normal n (towards ``pa``), offset t, and the share of points on
+    the wrong side (points of one object in the other's region: segmentation bleeding).
+
+    The normal is Fisher's discriminant of the two sets, made vertical when within 30 degrees of it (one
+    object on the other) and horizontal when within 15 degrees (side by side); the offset is where the fewest
+    points fall on the wrong side.
+    """
+    pa, pb = _thin(pa, 2000), _thin(pb, 2000)
+    ma, mb = pa.mean(axis=0), pb.mean(axis=0)
+    sw = np.cov(pa.T) + np.cov(pb.T) + 1e-6 * np.eye(3)
+    n = np.linalg.solve(sw, ma - mb)
+    n /= max(float(np.linalg.norm(n)), 1e-12)
+    if abs(n[2]) >= np.cos(np.radians(SNAP_VERTICAL_DEG)):
+        n = np.array([0.0, 0.0, float(np.sign(n[2]))])
+    elif abs(n[2]) <= np.sin(np.radians(SNAP_HORIZONTAL_DEG)):
+        n = np.array([n[0], n[1], 0.0]) / max(float(np.hypot(n[0], n[1])), 1e-12)
+    ya, yb = pa @ n, pb @ n
+    cand = np.sort(np.concatenate([ya, yb]))
+    # wrong(t) = #a below t + #b above t, over every candidate offset
+    below_a = np.searchsorted(np.sort(ya), cand, side="left")
+    wrong = below_a + (len(yb) - np.searchsorted(np.sort(yb), cand, side="right"))
+    k = int(np.argmin(wrong))
+    return n, float(cand[k]), float(wrong[k]) / (len(ya) + len(yb))
+
+
+def clip_hull(v: np.ndarray, n: np.ndarray, t: float) -> np.ndarray | None:
+    """The convex polytope of vertices ``v`` cut by the plane n.x = t, the side n.x >= t kept; None when
+    too little of it is left for a shape."""
+    try:
+        tri = ConvexHull(v).simplices
+    except (QhullError, ValueError):
+        return None
+    y = v @ n - t
+    keep = [v[y >= 0]]
+    edges = {tuple(sorted((int(a), int(b)))) for s in tri for a, b in ((s[0], s[1]), (s[1], s[2]), (s[2], s[0]))}
+    for a, b in edges:
+        if (y[a] < 0) != (y[b] < 0):
+            w = y[a] / (y[a] - y[b])
+            keep.append((v[a] + w * (v[b] - v[a]))[None])
+    out = np.concatenate(keep)
+    if len(out) < 4 or np.ptp(out @ n) < MIN_SIZE:
+        return None
+    return _hull_points(out)
+
+
+def cut_overlaps(model: ReconstructionModel, pairs: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """Hulls that overlap (fragments of one object, an object's points bled into its neighbour's region, hulls
+    bridging a gap) cut apart at the plane between their points, so that they touch instead of overlapping
+    and their relation can be tested; returns the pairs that cannot be cut (they stay without collisions).
+
+    A pair is cut when both are hulls (props, or a wall's thin hull, which is never cut itself), a plane
+    leaves at most CUT_WRONG of their points on the wrong side, and each keeps a shape; pairs are cut in the
+    given order, a prop once per neighbour.
+    """
+    left = []
+    for a, b in pairs:
+        sa, sb = model.bodies.get(a), model.bodies.get(b)
+        if (sa is None or sb is None or sa.hull is None or sb.hull is None or sa.boxes or sb.boxes
+                or a not in model.points or b not in model.points):
+            left.append((a, b))
+            continue
+        n, t, wrong = separating_plane(model.points[a], model.points[b])
+        if wrong > CUT_WRONG:
+            left.append((a, b))
+            continue
+        ha = clip_hull(sa.hull, n, t) if sa.free else sa.hull   # a static hull (a wall) is never cut
+        hb = clip_hull(sb.hull, -n, -t) if sb.free else sb.hull
+        if ha is None or hb is None:
+            left.append((a, b))
+            continue
+        for shape, hull in ((sa, ha), (sb, hb)):
+            shape.hull = hull
+            shape.top_z, shape.bottom_z = float(hull[:, 2].max()), float(hull[:, 2].min())
+    return left
