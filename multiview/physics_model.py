@@ -219,7 +219,8 @@ def _hull_points(p: np.ndarray) -> np.ndarray | None:
 
 
 def _height_under(p: np.ndarray, foot: np.ndarray, gid: int, pts: dict[int, np.ndarray],
-                  static: dict[int, BodyShape], inside_of: int | None, bodies: dict[int, BodyShape]) -> float | None:
+                  static: dict[int, BodyShape], inside_of: int | None, bodies: dict[int, BodyShape],
+                  robust: bool = True) -> float | None:
     """Top of what lies under a prop: static levels and other props' points inside its footprint, below it."""
     z_low = float(p[:, 2].min())
     xy = _thin(p, 400)[:, :2]
@@ -231,7 +232,8 @@ def _height_under(p: np.ndarray, foot: np.ndarray, gid: int, pts: dict[int, np.n
         for c, half, yaw in s.boxes:
             # a slab under a share of the footprint (near its edge: a split table's piece, its part under the
             # prop unseen) holds the prop up: it is not completed through the slab to the floor
-            if np.mean(_in_rect(xy, c[:2], yaw, half[0] + SLAB_REACH, half[1] + SLAB_REACH)) >= SLAB_SHARE:
+            if (np.mean(_in_rect(xy, c[:2], yaw, half[0] + SLAB_REACH, half[1] + SLAB_REACH)) >= SLAB_SHARE if robust
+                    else _in_rect(foot.mean(axis=0)[None], c[:2], yaw, half[0], half[1])[0]):   # the first: its centre
                 tops.append(float(c[2] + half[2]))
         for t in tops:
             if t <= z_low + 0.01 and (best is None or t > best):
@@ -384,7 +386,7 @@ def build_model(views: list[View], regions: list[np.ndarray], classes: dict[int,
     for g in sorted(props, key=lambda g: (g in inside, float(pts[g][:, 2].min()))):
         p = pts[g]
         foot = _footprint(p)
-        z0 = _height_under(p, foot, g, pts, static, inside.get(g), bodies)
+        z0 = _height_under(p, foot, g, pts, static, inside.get(g), bodies, robust)
         if g in inside.values():
             shape = BodyShape(g, "prop", True)
             base = z0 if z0 is not None else float(p[:, 2].min())

@@ -2,6 +2,7 @@
 
     supportmap synth --out DIR --scenes 10 --views 10 --seed 9400
     .venv/bin/python tools/bench_physics.py --data DIR --regions labels segment --workers 2 --out bench.json
+    (--first-check: the first model, check_support(robust=False), for the before/after comparison)
 
 Per scene and region source (``labels`` = ground-truth regions, ``segment`` = supportmap's own
 segmentation), the pipeline runs once without and once with the physics check (the per-view stages
@@ -58,9 +59,23 @@ def _added(res, seq, truth_support, floor_ids=()) -> dict:
     return {"right": right, "wrong": wrong, "wrong_items": wrong_items}
 
 
-def bench_scene(scene: str, regions: str, given_poses: bool, cache: str | None) -> dict:
+def _first_check() -> None:
+    """Make the pipeline's physics check the first one (check_support(robust=False): one hull per region's
+    points, deep overlaps kept from colliding, no re-settle), to measure what the robust model changes."""
+    import functools
+
+    from supportmap.multiview import physics
+
+    if not isinstance(physics.check_support, functools.partial):
+        physics.check_support = functools.partial(physics.check_support, robust=False)
+
+
+def bench_scene(scene: str, regions: str, given_poses: bool, cache: str | None, first: bool = False) -> dict:
     """Both runs of one scene, scored."""
     import dataclasses
+
+    if first:
+        _first_check()
 
     from supportmap.datasets.native import read_sequence
     from supportmap.evaluation.batch import memo_replay, nonempty_counts
@@ -162,13 +177,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache", default=None, help="per-view stage cache folder (reused between runs)")
     ap.add_argument("--out", default=None, help="write per-scene rows and totals as JSON here")
     ap.add_argument("--markdown", default=None, help="write the with/without table here")
+    ap.add_argument("--first-check", action="store_true",
+                    help="run the first physics check (check_support robust=False) instead of the robust one")
     args = ap.parse_args(argv)
     scenes = sorted(str(p) for p in Path(args.data).iterdir() if (p / "scene.json").is_file())
     t0 = time.perf_counter()
     jobs = [(s, r) for r in args.regions for s in scenes]
     with ProcessPoolExecutor(args.workers) as pool:
         rows = list(pool.map(bench_scene, [s for s, _ in jobs], [r for _, r in jobs],
-                             [args.given_poses] * len(jobs), [args.cache] * len(jobs)))
+                             [args.given_poses] * len(jobs), [args.cache] * len(jobs),
+                             [args.first_check] * len(jobs)))
     summary = {r: summarise([x for x in rows if x["regions"] == r]) for r in args.regions}
     table = markdown(summary)
     print(json.dumps(summary, indent=1))
