@@ -43,14 +43,17 @@ def rules_support(regions: dict[int, Region], classes: dict[int, StructureClass]
                   overlap_min: float = OVERLAP_MIN, gap_tol: float = GAP_TOL, prox_max: float = PROX_MAX,
                   br_keep: float = BR_KEEP, cnt_min: float = CNT_MIN, depth_min: float = DEPTH_MIN,
                   sink_min: float = SINK_MIN, sink_overlap: float = SINK_OVERLAP,
-                  beta1: float = F.DEPTH_BETA1, beta2: float = F.DEPTH_BETA2,
+                  beta1: float | None = None, beta2: float | None = None,
                   lean_planarity: float = LEAN_PLANARITY, lean_tilt: tuple[float, float] = LEAN_TILT,
                   lean_min: float = LEAN_MIN) -> list[SupportRelation]:
     """Support relations of every region by Procedure 2 (3.1.2; local ids; supporter 0 = the unseen floor).
 
     The thresholds are the module's constants of the same names in capitals (where each comes from);
-    beta1, beta2: f_depth's logistic (eq. 2.2), features.DEPTH_BETA1 and DEPTH_BETA2 unless learned.
+    beta1, beta2: f_depth's logistic (eq. 2.2); None = features.DEPTH_BETA1 and DEPTH_BETA2 (the thesis'
+    values; ``infer_support`` passes the support model's learned ones).
     """
+    beta1 = F.DEPTH_BETA1 if beta1 is None else beta1
+    beta2 = F.DEPTH_BETA2 if beta2 is None else beta2
     floor = floor_region(classes, regions)  # CanSeeFloor / findFloorRegion
     rels: list[SupportRelation] = []
     below_of: dict[int, list[int]] = {}

@@ -96,17 +96,21 @@ def infer_support(regions: dict[int, Region], classes: dict[int, StructureClass]
     return infer_support_calls(regions, classes, method, target, model, rule_thresholds=rule_thresholds)[0]
 
 
-def infer_view_support(view: View, labels: np.ndarray, method: str = "rules", up: np.ndarray | None = None,
+def infer_view_support(view: View, labels: np.ndarray, method: str = "hierarchical", up: np.ndarray | None = None,
                        target: int | None = None, model: dict | None = None,
                        structure_model: dict | None = None, max_points: int = 2000,
-                       rule_thresholds: dict | None = None) -> ViewSupport:
+                       rule_thresholds: dict | None = None, boundary_px: int = 2, band_px: int = 6,
+                       baseline_tol: float = 0.01, region_min_pixels: int = 20) -> ViewSupport:
     """Regions, structure classes and support relations of one view from its label image.
 
     model / structure_model: None = the shipped models; max_points: 3D points kept per region;
-    rule_thresholds: Procedure 2's thresholds by name (see ``infer_support``), checked before any work.
+    rule_thresholds: Procedure 2's thresholds by name (see ``infer_support``), checked before any work;
+    boundary_px, band_px, baseline_tol, region_min_pixels: the region geometry's (``compute_regions``'
+    boundary_px, band_px, baseline_tol, min_pixels).
     """
     check_rule_thresholds(rule_thresholds)
-    regions = compute_regions(view, labels, up=up, max_points=max_points)
+    regions = compute_regions(view, labels, up=up, max_points=max_points, boundary_px=boundary_px, band_px=band_px,
+                              baseline_tol=baseline_tol, min_pixels=region_min_pixels)
     classes = classify_structure(regions, structure_model)
     relations, calls = infer_support_calls(regions, classes, method, target, model, structure_model,
                                            rule_thresholds)

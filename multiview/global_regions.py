@@ -60,24 +60,3 @@ def detect_global_region(templates: list[np.ndarray], views: list[View], labels:
         if len(ids) and (best is None or det.score > best[0]):
             best = (float(det.score), int(ids[np.argmax(counts)]))
     return None if best is None else best[1]
-
-
-def global_region_table(views: list[View], labels: list[np.ndarray], classes: list[dict], relations: list[list],
-                        *, split_mixed_min_views: int = 2, split_stacked_min_views: int = 2, **mapping):
-    """T_R built and unmerged: ``build_region_table(views, labels, **mapping)``, then the global regions that join
-    different objects split, by structure class (``split_mixed_min_views``) and then stacks
-    (``split_stacked_min_views``); 0 turns a split off. The defaults are FusionConfig's (supportmap/config.py).
-
-    ``classes`` and ``relations`` are each view's local structure classes and support relations; ``mapping``
-    holds build_region_table's keywords (``poses``, ``circular``, the thresholds, ``seed``, ``workers``).
-    """
-    from supportmap.multiview import unmerge
-    from supportmap.multiview.region_table import build_region_table
-
-    rt = build_region_table(views, labels, **mapping)
-    if split_mixed_min_views:
-        rt = unmerge.split_mixed_regions(rt, classes, min_views=split_mixed_min_views)
-    if split_stacked_min_views:
-        rt = unmerge.split_stacked_regions(rt, relations, unmerge.region_centroids(views, labels),
-                                           min_views=split_stacked_min_views)
-    return rt

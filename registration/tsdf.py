@@ -125,13 +125,15 @@ def integrate_views(used: list[tuple[View, np.ndarray]], voxel_size: float = VOX
 def build_map(views: list[View], poses: list[np.ndarray | None], voxel_size: float = VOXEL_SIZE,
               trunc_voxels: float = TRUNC_VOXELS, depth_max: float = DEPTH_MAX,
               weight_threshold: float = WEIGHT_THRESHOLD,
-              points: bool = True, points_voxel_size: float = 0.005, points_stride: int = 3) -> FusedMap:
+              points: bool = True, points_voxel_size: float = 0.005, points_stride: int = 3,
+              points_max_depth: float = 4.0, points_max_points: int = 2_000_000) -> FusedMap:
     """The TSDF mesh of ``views`` at camera-to-world ``poses`` (views without a pose are skipped: an empty map
     when none has one, as registration leaves views it could not place without a pose).
 
     ``voxel_size`` metres, truncation ``trunc_voxels`` voxels, readings beyond ``depth_max`` metres ignored;
     a vertex needs more than ``weight_threshold`` views to see it. With ``points`` the voxel-averaged cloud of
-    :func:`fuse_map` (``points_voxel_size``, every ``points_stride``-th pixel) is built too.
+    :func:`fuse_map` (``points_voxel_size``, every ``points_stride``-th pixel, readings within
+    ``points_max_depth``, at most ``points_max_points`` points) is built too.
     """
     used = _check_views(views, poses)
     if voxel_size <= 0 or trunc_voxels <= 0 or depth_max <= 0:
@@ -151,7 +153,7 @@ def build_map(views: list[View], poses: list[np.ndarray | None], voxel_size: flo
         from supportmap.registration.fusion import fuse_map
 
         cloud = fuse_map([v for v, _ in used], [p for _, p in used], voxel_size=points_voxel_size,
-                         stride=points_stride)
+                         stride=points_stride, max_depth=points_max_depth, max_points=points_max_points)
         fused.points = np.asarray(cloud.points, np.float32)
         fused.point_colors = np.clip(np.asarray(cloud.colors) * 255 + 0.5, 0, 255).astype(np.uint8)
     return fused

@@ -110,7 +110,7 @@ class RegistrationConfig(_Section):
     check_intrinsics: bool = Field(True, description="warn when another fx or fy explains the pairs better")
     wide_angle_deg: float = Field(60.0, ge=0, description="pairs turned more than this count as wide-baseline "
                                   "(registration/sequence.py's value)")
-    map_voxel_size: float = Field(0.005, description="voxel size of the fused map.ply")
+    map_voxel_size: float = Field(0.005, description="voxel size of the fused point cloud map_points.ply")
 
 
 class SegmentationConfig(_Section):
@@ -197,8 +197,8 @@ class RulesConfig(_Section):
     sink_min: float = Field(0.01, description="a region whose visible bottom lies this far (metres, about the rim "
                             "noise) below a prop's rim comes out of it: contained")
     sink_overlap: float = Field(0.8, description="... when this share of its footprint lies within the prop's")
-    beta1: float = Field(-150.0, description="beta_1 of the depth-boundary score f_depth (eq. 2.5)")
-    beta2: float = Field(4.5, description="beta_2 of the depth-boundary score f_depth (eq. 2.5)")
+    beta1: float | None = Field(None, description="beta_1 of the depth-boundary score f_depth (eq. 2.2); None = the support model's learned value (shipped model: -103.45), else the thesis' -150")
+    beta2: float | None = Field(None, description="beta_2 of f_depth (eq. 2.2); None = the support model's learned value (shipped model: 4.58), else the thesis' 4.5")
     lean_planarity: float = Field(0.9, description="planarity of a flat slab that may lean on a touching region")
     lean_tilt: tuple[float, float] = Field((0.15, 0.6), description="|n_z| range of a leaning slab's face normal "
                                            "(about 9-37 degrees from vertical)")
@@ -217,6 +217,14 @@ class InferenceConfig(_Section):
     models: str | None = Field(None, description="folder with structure.npz and support_mlp.npz; None = the "
                                "models shipped in supportmap/inference/models")
     max_points: int = Field(2000, description="3D points kept per region (speed; hulls use a quarter of them)")
+    boundary_px: int = Field(2, ge=1, description="two regions touch when their pixels are this close (bridges "
+                             "Kinect depth holes at object edges; inference/regions.py compute_regions)")
+    band_px: int = Field(6, ge=1, description="width in pixels of the strip beside a shared boundary whose planes "
+                         "f_depth compares (eq. 2.2; inference/regions.py)")
+    baseline_tol: float = Field(0.01, gt=0, description="points this far (m) above a region's lowest point are its "
+                                "baseline (the foot of eq. 2.5's stability test; inference/regions.py)")
+    region_min_pixels: int = Field(20, ge=1, description="regions with fewer pixels get no geometry (too few points "
+                                   "for a plane or hull; inference/regions.py compute_regions' min_pixels)")
     rules: RulesConfig = Field(RulesConfig(), description="Procedure 2's thresholds (method: rules)")
 
 
@@ -300,11 +308,15 @@ class OutputConfig(_Section):
     overlays: bool = True
     report: bool = True
     map: bool = Field(True, description="write the fused map.ply (an empty cloud when off)")
-    map_max_depth: float = Field(4.0, gt=0, description="map.ply ignores depth readings beyond this, metres "
+    mesh_voxel_size: float = Field(0.008, gt=0, description="TSDF voxel size of the map.ply mesh, metres: on generated piles (seeds 5000-5002) as accurate as 6 mm at 60% of the cost; held-out seed 6000: median vertex 1.3-1.5 mm from the true surfaces (tools/bench_map.py)")
+    mesh_trunc_voxels: float = Field(3.0, gt=0, description="TSDF truncation in voxels (24 mm at 8 mm): above the sensor noise at the pile, below thin props; 3 beat 4 on seeds 5000-5002")
+    mesh_max_depth: float = Field(2.5, gt=0, description="the mesh ignores depth readings beyond this, metres: 2.0 m is 0.5 mm better on generated scenes but cuts 46% of the 7-Scenes kitchen's depth, 2.5 m 20%")
+    mesh_weight_threshold: float = Field(0.0, ge=0, description="a mesh vertex needs more than this many views: 0 keeps what one view alone sees (99% of the seen true surface within 1 cm, median 1.5 mm; 1: 83%, 0.9 mm)")
+    map_max_depth: float = Field(4.0, gt=0, description="map_points.ply ignores depth readings beyond this, metres "
                                  "(registration/fusion.py's value)")
-    map_max_points: int = Field(2_000_000, ge=1, description="map.ply holds at most this many points "
+    map_max_points: int = Field(2_000_000, ge=1, description="map_points.ply holds at most this many points "
                                 "(registration/fusion.py's value)")
-    map_stride: int = Field(3, ge=1, description="use every n-th pixel for map.ply: at 1 m a Kinect pixel "
+    map_stride: int = Field(3, ge=1, description="use every n-th pixel for map_points.ply: at 1 m a Kinect pixel "
                             "covers ~2 mm, so 3 (~6 mm) with overlapping views about fills the 5 mm voxels of "
                             "registration.map_voxel_size from a ninth of the pixels")
     redwood_log: bool = Field(False, description="also write trajectory.log (Redwood / Open3D camera trajectory) "
@@ -337,6 +349,13 @@ class VerifyConfig(_Section):
                                   "1.0 = physics decides alone")
     timestep: float = Field(0.004, gt=0, description="MuJoCo time step, seconds (twice the generator's 2 ms: the same "
                             "verdicts on the tuning scenes at half the cost)")
+    robust: bool = Field(True, description="build the model robust to segmentation's errors (points below the "
+                         "support level and detached pieces dropped, table fragments static, overlapping hulls cut "
+                         "apart); on untuned base scenes (seed 9400) segmented orders picked undisturbed 84.6 -> 89.7%, "
+                         "printed (seed 6000) 39.5 -> 39.5% (docs/physics.md); false = the first model")
+    resettle: float = Field(0.02, ge=0, description="a prop that cannot rest as reconstructed is lowered/moved by up "
+                            "to this (m) to rest before it is held fixed")
+    resettle_turn_deg: float = Field(15.0, ge=0, description="... and turned by up to this while re-settling")
 
 
 class Config(_Section):

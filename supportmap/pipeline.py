@@ -206,18 +206,6 @@ def register(seq: Sequence, config: Config, runner: Runner, views: list[int] | N
 
 # ---------------------------------------------------------------- stage 2: per view
 
-def _rule_thresholds(infer_view_support, settings: ViewSettings) -> dict:
-    """``rule_thresholds=`` for infer_view_support when it takes them (inference.rules, Procedure 2).
-
-    The check goes once inference/support.py forwards ``rule_thresholds`` to ``rules_support``; until then
-    the function's own thresholds (the same values as the config's defaults) are used.
-    """
-    import inspect
-
-    accepted = "rule_thresholds" in inspect.signature(infer_view_support).parameters
-    return {"rule_thresholds": dict(settings.rule_thresholds)} if accepted else {}
-
-
 def compute_view(view: View, index: int, settings: ViewSettings) -> tuple[np.ndarray, dict, list]:
     """Local regions, their structure classes and the view's support relations (local ids) of one view."""
     up = None if view.pose is None else view.pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
@@ -240,7 +228,7 @@ def compute_view(view: View, index: int, settings: ViewSettings) -> tuple[np.nda
     model, structure_model = load_models(settings.models)
     vs = infer_view_support(dataclasses.replace(view, labels=None), labels, method=settings.method, up=up,
                             model=model, structure_model=structure_model, max_points=settings.max_points,
-                            **_rule_thresholds(infer_view_support, settings))
+                            rule_thresholds=dict(settings.rule_thresholds), **settings.geometry)
     classes = {int(k): StructureClass(c).value for k, c in vs.classes.items()}
     return labels, classes, sorted(set(vs.relations))
 
@@ -324,19 +312,21 @@ def _orders(fused, rt, wanted: list[int], props: set[int], ids: list[int]) -> li
 BACKGROUND_MAP_VIEWS = 50  # measured at 200 views: the map beside mapping peaked at 2118 MiB, after it at 1829 MiB
 
 
-def _map_job(stage_views: list[View], settings: dict) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """The fused map as (points, RGB colours) and its wall and thread-CPU seconds."""
-    from supportmap.registration.fusion import fuse_map
+def _map_job(stage_views: list[View], settings: dict):
+    """The fused map (registration/tsdf.py FusedMap: TSDF mesh and point cloud), its wall and thread-CPU seconds.
+
+    Thread CPU leaves out Open3D's own integration threads (process time would count the stages running
+    beside the map too); tools/bench_map.py measures the map's whole CPU.
+    """
+    from supportmap.registration.tsdf import build_map
 
     t, c = time.perf_counter(), time.thread_time()
-    cloud = fuse_map(stage_views, [v.pose for v in stage_views], **settings)
-    points = np.asarray(cloud.points, dtype=np.float32)
-    colors = np.clip(np.asarray(cloud.colors) * 255 + 0.5, 0, 255).astype(np.uint8)
-    return points, colors, time.perf_counter() - t, time.thread_time() - c
+    fused = build_map(stage_views, [v.pose for v in stage_views], **settings)
+    return fused, time.perf_counter() - t, time.thread_time() - c
 
 
 def map_stage(config: Config) -> Stage:
-    """The fused map as a stage: ``run(views, settings)`` -> (points, colours, wall s, thread CPU s)."""
+    """The fused map as a stage: ``run(views, settings)`` -> (FusedMap, wall s, CPU s)."""
     return Stage("map", _map_job, map_settings(config))
 
 
@@ -436,15 +426,15 @@ def _after_per_view(seq: Sequence, config: Config, runner: Runner, targets: list
                     stage_views: list[View], labels: list[np.ndarray], classes: list[dict], local_rels: list[list],
                     circular: bool, pairs: list[dict], warnings: list[str], map_future) -> Results:
     """Steps 3-6 of ``run_pipeline``: T_R, fused support, orders, and the result data with map and overlays."""
-    from supportmap.multiview.global_regions import global_region_table
+    from supportmap.multiview.region_table import region_table
 
     timer, tick = runner.timer, runner.tick
     # 3. region-mapping table T_R (thesis 4.3), built and unmerged; ground-truth labels never reach the mapper
     with timer("mapping"):
         m = mapping_settings(config)
-        rt = global_region_table(stage_views, labels, classes, local_rels, poses=[v.pose for v in vws],
-                                 circular=circular, split_mixed_min_views=m.split_mixed_min_views,
-                                 split_stacked_min_views=m.split_stacked_min_views, **m.keywords)
+        rt = region_table(stage_views, labels, classes, local_rels, poses=[v.pose for v in vws],
+                          circular=circular, split_mixed_min_views=m.split_mixed_min_views,
+                          split_stacked_min_views=m.split_stacked_min_views, **m.keywords)
         table, region_ids = _table_arrays(rt)
         # global-id images (split regions included); 16 bits as in regions/*.png, half the memory of int32
         regions = [rt.relabel(v, lab).astype(np.uint16) for v, lab in enumerate(labels)]
@@ -501,8 +491,9 @@ def _after_per_view(seq: Sequence, config: Config, runner: Runner, targets: list
         res.physics_xml = check.xml   # physics.xml, written into the result folder with the rest
     if config.output.map and map_future is None:  # many views: built here, before the overlays exist
         mapper = map_stage(config)
-        res.map_points, res.map_colors, wall, cpu = mapper.run(stage_views, mapper.settings)
+        fused_map, wall, cpu = mapper.run(stage_views, mapper.settings)
         timer.add("map", wall, cpu)
+        _attach_map(res, fused_map, stage_views, regions, timer)
     if config.output.overlays:
         from supportmap.overlays import result_overlays
 
@@ -513,9 +504,19 @@ def _after_per_view(seq: Sequence, config: Config, runner: Runner, targets: list
                                            workers=config.pipeline.workers)
     if map_future is not None:
         with timer("map_wait"):
-            res.map_points, res.map_colors, wall, cpu = map_future.result()
+            fused_map, wall, cpu = map_future.result()
         timer.add("map", wall, cpu)
+        _attach_map(res, fused_map, stage_views, regions, timer)
     return res
+
+
+def _attach_map(res: Results, fused_map, views: list[View], regions: list[np.ndarray], timer) -> None:
+    """The map into the result: each mesh vertex labelled with the global region the views see there."""
+    from supportmap.registration.tsdf import label_map
+
+    with timer("map_labels"):
+        label_map(fused_map, views, regions)
+    res.map, res.map_points, res.map_colors = fused_map, fused_map.points, fused_map.point_colors
 
 
 # ---------------------------------------------------------------- inputs: views and targets

@@ -350,6 +350,7 @@ class ViewSettings:
     models: str | None
     max_points: int
     rule_thresholds: dict         # rules_support's keywords (inference.rules)
+    geometry: dict                # the region geometry's keywords of infer_view_support (compute_regions)
     key: dict                     # what the cache key of a view's outputs hashes besides its content
 
 
@@ -360,6 +361,8 @@ def view_settings(config: Config) -> ViewSettings:
         regions=seg.regions, seed=config.seed, min_region_pixels=seg.min_region_pixels, merge=seg.merge,
         merge_model=seg.merge_model, segment={**seg.segment_kwargs(), "seed": config.seed}, method=inf.method,
         models=inf.models, max_points=inf.max_points, rule_thresholds=inf.rules.model_dump(),
+        geometry=dict(boundary_px=inf.boundary_px, band_px=inf.band_px, baseline_tol=inf.baseline_tol,
+                      region_min_pixels=inf.region_min_pixels),
         key={"segmentation": seg.model_dump(), "seed": config.seed, "inference": inf.model_dump()})
 
 
@@ -401,10 +404,11 @@ def detection_keywords(config: Config) -> dict:
 
 
 def map_settings(config: Config) -> dict:
-    """fuse_map's keywords (the fused map.ply)."""
+    """build_map's keywords (registration/tsdf.py: the map.ply mesh and the map_points.ply cloud)."""
     o = config.output
-    return dict(voxel_size=config.registration.map_voxel_size, stride=o.map_stride, max_depth=o.map_max_depth,
-                max_points=o.map_max_points)
+    return dict(voxel_size=o.mesh_voxel_size, trunc_voxels=o.mesh_trunc_voxels, depth_max=o.mesh_max_depth,
+                weight_threshold=o.mesh_weight_threshold, points_voxel_size=config.registration.map_voxel_size,
+                points_stride=o.map_stride, points_max_depth=o.map_max_depth, points_max_points=o.map_max_points)
 
 
 def verify_keywords(config: Config) -> dict:
@@ -413,4 +417,4 @@ def verify_keywords(config: Config) -> dict:
     return dict(density=v.density, friction=v.friction, settle_seconds=v.settle_seconds,
                 test_seconds=v.test_seconds, move_tol=v.move_tol, turn_tol_deg=v.turn_tol_deg,
                 max_adjust=v.max_adjust, rest_turn_deg=v.rest_turn_deg, keep_frequency=v.keep_frequency,
-                timestep=v.timestep)
+                timestep=v.timestep, robust=v.robust, resettle=v.resettle, resettle_turn_deg=v.resettle_turn_deg)

@@ -45,7 +45,6 @@ def require_rerun() -> ModuleType:
     return rr
 
 
-_rerun = require_rerun  # the former private name, still imported by supportmap/commands
 
 
 def _palette(n: int) -> np.ndarray:

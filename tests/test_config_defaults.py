@@ -14,6 +14,7 @@ import pytest
 
 from supportmap.config import Config
 from supportmap.inference.detection import detect_target
+from supportmap.inference.regions import compute_regions
 from supportmap.inference.rules import rules_support
 from supportmap.inference.segmentation import segment_view
 from supportmap.inference.support import infer_view_support
@@ -22,7 +23,7 @@ from supportmap.multiview.mapping import map_two_views
 from supportmap.multiview.physics import check_support
 from supportmap.multiview.region_table import build_region_table
 from supportmap.multiview.unmerge import split_mixed_regions, split_stacked_regions
-from supportmap.registration.fusion import fuse_map
+from supportmap.registration.tsdf import build_map
 from supportmap.registration.sequence import register_sequence
 
 CONFIG = Config()
@@ -37,7 +38,11 @@ NOT_KEYWORDS = {
 
 RENAMED = [  # (config field, function, keyword) where the names differ or one field feeds several functions
     ("registration.backend", register_sequence, "backend"),
-    ("registration.map_voxel_size", fuse_map, "voxel_size"),
+    ("registration.map_voxel_size", build_map, "points_voxel_size"),
+    ("output.mesh_voxel_size", build_map, "voxel_size"),
+    ("output.mesh_trunc_voxels", build_map, "trunc_voxels"),
+    ("output.mesh_max_depth", build_map, "depth_max"),
+    ("output.mesh_weight_threshold", build_map, "weight_threshold"),
     ("segmentation.min_region_pixels", segment_view, "min_pixels"),
     ("fusion.partial_support_margin", fuse_support, "margin"),
     ("fusion.min_covisible_share", fuse_support, "min_share"),
@@ -46,14 +51,22 @@ RENAMED = [  # (config field, function, keyword) where the names differ or one f
     ("fusion.min_covisible_views", fuse_support, "min_views"),
     ("fusion.split_mixed_min_views", split_mixed_regions, "min_views"),
     ("fusion.split_stacked_min_views", split_stacked_regions, "min_views"),
-    ("output.map_stride", fuse_map, "stride"),
-    ("output.map_max_depth", fuse_map, "max_depth"),
-    ("output.map_max_points", fuse_map, "max_points"),
+    ("output.map_stride", build_map, "points_stride"),
+    ("output.map_max_depth", build_map, "points_max_depth"),
+    ("output.map_max_points", build_map, "points_max_points"),
     ("mapping.ratio", map_two_views, "ratio"),                 # build_region_table passes them on (**params)
     ("mapping.inlier_threshold", map_two_views, "inlier_threshold"),
     ("mapping.behind", map_two_views, "behind"),
     ("inference.method", infer_view_support, "method"),
     ("inference.max_points", infer_view_support, "max_points"),
+    ("inference.boundary_px", infer_view_support, "boundary_px"),
+    ("inference.band_px", infer_view_support, "band_px"),
+    ("inference.baseline_tol", infer_view_support, "baseline_tol"),
+    ("inference.region_min_pixels", infer_view_support, "region_min_pixels"),
+    ("inference.boundary_px", compute_regions, "boundary_px"),   # infer_view_support passes them on
+    ("inference.band_px", compute_regions, "band_px"),
+    ("inference.baseline_tol", compute_regions, "baseline_tol"),
+    ("inference.region_min_pixels", compute_regions, "min_pixels"),
     ("pipeline.workers", register_sequence, "workers"),
     ("pipeline.workers", build_region_table, "workers"),
     ("seed", register_sequence, "seed"),
@@ -73,8 +86,6 @@ SAME_NAME = {  # sections whose fields are keywords of one function by the same 
 
 # mismatches in functions outside the pipeline's files, each to be settled where the function lives
 KNOWN = {
-    ("inference.method", "infer_view_support"): "inference/support.py defaults to rules, the config to hierarchical",
-    ("output.map_stride", "fuse_map"): "registration/fusion.py defaults to every pixel, the config to every third",
 }
 
 

@@ -237,7 +237,7 @@ def test_rule_thresholds_are_procedure_2s_names():
     assert tuple(rules.RULE_THRESHOLDS) == (
         "overlap_min", "gap_tol", "prox_max", "br_keep", "cnt_min", "depth_min", "sink_min", "sink_overlap",
         "beta1", "beta2", "lean_planarity", "lean_tilt", "lean_min")
-    assert rules.RULE_THRESHOLDS["beta1"] == F.DEPTH_BETA1 and rules.RULE_THRESHOLDS["cnt_min"] == rules.CNT_MIN
+    assert rules.RULE_THRESHOLDS["beta1"] is None and rules.RULE_THRESHOLDS["cnt_min"] == rules.CNT_MIN  # None: learned, else the thesis values
     assert rules.check_rule_thresholds({"cnt_min": 0.3}) == {"cnt_min": 0.3}
     assert rules.check_rule_thresholds({"beta1": None, "beta2": None, "gap_tol": 0.02}) == {"gap_tol": 0.02}
     with pytest.raises(ConfigError, match="'cnt_mn'"):

@@ -78,8 +78,8 @@ def test_factories_name_only_real_keywords():
     from supportmap.multiview.fusion import fuse_support
     from supportmap.multiview.physics import check_support
     from supportmap.multiview.region_table import build_region_table
-    from supportmap.registration.fusion import fuse_map
     from supportmap.registration.sequence import register_sequence
+    from supportmap.registration.tsdf import build_map
 
     cfg = load_config()
     # build_region_table takes **params: a renamed keyword would vanish there silently, so it is checked here
@@ -90,7 +90,7 @@ def test_factories_name_only_real_keywords():
     assert set(view_settings(cfg).segment) <= _named(segment_view)
     assert set(fusion_settings(cfg)) <= _named(fuse_support)
     assert set(detection_keywords(cfg)) <= _named(detect_target)
-    assert set(map_settings(cfg)) <= _named(fuse_map)
+    assert set(map_settings(cfg)) <= _named(build_map)
     assert set(verify_keywords(cfg)) <= _named(check_support)
 
 

@@ -51,7 +51,7 @@ def test_train_structure_is_deterministic_and_separates_toy_classes():
 
 
 def test_training_is_deterministic_on_tiny_set(tmp_path):
-    from supportmap.commands.train import train_models
+    from supportmap.inference.training import train_models
     from supportmap.datasets.synthetic import hand_built
 
     data = tmp_path / "data"
@@ -72,7 +72,7 @@ def test_training_is_deterministic_on_tiny_set(tmp_path):
 
 
 def test_missing_model_and_missing_data_raise(tmp_path):
-    from supportmap.commands.train import find_scenes
+    from supportmap.inference.training import find_scenes
 
     with pytest.raises(NotBuiltError, match="supportmap train"):
         load_model("structure", tmp_path / "nothing.npz")
@@ -89,7 +89,7 @@ def test_region_features_columns(frontal_scene):
 
 
 def test_segmented_samples_label_segmenter_regions(frontal_scene):
-    from supportmap.commands.train import segmented_samples
+    from supportmap.inference.training import segmented_samples
     from supportmap.evaluation import metrics as M
     from supportmap.inference.segmentation import segment_view
 

@@ -136,14 +136,14 @@ def test_geometry_puts_flat_items_on_other_objects(tmp_path: Path) -> None:
 
 
 def test_geometry_twins_share_size_and_colour() -> None:
-    from supportmap.datasets.synthetic.layout import _Ids
+    from supportmap.datasets.synthetic.layout import PropIds
     from supportmap.datasets.synthetic.piles import tight_stack, twins
 
     rng = np.random.default_rng(0)
     for make in (twins, tight_stack):
-        bodies = make(_Ids(rng), rng, 0.0, 0.0, 0.72, 3)
+        bodies = make(PropIds(rng), rng, 0.0, 0.0, 0.72, 3)
         assert len({b.color for b in bodies}) == 1 and len({b.geoms[0].size for b in bodies}) == 1
-    row = twins(_Ids(rng), rng, 0.0, 0.0, 0.72, 2)
+    row = twins(PropIds(rng), rng, 0.0, 0.0, 0.72, 2)
     gap = np.linalg.norm(np.subtract(row[1].pos, row[0].pos)) - 2 * row[0].geoms[0].size[0]
     assert 0 < gap < 0.001  # touching
 

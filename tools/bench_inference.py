@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from supportmap.commands.train import find_scenes
+from supportmap.inference.training import find_scenes
 from supportmap.datasets.native import read_sequence
 from supportmap.datasets.types import StructureClass, SupportRelation
 from supportmap.evaluation import metrics as M

@@ -37,7 +37,7 @@ COLOUR_NAMES = ("red", "orange", "yellow", "lime", "green", "teal", "cyan", "blu
                 "magenta", "pink")
 
 
-class _Ids:
+class PropIds:
     """Hands out prop ids from PROP_ID0 and a colour per prop."""
 
     def __init__(self, rng: np.random.Generator, dark_share: float = 0.1) -> None:
@@ -61,7 +61,7 @@ def _label(rng: np.random.Generator) -> str:
     return "".join(rng.choice(list(letters), size=int(rng.integers(3, 7))))
 
 
-def _prop(ids: _Ids, rng: np.random.Generator, kind: str, geoms: list[Geom], pos, quat=(1.0, 0.0, 0.0, 0.0),
+def prop_body(ids: PropIds, rng: np.random.Generator, kind: str, geoms: list[Geom], pos, quat=(1.0, 0.0, 0.0, 0.0),
           **kw) -> Body:
     i, rgb, cname, seed = ids.take()
     kw.setdefault("specular", kind in ("bottle", "plate"))
@@ -110,7 +110,6 @@ def box_geom(hx: float, hy: float, hz: float) -> list[Geom]:
     return [Geom("box", (hx, hy, hz))]
 
 
-_box_geom = box_geom  # the former private name, until handbuilt.py and piles.py import box_geom
 
 
 def basket_geoms(hx: float, hy: float, hz: float, wall: float = 0.008, bottom: float = 0.01) -> tuple[list[Geom], tuple]:
@@ -124,17 +123,17 @@ def basket_geoms(hx: float, hy: float, hz: float, wall: float = 0.008, bottom: f
     return g, inner
 
 
-def _small_item(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, room_xy: float) -> Body:
+def _small_item(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, room_xy: float) -> Body:
     """A cup, bottle or ball that fits in a footprint of half size ``room_xy`` resting at height z."""
     kind = str(rng.choice(["cup", "bottle", "ball"]))
     r = float(min(room_xy, rng.uniform(0.02, 0.035)))
     if kind == "ball":
-        return _prop(ids, rng, "ball", [Geom("sphere", (r,))], (x, y, z + r + GAP), density=300.0)
+        return prop_body(ids, rng, "ball", [Geom("sphere", (r,))], (x, y, z + r + GAP), density=300.0)
     hz = float(rng.uniform(0.03, 0.045)) if kind == "cup" else float(rng.uniform(0.05, 0.07))
-    return _prop(ids, rng, kind, [Geom("cylinder", (r, hz))], (x, y, z + hz + GAP))
+    return prop_body(ids, rng, kind, [Geom("cylinder", (r, hz))], (x, y, z + hz + GAP))
 
 
-def stack(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
+def stack(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
     """k boxes stacked, each smaller than the one below (support in hierarchy)."""
     out = []
     hx, hy = float(rng.uniform(0.06, 0.08)), float(rng.uniform(0.05, 0.075))
@@ -142,64 +141,64 @@ def stack(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: 
     for _ in range(k):
         hz = float(rng.uniform(0.025, 0.05))
         dx, dy = rng.uniform(-0.006, 0.006, 2)
-        out.append(_prop(ids, rng, "box", box_geom(hx, hy, hz), (x + dx, y + dy, z + hz + GAP), yaw))
+        out.append(prop_body(ids, rng, "box", box_geom(hx, hy, hz), (x + dx, y + dy, z + hz + GAP), yaw))
         z += 2 * hz + GAP
         hx, hy = hx * float(rng.uniform(0.75, 0.92)), hy * float(rng.uniform(0.75, 0.92))
     return out
 
 
-def _flat_top(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, span: float) -> Body:
+def _flat_top(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, span: float) -> Body:
     """A plate or a flat book resting at height z, wide enough to bridge ``span`` (centre to centre)."""
     if rng.random() < 0.5:
         r = span / 2 + 0.04
-        return _prop(ids, rng, "plate", [Geom("cylinder", (r, 0.008))], (x, y, z + 0.008 + GAP))
+        return prop_body(ids, rng, "plate", [Geom("cylinder", (r, 0.008))], (x, y, z + 0.008 + GAP))
     hz = 0.012
-    return _prop(ids, rng, "book", box_geom(span / 2 + 0.045, float(rng.uniform(0.05, 0.07)), hz),
+    return prop_body(ids, rng, "book", box_geom(span / 2 + 0.045, float(rng.uniform(0.05, 0.07)), hz),
                  (x, y, z + hz + GAP))
 
 
-def two_supporters(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float) -> list[Body]:
+def two_supporters(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float) -> list[Body]:
     """Two boxes of equal height bridged by a plate or a book (simultaneous support by two objects)."""
     hz = float(rng.uniform(0.03, 0.05))
     half_sep = float(rng.uniform(0.065, 0.08))
-    out = [_prop(ids, rng, "box", box_geom(0.03, 0.045, hz), (x + s * half_sep, y, z + hz + GAP)) for s in (-1, 1)]
+    out = [prop_body(ids, rng, "box", box_geom(0.03, 0.045, hz), (x + s * half_sep, y, z + hz + GAP)) for s in (-1, 1)]
     out.append(_flat_top(ids, rng, x, y, z + 2 * hz + GAP, 2 * half_sep))
     return out
 
 
-def two_level(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float) -> list[Body]:
+def two_level(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float) -> list[Body]:
     """A tall box and a two-box stack of the same height, bridged by a plank (support at two levels, Fig. 3.4(b))."""
     h1, h2 = float(rng.uniform(0.025, 0.04)), float(rng.uniform(0.025, 0.04))
     half_sep = float(rng.uniform(0.07, 0.085))
-    tall = _prop(ids, rng, "box", box_geom(0.03, 0.04, h1 + h2 + GAP / 2), (x - half_sep, y, z + h1 + h2 + GAP * 1.5))
-    low = _prop(ids, rng, "box", box_geom(0.032, 0.042, h1), (x + half_sep, y, z + h1 + GAP))
-    top = _prop(ids, rng, "box", box_geom(0.03, 0.04, h2), (x + half_sep, y, z + 2 * h1 + h2 + 2 * GAP))
+    tall = prop_body(ids, rng, "box", box_geom(0.03, 0.04, h1 + h2 + GAP / 2), (x - half_sep, y, z + h1 + h2 + GAP * 1.5))
+    low = prop_body(ids, rng, "box", box_geom(0.032, 0.042, h1), (x + half_sep, y, z + h1 + GAP))
+    top = prop_body(ids, rng, "box", box_geom(0.03, 0.04, h2), (x + half_sep, y, z + 2 * h1 + h2 + 2 * GAP))
     hz = 0.01
-    plank = _prop(ids, rng, "book", box_geom(half_sep + 0.045, 0.055, hz),
+    plank = prop_body(ids, rng, "book", box_geom(half_sep + 0.045, 0.055, hz),
                   (x, y, z + 2 * (h1 + h2) + 2 * GAP + hz + GAP))
     return [tall, low, top, plank]
 
 
-def leaning(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float) -> list[Body]:
+def leaning(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float) -> list[Body]:
     """A book tilted against a box's side, its lower edge on the surface (side support)."""
     theta = float(rng.uniform(0.25, 0.4))  # tilt from vertical, radians
     t, w, h = 0.012, float(rng.uniform(0.05, 0.07)), float(rng.uniform(0.07, 0.095))
     bx, by = 0.045, float(w + 0.02)
     bz = h * np.cos(theta) + 0.02  # the book's top edge meets the box face below its top
     xb = x + 0.04
-    box = _prop(ids, rng, "box", box_geom(bx, by, bz), (xb, y, z + bz + GAP))
+    box = prop_body(ids, rng, "box", box_geom(bx, by, bz), (xb, y, z + bz + GAP))
     face = xb - bx
     cx = face - t * np.cos(theta) - h * np.sin(theta) - GAP
     cz = z + t * np.sin(theta) + h * np.cos(theta) + GAP
-    book = _prop(ids, rng, "book", box_geom(t, w, h), (cx, y, cz), axis_angle_quat((0, 1, 0), theta))
+    book = prop_body(ids, rng, "book", box_geom(t, w, h), (cx, y, cz), axis_angle_quat((0, 1, 0), theta))
     return [box, book]
 
 
-def containment(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
+def containment(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
     """An open basket holding k (1-3) small objects (containment)."""
     hx, hy, hz = float(rng.uniform(0.085, 0.1)), float(rng.uniform(0.07, 0.085)), float(rng.uniform(0.04, 0.05))
     geoms, inner = basket_geoms(hx, hy, hz)
-    basket = _prop(ids, rng, "basket", geoms, (x, y, z + 0.01 + GAP), inner=inner, density=250.0)
+    basket = prop_body(ids, rng, "basket", geoms, (x, y, z + 0.01 + GAP), inner=inner, density=250.0)
     out = [basket]
     spots = [(-0.5, -0.4), (0.5, 0.4), (0.5, -0.4)][:k]
     cell = min(0.4 * hy - 0.002, 0.6 * hy - 0.018, 0.5 * hx - 0.018)  # clear of the walls and of each other
@@ -208,15 +207,15 @@ def containment(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: floa
     return out
 
 
-def occlusion(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float) -> list[Body]:
+def occlusion(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float) -> list[Body]:
     """A tall box standing just in front of a small object (partial occlusion in frontal views)."""
     hz = float(rng.uniform(0.08, 0.11))
-    tall = _prop(ids, rng, "box", box_geom(0.05, 0.025, hz), (x, y - 0.06, z + hz + GAP))
+    tall = prop_body(ids, rng, "box", box_geom(0.05, 0.025, hz), (x, y - 0.06, z + hz + GAP))
     small = _small_item(ids, rng, x + float(rng.uniform(-0.02, 0.02)), y + 0.03, z, 0.03)
     return [tall, small]
 
 
-def shelf(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
+def shelf(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
     """A small shelf on the table with k (1-2) props on its board (objects on a different plane)."""
     board_z = 0.2
     geoms = [Geom("box", (0.13, 0.09, 0.01), (0.0, 0.0, board_z)),
@@ -228,23 +227,23 @@ def shelf(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: 
     for sx in (-0.055, 0.055)[:k]:
         if rng.random() < 0.5:
             hz = float(rng.uniform(0.02, 0.04))
-            out.append(_prop(ids, rng, "box", box_geom(0.035, 0.04, hz), (x + sx, y, top + hz + GAP), _yaw(rng, 0.3)))
+            out.append(prop_body(ids, rng, "box", box_geom(0.035, 0.04, hz), (x + sx, y, top + hz + GAP), _yaw(rng, 0.3)))
         else:
             out.append(_small_item(ids, rng, x + sx, y, top, 0.03))
     return out
 
 
-def single(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float) -> list[Body]:
+def single(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float) -> list[Body]:
     """One object standing alone."""
     if rng.random() < 0.5:
         hx, hy, hz = rng.uniform(0.03, 0.07, 3)
-        return [_prop(ids, rng, "box", box_geom(float(hx), float(hy), float(hz)), (x, y, z + hz + GAP), _yaw(rng))]
+        return [prop_body(ids, rng, "box", box_geom(float(hx), float(hy), float(hz)), (x, y, z + hz + GAP), _yaw(rng))]
     return [_small_item(ids, rng, x, y, z, 0.045)]
 
 
 # ---------------------------------------------------------------- scenes
 
-def _sizes(name: str) -> list[int]:
+def arrangement_sizes(name: str) -> list[int]:
     return {"stack": [2, 3, 4], "containment": [2, 3, 4], "shelf": [1, 2], "two_supporters": [3], "two_level": [4],
             "leaning": [2], "occlusion": [2], "single": [1]}[name]
 
@@ -256,9 +255,9 @@ def parse_arrangement(text: str) -> tuple[str, int]:
         raise ValueError(f"unknown arrangement {text!r} (known: {', '.join(ARRANGEMENTS)})")
     digits = text[len(name):]
     if not digits:
-        return name, max(_sizes(name))
+        return name, max(arrangement_sizes(name))
     k = int(digits) + (1 if name == "containment" else 0)
-    if k not in _sizes(name):
+    if k not in arrangement_sizes(name):
         raise ValueError(f"arrangement {text!r}: size out of range")
     return name, k
 
@@ -282,7 +281,7 @@ def random_layout(rng: np.random.Generator, n_props: int | tuple[int, int] | Non
     furniture = bool(rng.random() < 0.7) if furniture is None else furniture
     big = target > MAX_PER_SLOT * len(SLOT_X) * len(SLOT_Y)
     bodies = room(rng, table_h, walls, furniture, BIG_TABLE_HALF if big else TABLE_HALF)
-    ids = _Ids(rng)
+    ids = PropIds(rng)
     slots = [(sx, sy) for sy in (BIG_SLOT_Y if big else SLOT_Y) for sx in (BIG_SLOT_X if big else SLOT_X)]
     order = rng.permutation(len(slots))
     remaining = target
@@ -294,7 +293,7 @@ def random_layout(rng: np.random.Generator, n_props: int | tuple[int, int] | Non
         slots_left = len(slots) - n
         names, weights = [], []
         for name, wgt in zip(ARRANGEMENTS, ARRANGEMENT_WEIGHTS):
-            fits = [k for k in _sizes(name) if k <= remaining]
+            fits = [k for k in arrangement_sizes(name) if k <= remaining]
             if not fits or (name == "shelf" and shelf_used):
                 continue
             if remaining - max(fits) > MAX_PER_SLOT * (slots_left - 1):  # leave room to reach the prop count
@@ -305,14 +304,14 @@ def random_layout(rng: np.random.Generator, n_props: int | tuple[int, int] | Non
             weights.append(wgt)
         p = np.asarray(weights) / np.sum(weights)
         name = str(rng.choice(names, p=p))
-        fits = [k for k in _sizes(name) if k <= remaining]
+        fits = [k for k in arrangement_sizes(name) if k <= remaining]
         if big:
             fits = [k for k in fits if remaining - k <= MAX_PER_SLOT * (slots_left - 1)]
         k = int(max(fits)) if remaining - max(fits) >= MAX_PER_SLOT * (slots_left - 1) else int(rng.choice(fits))
         x, y = slots[s]
         x += float(rng.uniform(-0.02, 0.02))
         y += float(rng.uniform(-0.015, 0.015))
-        made = _arrange(name, ids, rng, x, y, table_h, k)
+        made = arrange(name, ids, rng, x, y, table_h, k)
         bodies += made
         remaining -= sum(1 for b in made if b.free)
         shelf_used |= name == "shelf"
@@ -331,17 +330,17 @@ def _fixed_layout(rng: np.random.Generator, arrangements: list[str], furniture: 
     walls = int(rng.integers(1, 3)) if walls is None else walls
     furniture = bool(rng.random() < 0.7) if furniture is None else furniture
     bodies = room(rng, table_h, walls, furniture)
-    ids = _Ids(rng)
+    ids = PropIds(rng)
     order = rng.permutation(len(slots))
     for (name, k), s in zip(parsed, order):
         x, y = slots[s]
-        bodies += _arrange(name, ids, rng, x + float(rng.uniform(-0.02, 0.02)), y + float(rng.uniform(-0.015, 0.015)),
+        bodies += arrange(name, ids, rng, x + float(rng.uniform(-0.02, 0.02)), y + float(rng.uniform(-0.015, 0.015)),
                            table_h, k)
     used = [f"stack{k}" if n == "stack" else n for n, k in parsed]
     return SceneLayout(bodies, used, (0.0, 0.0, table_h + 0.08), table_h)
 
 
-def _arrange(name: str, ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
+def arrange(name: str, ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
     if name == "stack":
         return stack(ids, rng, x, y, z, k)
     if name == "containment":

@@ -16,7 +16,7 @@ import numpy as np
 
 from supportmap.datasets.synthetic.bodies import Body, Geom, SceneLayout, axis_angle_quat
 from supportmap.datasets.synthetic.layout import (
-    ARRANGEMENTS, ARRANGEMENT_WEIGHTS, GAP, MAX_PER_SLOT, SLOT_X, SLOT_Y, _arrange, _box_geom, _Ids, _prop, _sizes,
+    ARRANGEMENTS, ARRANGEMENT_WEIGHTS, GAP, MAX_PER_SLOT, SLOT_X, SLOT_Y, arrange, box_geom, PropIds, prop_body, arrangement_sizes,
     room,
 )
 
@@ -30,7 +30,7 @@ GEOMETRY_ARRANGEMENTS = {  # name: (sizes, weight)
 BASE_SHARE = 0.24  # weight of the thesis' arrangements (no shelf) mixed in
 
 
-def flat_item(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, yaw: float,
+def flat_item(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, yaw: float,
               kind: str | None = None) -> tuple[Body, float]:
     """A book, magazine or plate lying flat with its underside at height z; returns it and its thickness."""
     kind = kind or str(rng.choice(FLAT_KINDS, p=(0.45, 0.3, 0.25)))
@@ -40,14 +40,14 @@ def flat_item(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float,
         geoms = [Geom("cylinder", (float(rng.uniform(0.06, 0.085)), hz))]
     elif kind == "magazine":
         hz = float(rng.uniform(0.0035, 0.0045))
-        geoms = _box_geom(float(rng.uniform(0.09, 0.105)), float(rng.uniform(0.065, 0.075)), hz)
+        geoms = box_geom(float(rng.uniform(0.09, 0.105)), float(rng.uniform(0.065, 0.075)), hz)
     else:
         hz = float(rng.uniform(0.008, 0.014))
-        geoms = _box_geom(float(rng.uniform(0.06, 0.085)), float(rng.uniform(0.045, 0.06)), hz)
-    return _prop(ids, rng, kind, geoms, (x, y, z + hz + GAP), quat), 2 * hz + GAP
+        geoms = box_geom(float(rng.uniform(0.06, 0.085)), float(rng.uniform(0.045, 0.06)), hz)
+    return prop_body(ids, rng, kind, geoms, (x, y, z + hz + GAP), quat), 2 * hz + GAP
 
 
-def flat_pile(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
+def flat_pile(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
     """k flat items lying on each other, each shifted a few millimetres and turned a little."""
     out = []
     yaw = float(rng.uniform(-0.3, 0.3))
@@ -59,16 +59,16 @@ def flat_pile(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float,
     return out
 
 
-def flat_on_box(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
+def flat_on_box(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
     """A box with k - 1 flat items on its top."""
     hz = float(rng.uniform(0.03, 0.05))
     yaw = float(rng.uniform(-0.3, 0.3))
-    box = _prop(ids, rng, "box", _box_geom(float(rng.uniform(0.06, 0.08)), float(rng.uniform(0.045, 0.06)), hz),
+    box = prop_body(ids, rng, "box", box_geom(float(rng.uniform(0.06, 0.08)), float(rng.uniform(0.045, 0.06)), hz),
                 (x, y, z + hz + GAP), axis_angle_quat((0, 0, 1), yaw))
     return [box] + flat_pile(ids, rng, x, y, z + 2 * hz + GAP, k - 1)
 
 
-def flat_single(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: int = 1) -> list[Body]:
+def flat_single(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, k: int = 1) -> list[Body]:
     """One flat item on the table."""
     return [flat_item(ids, rng, x, y, z, float(rng.uniform(-0.3, 0.3)))[0]]
 
@@ -79,7 +79,7 @@ def _same_look(first: Body, others: list[Body]) -> list[Body]:
     return [first] + [replace(b, color=first.color, name=f"{cname} {b.kind}") for b in others]
 
 
-def twins(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
+def twins(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
     """k boxes of the same size and colour side by side, touching."""
     hx, hy, hz = float(rng.uniform(0.03, 0.042)), float(rng.uniform(0.04, 0.06)), float(rng.uniform(0.03, 0.06))
     yaw = float(rng.uniform(-0.25, 0.25))
@@ -88,18 +88,18 @@ def twins(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: 
     out = []
     for i in range(k):
         off = (i - (k - 1) / 2) * (2 * hx + TOUCH_GAP)
-        out.append(_prop(ids, rng, "box", _box_geom(hx, hy, hz), (x + off * axis[0], y + off * axis[1], z + hz + GAP),
+        out.append(prop_body(ids, rng, "box", box_geom(hx, hy, hz), (x + off * axis[0], y + off * axis[1], z + hz + GAP),
                          quat))
     return _same_look(out[0], out[1:])
 
 
-def tight_stack(ids: _Ids, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
+def tight_stack(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
     """k identical boxes stacked edge to edge (no smaller box on top to tell them apart)."""
     hx, hy, hz = float(rng.uniform(0.045, 0.07)), float(rng.uniform(0.04, 0.06)), float(rng.uniform(0.02, 0.04))
     quat = axis_angle_quat((0, 0, 1), float(rng.uniform(-0.4, 0.4)))
     out = []
     for i in range(k):
-        out.append(_prop(ids, rng, "box", _box_geom(hx, hy, hz), (x, y, z + hz + GAP + i * (2 * hz + GAP)), quat))
+        out.append(prop_body(ids, rng, "box", box_geom(hx, hy, hz), (x, y, z + hz + GAP + i * (2 * hz + GAP)), quat))
     return _same_look(out[0], out[1:])
 
 
@@ -117,7 +117,7 @@ def _catalogue() -> tuple[list[str], list[list[int]], np.ndarray]:
     total = sum(w for _, w in base)
     for n, w in base:
         names.append(n)
-        sizes.append(_sizes(n))
+        sizes.append(arrangement_sizes(n))
         weights.append(BASE_SHARE * w / total)
     return names, sizes, np.asarray(weights)
 
@@ -130,7 +130,7 @@ def geometry_layout(rng: np.random.Generator, n_props: int | tuple[int, int] | N
     target = max(2, min(target, MAX_PER_SLOT * len(SLOT_X) * len(SLOT_Y)))
     table_h = float(rng.uniform(0.7, 0.76))
     bodies = room(rng, table_h, int(rng.integers(1, 3)), bool(rng.random() < 0.7))
-    ids = _Ids(rng)
+    ids = PropIds(rng)
     slots = [(sx, sy) for sy in SLOT_Y for sx in SLOT_X]
     order = rng.permutation(len(slots))
     names, sizes, weights = _catalogue()
@@ -149,7 +149,7 @@ def geometry_layout(rng: np.random.Generator, n_props: int | tuple[int, int] | N
         k = max(fits) if remaining - max(fits) >= capacity_after else int(rng.choice(fits))
         x = slots[s][0] + float(rng.uniform(-0.02, 0.02))
         y = slots[s][1] + float(rng.uniform(-0.015, 0.015))
-        made = _PLACE[name](ids, rng, x, y, table_h, k) if name in _PLACE else _arrange(name, ids, rng, x, y,
+        made = _PLACE[name](ids, rng, x, y, table_h, k) if name in _PLACE else arrange(name, ids, rng, x, y,
                                                                                         table_h, k)
         bodies += made
         remaining -= sum(1 for b in made if b.free)

@@ -88,10 +88,10 @@ def run_and_write(seq_path: Path, out: Path, config: "Config", targets: list | N
             raise ConfigError("--rerun records a whole run: leave out --until")
     if rerun is not None:
         from supportmap.datasets.atomic import check_output_file
-        from supportmap.viz import _rerun
+        from supportmap.viz import require_rerun
 
         check_output_file(rerun, inputs=[seq_path], option="--rerun")
-        _rerun()   # a missing rerun-sdk is said before any work
+        require_rerun()   # a missing rerun-sdk is said before any work
     existed = Path(out).exists()
     try:
         with interrupt_guard():
@@ -318,9 +318,9 @@ def add_commands(app: typer.Typer) -> None:
         """Show a result in 3D with rerun: map, cameras, objects, support arrows, the order, the support graph."""
         from supportmap.datasets.registry import load_sequence
         from supportmap.results import read_results
-        from supportmap.viz import _rerun, spawn_viewer, write_recording
+        from supportmap.viz import require_rerun, spawn_viewer, write_recording
 
-        _rerun()
+        require_rerun()
         res = read_results(result)
         if target is not None and target not in [int(o["target"]) for o in res.orders]:
             raise ConfigError(f"--target: the result has no order for {target} (orders for "

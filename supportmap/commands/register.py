@@ -52,10 +52,10 @@ def run_register(seq_path: Path, out: Path, backend: str | None = None, config: 
     check_output(out, RESULT, inputs=[seq_path])
     if rerun is not None:
         from supportmap.datasets.atomic import check_output_file
-        from supportmap.viz import _rerun
+        from supportmap.viz import require_rerun
 
         check_output_file(rerun, inputs=[seq_path], option="--rerun")
-        _rerun()   # a missing rerun-sdk is said before any work
+        require_rerun()   # a missing rerun-sdk is said before any work
     overrides = {"registration": {"backend": backend}} if backend else {}
     if gravity is not None or camera_pose is not None:
         overrides.setdefault("registration", {}).update(gravity_overrides(gravity, camera_pose))
@@ -63,26 +63,24 @@ def run_register(seq_path: Path, out: Path, backend: str | None = None, config: 
     seq = _load(seq_path, frames)
     runner = Runner.for_config(cfg, cache_dir_for(out), resume=resume, until="registration")
     run = register(seq, cfg, runner)
-    report, cloud = write_registration(out, run, cfg)
+    report, fused = write_registration(out, run, cfg)
     if rerun is not None:
-        write_register_recording(rerun, run.screened_views, run.registered.poses, cloud)
+        write_register_recording(rerun, run.screened_views, run.registered.poses, fused)
     return report
 
 
 def write_registration(out: Path, run, config) -> tuple[dict, object]:
     """The folder of a registration (``supportmap register``, ``supportmap run --until registration``), replaced
-    atomically: poses.txt, trajectory_tum.txt, map.ply, registration.json and config.yaml. Returns the report
-    written as registration.json and the map's point cloud.
+    atomically: poses.txt, trajectory_tum.txt, map.ply (TSDF mesh), map_points.ply, registration.json and
+    config.yaml. Returns the report written as registration.json and the map (registration/tsdf.py FusedMap).
 
     ``run`` is :func:`supportmap.pipeline.register`'s RegisteredViews.
     """
-    import open3d as o3d
-
     from supportmap.config import dump_config
     from supportmap.datasets.atomic import atomic_folder
     from supportmap.datasets.native import write_poses
-    from supportmap.registration.fusion import fuse_map
-    from supportmap.results import printable_data, write_trajectories
+    from supportmap.registration.tsdf import FusedMap, build_map
+    from supportmap.results import printable_data, write_fused_map, write_trajectories
     from supportmap.stages import map_settings
 
     poses = run.registered.poses
@@ -90,20 +88,19 @@ def write_registration(out: Path, run, config) -> tuple[dict, object]:
         write_poses(tmp / "poses.txt", dict(zip(run.screened_ids, poses)))
         write_trajectories(tmp, poses, run.screened_ids, [v.timestamp for v in run.screened_views],
                            redwood_log=config.output.redwood_log)
-        # the map as the pipeline builds it (output.map_stride pixels, empty when output.map is off): at every
-        # pixel, 12 views are 3.7 million points and the map cost more than the poses
-        cloud = (fuse_map(run.views, [v.pose for v in run.views], **map_settings(config)) if config.output.map
-                 else o3d.geometry.PointCloud())
-        o3d.io.write_point_cloud(str(tmp / "map.ply"), cloud)
+        # the map as the pipeline builds it (empty when output.map is off); no regions yet, so region 0
+        fused = (build_map(run.views, [v.pose for v in run.views], **map_settings(config)) if config.output.map
+                 else FusedMap.empty())
+        write_fused_map(tmp, fused)
         report = dict(run.registered.report)
         report["views"] = [v.name for v in run.screened_views]
         (tmp / "registration.json").write_text(json.dumps(printable_data(report), indent=1) + "\n")
         dump_config(config, tmp / "config.yaml")
-    return report, cloud
+    return report, fused
 
 
-def write_register_recording(path: Path, views: list, poses: list, cloud) -> Path:
-    """A rerun recording of a registration: the map and every registered camera with its images."""
+def write_register_recording(path: Path, views: list, poses: list, fused) -> Path:
+    """A rerun recording of a registration: the map's points and every registered camera with its images."""
     import numpy as np
 
     from supportmap.results import Results
@@ -111,8 +108,7 @@ def write_register_recording(path: Path, views: list, poses: list, cloud) -> Pat
 
     res = Results(view_names=[v.name or f"{i:06d}" for i, v in enumerate(views)], poses=list(poses), regions=[],
                   region_ids=[], table=np.zeros((len(views), 0), np.int64), support={}, orders=[],
-                  map_points=np.asarray(cloud.points, np.float32),
-                  map_colors=np.clip(np.asarray(cloud.colors) * 255.0, 0, 255).astype(np.uint8))
+                  map_points=fused.points, map_colors=fused.point_colors)
     return write_recording(path, res, list(views))
 
 

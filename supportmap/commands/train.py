@@ -6,9 +6,6 @@ from pathlib import Path
 
 import typer
 
-# the training functions' former home: importers of supportmap.commands.train keep working
-from supportmap.inference.training import find_scenes, segmented_samples, train_models  # noqa: F401
-
 
 def add_commands(app: typer.Typer) -> None:
     @app.command()
@@ -22,6 +19,7 @@ def add_commands(app: typer.Typer) -> None:
     ) -> None:
         """Train the structure-class and support classifiers on generated scenes."""
         from supportmap.datasets.atomic import MODELS, check_output
+        from supportmap.inference.training import train_models
 
         check_output(out, MODELS, inputs=[data])
         for name, path in train_models(data, out, seed, segmentation=merge, segmented=segmented).items():
