@@ -1,0 +1,403 @@
+"""Segmentation across views: per-view regions made consistent with every registered view's geometry.
+
+A boundary seen in any view is a boundary, and a surface every view sees as one is one surface. Each
+view's local regions (``inference.segmentation.segment_view``) are lifted to world points on a pixel
+grid and projected into the nearest other views (visible where the projected depth meets that view's
+depth). Two steps, geometric evidence only (depth steps and concave creases, never colour):
+
+1. merge: two adjacent regions of a view whose shared boundary is neither a depth step nor a concave
+   crease there are merged when another view that sees both sees them as one region or across a
+   boundary that is again smooth or convex, and no view sees a step or crease between them (the
+   colour cuts of a printed box);
+2. cut: a region whose points fall, in another view, on two regions that view separates by a step or
+   a concave crease along their shared boundary is cut into those parts (two touching boxes flush in
+   one view, apart in another); pixels not seen by that view go to the nearest part.
+
+Local ids are renumbered 1..n per view (0 stays "none"); the region table then starts from regions that
+agree across views. Costs a few tens of milliseconds per view (grid stride 2, ``neighbours`` views).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from supportmap.datasets.errors import DataFormatError
+from supportmap.datasets.types import View
+
+
+@dataclass(frozen=True)
+class CrossViewSettings:
+    """Thresholds of ``consistent_segments`` (defaults chosen on the tune seeds, docs/cross_view.md)."""
+
+    stride: int = 2                 # pixel grid of the lifted points (full resolution / stride^2 points)
+    neighbours: int = 4             # other views a view is compared with (nearest camera centres)
+    depth_tol_m: float = 0.012      # a projected point is seen by a view when within this of its depth ...
+    depth_tol_rel: float = 0.02     # ... plus this share of the depth (sensor noise grows with depth)
+    jump_m: float = 0.006           # depth step between neighbouring pixels that is a boundary ...
+    jump_rel: float = 0.012         # ... plus this share of the depth squared (per metre)
+    crease_deg: float = 30.0        # normals turning by more than this, inwards, are a concave crease
+    hole_px: int = 3                # holes up to twice this wide are bridged by the step test
+    crease_px: int = 3              # pixel offset of the normals and of the crease test
+    min_samples: int = 30           # grid points of a region a view must see to vote or to cut
+    cut_share: float = 0.2          # each part of a cut holds at least this share of the region's seen points
+    min_pairs: int = 12             # boundary pixel pairs two regions need to count as adjacent
+    apart_share: float = 0.5        # boundary pairs on a step/crease from which two regions are apart
+    smooth_share: float = 0.2       # boundary pairs on a step/crease up to which a boundary is smooth
+    max_merge_share: float = 0.12   # regions over this share of a view's valid pixels (table, walls) never merge
+
+    @classmethod
+    def of(cls, settings: "CrossViewSettings | dict | None") -> "CrossViewSettings":
+        """Settings from ``None`` (defaults), a dict of field values or the dataclass itself."""
+        if settings is None:
+            return cls()
+        if isinstance(settings, cls):
+            return settings
+        unknown = set(settings) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"cross-view settings: unknown key(s) {sorted(unknown)}")
+        return cls(**settings)
+
+
+# ---------------------------------------------------------------- one view's geometry
+
+@dataclass
+class _ViewGeometry:
+    """What one view contributes: camera points, geometric edges, grid samples in the world frame."""
+
+    depth: np.ndarray       # HxW float32, 0 = none
+    edges: np.ndarray       # HxW bool: depth step or concave crease (dilated by one pixel)
+    pieces: np.ndarray      # HxW int32: connected parts of the valid pixels between edges (0 = edge or none)
+    grid: tuple             # (rows, cols) of the valid grid samples
+    world: np.ndarray       # Mx3 world points of the grid samples
+    pose: np.ndarray        # 4x4 camera-to-world
+    k: tuple                # fx, fy, cx, cy
+
+
+def _camera_points(view: View) -> np.ndarray:
+    """HxWx3 camera-frame points (z = depth; 0 where no reading)."""
+    h, w = view.shape
+    k = view.intrinsics
+    z = view.depth.astype(np.float64)
+    u = (np.arange(w) - k.cx) / k.fx
+    v = (np.arange(h) - k.cy) / k.fy
+    return np.stack([z * u[None, :], z * v[:, None], z], axis=-1)
+
+
+def geometric_edges(view: View, s: CrossViewSettings) -> np.ndarray:
+    """Pixels on a depth step or a concave crease of ``view`` (bool HxW), dilated by one pixel.
+
+    Convex creases (a box's edges) are not boundaries: one object's faces meet convexly, two touching
+    objects meet in a step or a concave crease (Stein et al., LCCP).
+    """
+    z = view.depth.astype(np.float64)
+    ok = z > 0
+    edges = np.zeros(z.shape, bool)
+    # Kinect-like sensors leave a few pixels without reading behind an occluding contour (the projector's
+    # shadow): small holes take the farther side's depth, so that the step across them is seen
+    filled = z.copy()
+    for axis in (0, 1):
+        filled = np.where(filled > 0, filled, ndimage.maximum_filter1d(filled, size=2 * s.hole_px + 1, axis=axis))
+    depth, z, ok = z, filled, filled > 0
+    thr = s.jump_m + s.jump_rel * z * z
+    w = 2   # over two pixels: a rendered or sensed occluding contour often spreads over two
+    for axis in (0, 1):
+        n = z.shape[axis]
+        sl = lambda i, j: tuple(slice(i, j) if ax == axis else slice(None) for ax in range(2))  # noqa: E731
+        d = np.abs(z[sl(w, n)] - z[sl(0, n - w)])
+        d[~(ok[sl(w, n)] & ok[sl(0, n - w)])] = 0.0
+        # a step stands out of the differences beside it: a face seen at a grazing angle does not
+        near = np.zeros_like(d)
+        near[sl(w, n - w)] = np.maximum(near[sl(w, n - w)], d[sl(0, n - 2 * w)])
+        near[sl(0, n - 2 * w)] = np.maximum(near[sl(0, n - 2 * w)], d[sl(w, n - w)])
+        step = (d > np.maximum(thr[sl(w, n)], thr[sl(0, n - w)])) & (d > 2.0 * near)
+        for shift in range(w + 1):
+            edges[sl(shift, n - w + shift)] |= step
+    # creases at half resolution (2x2 block means): normals from single pixels are quantisation noise
+    f = 2
+    h2, w2 = z.shape[0] // f, z.shape[1] // f
+    blocks = depth[:h2 * f, :w2 * f].reshape(h2, f, w2, f)
+    cnt = (blocks > 0).sum(axis=(1, 3))
+    z2 = np.divide(blocks.sum(axis=(1, 3)), cnt, out=np.zeros((h2, w2)), where=cnt == f * f)
+    k = view.intrinsics
+    u = ((np.arange(w2) * f + (f - 1) / 2.0) - k.cx) / k.fx
+    v = ((np.arange(h2) * f + (f - 1) / 2.0) - k.cy) / k.fy
+    p = np.stack([z2 * u[None, :], z2 * v[:, None], z2], axis=-1)
+    ok2 = z2 > 0
+    o = s.crease_px
+    n = np.zeros_like(p)
+    dx = p[o:-o, 2 * o:] - p[o:-o, :-2 * o]
+    dy = p[2 * o:, o:-o] - p[:-2 * o, o:-o]
+    n[o:-o, o:-o] = np.cross(dx, dy)
+    okn = np.zeros_like(ok2)
+    okn[o:-o, o:-o] = ok2[o:-o, 2 * o:] & ok2[o:-o, :-2 * o] & ok2[2 * o:, o:-o] & ok2[:-2 * o, o:-o] & ok2[o:-o, o:-o]
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+    n *= np.where(np.sum(n * p, axis=-1, keepdims=True) > 0, -1.0, 1.0)   # facing the camera
+    turn = 2.0 * np.sin(np.radians(s.crease_deg) / 2.0)
+    crease = np.zeros_like(ok2)
+    for axis in (0, 1):
+        a = [slice(None)] * 2
+        b = [slice(None)] * 2
+        a[axis], b[axis] = slice(0, -o), slice(o, None)
+        a, b = tuple(a), tuple(b)
+        dn = n[a] - n[b]
+        dp = p[a] - p[b]
+        ldn, ldp = np.linalg.norm(dn, axis=-1), np.linalg.norm(dp, axis=-1)
+        # concave: the normals turn towards each other along the displacement (LCCP's sign test), by more
+        # than crease_deg, and mostly along it (noise turns them in any direction)
+        concave = okn[a] & okn[b] & (ldn > turn) & (np.sum(dn * dp, axis=-1) < -0.5 * ldn * ldp)
+        for shift in range(o + 1):   # the pixels between the test's two ends, where the crease is
+            c = [slice(None)] * 2
+            c[axis] = slice(shift, ok2.shape[axis] - o + shift)
+            crease[tuple(c)] |= concave
+    full = np.zeros(z.shape, bool)
+    full[:h2 * f, :w2 * f] = np.repeat(np.repeat(crease, f, axis=0), f, axis=1)
+    edges |= full
+    return ndimage.binary_dilation(edges, iterations=1)
+
+
+def _geometry(view: View, s: CrossViewSettings) -> _ViewGeometry:
+    k = view.intrinsics
+    rows, cols = np.nonzero(view.valid[::s.stride, ::s.stride])
+    rows, cols = rows * s.stride, cols * s.stride
+    z = view.depth[rows, cols].astype(np.float64)
+    cam = np.stack([(cols - k.cx) * z / k.fx, (rows - k.cy) * z / k.fy, z], axis=1)
+    world = cam @ view.pose[:3, :3].T + view.pose[:3, 3]
+    edges = geometric_edges(view, s)
+    pieces, _ = ndimage.label(view.valid & ~edges)
+    return _ViewGeometry(view.depth, edges, pieces.astype(np.int32), (rows, cols), world,
+                         np.asarray(view.pose, float), (k.fx, k.fy, k.cx, k.cy))
+
+
+def _seen_pixels(src: _ViewGeometry, dst: _ViewGeometry, s: CrossViewSettings) -> np.ndarray:
+    """For every grid sample of ``src``: the flat pixel index where ``dst`` sees that point, else -1.
+
+    Seen: in front of ``dst``'s camera, inside its image, and within the depth tolerance of its reading
+    there (farther: hidden behind something; nearer: ``dst`` looks past it).
+    """
+    r, t = dst.pose[:3, :3], dst.pose[:3, 3]
+    cam = (src.world - t) @ r
+    fx, fy, cx, cy = dst.k
+    z = cam[:, 2]
+    out = np.full(len(z), -1, np.int64)
+    front = np.nonzero(z > 1e-6)[0]
+    u = np.round(cam[front, 0] * fx / z[front] + cx).astype(np.int64)
+    v = np.round(cam[front, 1] * fy / z[front] + cy).astype(np.int64)
+    h, w = dst.depth.shape
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    idx, u, v = front[inside], u[inside], v[inside]
+    d = dst.depth[v, u].astype(np.float64)
+    seen = (d > 0) & (np.abs(d - z[idx]) < s.depth_tol_m + s.depth_tol_rel * z[idx])
+    out[idx[seen]] = v[seen] * w + u[seen]
+    return out
+
+
+def _lookup(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """``image`` at flat ``pixels`` (-1 where a pixel is -1)."""
+    out = np.full(len(pixels), -1, np.int64)
+    ok = pixels >= 0
+    out[ok] = image.ravel()[pixels[ok]]
+    return out
+
+
+def boundary_stats(labels: np.ndarray, edges: np.ndarray) -> dict[tuple[int, int], tuple[int, int]]:
+    """(a, b) with a < b -> (boundary pixel pairs, those on a step or crease), over 1- and 2-pixel neighbours."""
+    keys, geo = [], []
+    m = int(labels.max()) + 1
+    for axis in (0, 1):
+        for off in (1, 2):   # 2 too: region boundaries often leave a pixel unlabelled between them
+            a = [slice(None)] * 2
+            b = [slice(None)] * 2
+            a[axis], b[axis] = slice(0, -off), slice(off, None)
+            la, lb = labels[tuple(a)], labels[tuple(b)]
+            sel = (la != lb) & (la > 0) & (lb > 0)
+            lo, hi = np.minimum(la[sel], lb[sel]), np.maximum(la[sel], lb[sel])
+            keys.append(lo.astype(np.int64) * m + hi)
+            geo.append(edges[tuple(a)][sel] | edges[tuple(b)][sel])
+    keys, geo = np.concatenate(keys), np.concatenate(geo)
+    uniq, inv = np.unique(keys, return_inverse=True)
+    total = np.bincount(inv)
+    on_edge = np.bincount(inv, weights=geo.astype(float))
+    return {(int(k // m), int(k % m)): (int(t), int(e)) for k, t, e in zip(uniq, total, on_edge)}
+
+
+def _relation(stats: dict, a: int, b: int, s: CrossViewSettings) -> str:
+    """'apart', 'smooth' or 'unknown' for regions ``a`` and ``b`` of one view, from their shared boundary."""
+    if a == b:
+        return "smooth"
+    total, on_edge = stats.get((min(a, b), max(a, b)), (0, 0))
+    if total < s.min_pairs:
+        return "unknown"
+    share = on_edge / total
+    return "apart" if share >= s.apart_share else "smooth" if share <= s.smooth_share else "unknown"
+
+
+# ---------------------------------------------------------------- the two steps
+
+def _merge_view(lab: np.ndarray, grid: tuple, stats: dict, others: list[tuple[np.ndarray, np.ndarray, dict]],
+                s: CrossViewSettings) -> np.ndarray:
+    """One view's labels with smooth-bounded regions merged where the other views see one surface.
+
+    ``others``: per neighbouring view, the geometric piece and the region it sees each grid sample on
+    (0 = on an edge or unlabelled, -1 = not seen) and its boundary statistics. A pair merges when its
+    boundary here is smooth, at least one other view sees both on one piece and on one region or two
+    regions with a smooth boundary, and no view sees them on two pieces or across a step or crease.
+    """
+    valid = max(int(np.count_nonzero(lab)), 1)
+    sizes = np.bincount(lab.ravel())
+    region_of = lab[grid]
+    parent = np.arange(len(sizes))
+
+    def find(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    dominant = [(_dominant(region_of, pieces, s), _dominant(region_of, labels, s), st)
+                for pieces, labels, st in others]
+    for p, q in sorted(stats):
+        if _relation(stats, p, q, s) != "smooth" or max(sizes[p], sizes[q]) > s.max_merge_share * valid:
+            continue
+        one = apart = 0
+        for pieces, labels, st in dominant:
+            if not (pieces.get(p) and pieces.get(q) and labels.get(p) and labels.get(q)):
+                continue
+            rel = _relation(st, labels[p], labels[q], s)
+            if pieces[p] != pieces[q] or rel == "apart":
+                apart += 1
+            elif rel == "smooth":
+                one += 1
+        if one and not apart:
+            parent[find(p)] = find(q)
+    roots = np.array([find(x) for x in range(len(sizes))])
+    roots[0] = 0
+    return roots[lab]
+
+
+def _dominant(region_of: np.ndarray, seen: np.ndarray, s: CrossViewSettings) -> dict[int, int]:
+    """Region -> the id (piece or region) another view sees most of its samples on; too few seen: left out."""
+    ok = (region_of > 0) & (seen > 0)
+    if not ok.any():
+        return {}
+    m = int(seen.max()) + 1
+    keys, counts = np.unique(region_of[ok].astype(np.int64) * m + seen[ok], return_counts=True)
+    regions, pieces = keys // m, keys % m
+    totals = np.bincount(regions, weights=counts)
+    out: dict[int, int] = {}
+    best: dict[int, int] = {}
+    for r, pc, c in zip(regions.tolist(), pieces.tolist(), counts.tolist()):
+        if c > best.get(r, 0):
+            best[r], out[r] = c, pc
+    return {r: pc for r, pc in out.items() if totals[r] >= s.min_samples}
+
+
+def _cut_view(lab: np.ndarray, grid: tuple, seen: list[np.ndarray], s: CrossViewSettings) -> np.ndarray:
+    """One view's labels with each region cut where another view sees its points on separate pieces."""
+    lab = lab.copy()
+    rows, cols = grid
+    largest = s.max_merge_share * max(int(np.count_nonzero(lab)), 1)
+    for sn in seen:
+        region_of = lab[rows, cols]
+        sizes = np.bincount(lab.ravel())
+        for r in np.unique(region_of[region_of > 0]):
+            if sizes[r] > largest:   # support surfaces and walls: other objects' shadows cut them in pieces
+                continue
+            mine = np.nonzero((region_of == r) & (sn > 0))[0]
+            if len(mine) < s.min_samples:
+                continue
+            vals, counts = np.unique(sn[mine], return_counts=True)
+            big = vals[counts >= max(s.min_samples, s.cut_share * len(mine))]
+            if len(big) < 2:
+                continue
+            keep = mine[np.isin(sn[mine], big)]
+            lab = _split_region(lab, int(r), rows[keep], cols[keep], sn[keep], int(lab.max()) + 1)
+    return lab
+
+
+def _split_region(lab: np.ndarray, region: int, rows: np.ndarray, cols: np.ndarray, part: np.ndarray,
+                  next_id: int) -> np.ndarray:
+    """``region``'s pixels relabelled by the part of their nearest seed (seeds: pixels with a known part)."""
+    mask = lab == region
+    rr, cc = np.nonzero(mask)
+    r0, r1, c0, c1 = rr.min(), rr.max() + 1, cc.min(), cc.max() + 1
+    seeds = np.zeros((r1 - r0, c1 - c0), np.int64)
+    ids = {int(p): (region if i == 0 else next_id + i - 1) for i, p in enumerate(np.unique(part))}
+    seeds[rows - r0, cols - c0] = [ids[int(p)] for p in part]
+    _, (ir, ic) = ndimage.distance_transform_edt(seeds == 0, return_indices=True)
+    near = seeds[ir, ic]
+    box = lab[r0:r1, c0:c1]
+    inside = mask[r0:r1, c0:c1]
+    box[inside] = near[inside]
+    return lab
+
+
+# ---------------------------------------------------------------- entry point
+
+def _check(views: list[View], labels: list[np.ndarray]) -> None:
+    if len(views) != len(labels):
+        raise DataFormatError("cross-view segmentation", f"{len(views)} views but {len(labels)} label images")
+    for i, (v, lab) in enumerate(zip(views, labels)):
+        name = v.name or f"view {i}"
+        if v.pose is None:
+            raise DataFormatError(name, "cross-view segmentation needs registered views (pose is None)")
+        if np.shape(lab) != v.shape:
+            raise DataFormatError(name, f"label image is {np.shape(lab)}, the depth image {v.shape}")
+        if not np.issubdtype(np.asarray(lab).dtype, np.integer):
+            raise DataFormatError(name, f"label image must be integer, not {np.asarray(lab).dtype}")
+
+
+def _renumber(lab: np.ndarray) -> np.ndarray:
+    """Ids 1..n in raster order of first pixel (as segment_view numbers them); 0 stays 0."""
+    flat = lab.ravel()
+    ids, first = np.unique(flat, return_index=True)
+    order = ids[np.argsort(first)]
+    order = order[order != 0]
+    lut = np.zeros(int(flat.max()) + 1, np.int32)
+    lut[order] = np.arange(1, len(order) + 1, dtype=np.int32)
+    return lut[lab]
+
+
+def nearest_views(views: list[View], k: int) -> list[list[int]]:
+    """For each view, the ``k`` other views with the nearest camera centres (ties by index)."""
+    centres = np.array([v.pose[:3, 3] for v in views])
+    d = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return [[int(j) for j in np.argsort(row, kind="stable")[:k] if np.isfinite(row[j])] for row in d]
+
+
+def consistent_segments(views: list[View], labels: list[np.ndarray],
+                        settings: CrossViewSettings | dict | None = None) -> list[np.ndarray]:
+    """Per-view label images (int32, 0 = none) made consistent across registered ``views``.
+
+    ``views`` carry camera-to-world poses (+z up) and depth in metres; ``labels`` are their local
+    regions (``segment_view``). Regions are merged where other views see one smooth surface and cut
+    where another view sees a step or concave crease between their parts (module docstring).
+    """
+    _check(views, labels)
+    s = CrossViewSettings.of(settings)
+    labels = [np.asarray(lab, np.int32) for lab in labels]
+    if len(views) < 2:
+        return [lab.copy() for lab in labels]
+    merged, cut = _merge_and_cut(views, labels, s)
+    return [_renumber(lab) for lab in cut]
+
+
+def _merge_and_cut(views: list[View], labels: list[np.ndarray],
+                   s: CrossViewSettings) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Every view's labels after the merge step, and after the cut step that follows it."""
+    geo = [_geometry(v, s) for v in views]
+    nbrs = nearest_views(views, s.neighbours)
+    # where each view's grid samples are seen by its neighbours: the regions' changes do not move them
+    pixels = [[_seen_pixels(geo[a], geo[b], s) for b in nbrs[a]] for a in range(len(views))]
+    pieces = [[_lookup(geo[b].pieces, px) for b, px in zip(nbrs[a], pixels[a])] for a in range(len(views))]
+    stats = [boundary_stats(lab, g.edges) for lab, g in zip(labels, geo)]
+    merged = [_merge_view(labels[a], geo[a].grid, stats[a],
+                          [(pc, _lookup(labels[b], px), stats[b]) for b, px, pc in zip(nbrs[a], pixels[a], pieces[a])], s)
+              for a in range(len(views))]
+    cut = [_cut_view(lab, g.grid, pc, s) for lab, g, pc in zip(merged, geo, pieces)]
+    return merged, cut
