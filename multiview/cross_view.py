@@ -33,7 +33,8 @@ from supportmap.datasets.types import View
 class CrossViewSettings:
     """Thresholds of ``consistent_segments`` (defaults chosen on the tune seeds, docs/cross_view.md)."""
 
-    stride: int = 2                 # pixel grid of the lifted points (full resolution / stride^2 points)
+    factor: int = 2                 # the geometry is worked out on blocks of factor x factor pixels
+    sample_stride: int = 2          # every this many coarse pixels a point is lifted and projected
     neighbours: int = 4             # other views a view is compared with (nearest camera centres)
     depth_tol_m: float = 0.012      # a projected point is seen by a view when within this of its depth ...
     depth_tol_rel: float = 0.02     # ... plus this share of the depth (sensor noise grows with depth)
@@ -42,11 +43,11 @@ class CrossViewSettings:
     crease_deg: float = 30.0        # normals turning by more than this, inwards, are a concave crease
     hole_px: int = 3                # holes up to twice this wide are bridged by the step test
     crease_px: int = 3              # pixel offset of the normals and of the crease test
-    min_samples: int = 30           # grid points of a region a view must see to vote or to cut
+    min_samples: int = 8            # lifted points of a region a view must see to vote or to cut
     cut_share: float = 0.2          # each part of a cut holds at least this share of the region's seen points
-    min_pairs: int = 12             # boundary pixel pairs two regions need to count as adjacent
+    min_pairs: int = 6              # coarse boundary pixel pairs two regions need to count as adjacent
     apart_share: float = 0.5        # boundary pairs on a step/crease from which two regions are apart
-    smooth_share: float = 0.2       # boundary pairs on a step/crease up to which a boundary is smooth
+    smooth_share: float = 0.35      # boundary pairs on a step/crease up to which a boundary is smooth
     max_merge_share: float = 0.12   # regions over this share of a view's valid pixels (table, walls) never merge
 
     @classmethod
@@ -66,115 +67,125 @@ class CrossViewSettings:
 
 @dataclass
 class _ViewGeometry:
-    """What one view contributes: camera points, geometric edges, grid samples in the world frame."""
+    """What one view contributes, at ``factor`` times coarser than the image (``_half`` images).
 
-    depth: np.ndarray       # HxW float32, 0 = none
-    edges: np.ndarray       # HxW bool: depth step or concave crease (dilated by one pixel)
-    pieces: np.ndarray      # HxW int32: connected parts of the valid pixels between edges (0 = edge or none)
-    grid: tuple             # (rows, cols) of the valid grid samples
-    world: np.ndarray       # Mx3 world points of the grid samples
+    The coarse grid keeps the step and crease tests and the projections in budget; cuts are drawn at
+    full resolution from the coarse seeds (``_split_region``).
+    """
+
+    factor: int
+    depth: np.ndarray       # hxw coarse depth (mean of the readings in each block), 0 = none
+    edges: np.ndarray       # hxw bool: depth step or concave crease (dilated by one pixel)
+    pieces: np.ndarray      # hxw int32: connected parts of the readings between edges (0 = edge or none)
+    grid: tuple             # (rows, cols) of the lifted samples, coarse pixels
+    world: np.ndarray       # Mx3 world points of the samples
     pose: np.ndarray        # 4x4 camera-to-world
-    k: tuple                # fx, fy, cx, cy
+    k: tuple                # fx, fy, cx, cy of the coarse image
 
 
-def _camera_points(view: View) -> np.ndarray:
-    """HxWx3 camera-frame points (z = depth; 0 where no reading)."""
-    h, w = view.shape
-    k = view.intrinsics
-    z = view.depth.astype(np.float64)
-    u = (np.arange(w) - k.cx) / k.fx
-    v = (np.arange(h) - k.cy) / k.fy
-    return np.stack([z * u[None, :], z * v[:, None], z], axis=-1)
+def coarse_depth(depth: np.ndarray, factor: int) -> np.ndarray:
+    """Mean of the readings in each ``factor`` x ``factor`` block (0 where the block has none)."""
+    h, w = depth.shape[0] // factor, depth.shape[1] // factor
+    blocks = depth[:h * factor, :w * factor].reshape(h, factor, w, factor).astype(np.float32)
+    cnt = (blocks > 0).sum(axis=(1, 3))
+    return np.divide(blocks.sum(axis=(1, 3)), cnt, out=np.zeros((h, w), np.float32), where=cnt > 0)
 
 
-def geometric_edges(view: View, s: CrossViewSettings) -> np.ndarray:
-    """Pixels on a depth step or a concave crease of ``view`` (bool HxW), dilated by one pixel.
+def coarse_labels(labels: np.ndarray, factor: int) -> np.ndarray:
+    """The label of each block's first pixel (the coarse grid's pixel (r, c) is pixel (r, c) * factor)."""
+    h, w = labels.shape[0] // factor, labels.shape[1] // factor
+    return np.ascontiguousarray(labels[:h * factor:factor, :w * factor:factor])
+
+
+def _shifted(axis: int, start: int, stop: int) -> tuple:
+    return tuple(slice(start, stop) if ax == axis else slice(None) for ax in range(2))
+
+
+def geometric_edges(z: np.ndarray, k: tuple, s: CrossViewSettings) -> np.ndarray:
+    """Pixels of depth image ``z`` (intrinsics ``k`` = fx, fy, cx, cy) on a depth step or a concave crease.
 
     Convex creases (a box's edges) are not boundaries: one object's faces meet convexly, two touching
-    objects meet in a step or a concave crease (Stein et al., LCCP).
+    objects meet in a step or a concave crease (the convexity test of Stein et al., LCCP). Dilated by
+    one pixel, so that a region boundary a pixel off the edge still meets it.
     """
-    z = view.depth.astype(np.float64)
-    ok = z > 0
+    z = z.astype(np.float32)
     edges = np.zeros(z.shape, bool)
     # Kinect-like sensors leave a few pixels without reading behind an occluding contour (the projector's
     # shadow): small holes take the farther side's depth, so that the step across them is seen
-    filled = z.copy()
+    filled = z
     for axis in (0, 1):
-        filled = np.where(filled > 0, filled, ndimage.maximum_filter1d(filled, size=2 * s.hole_px + 1, axis=axis))
-    depth, z, ok = z, filled, filled > 0
-    thr = s.jump_m + s.jump_rel * z * z
-    w = 2   # over two pixels: a rendered or sensed occluding contour often spreads over two
+        filled = np.where(filled > 0, filled,
+                          ndimage.maximum_filter1d(filled, size=2 * s.hole_px + 1, axis=axis))
+    ok = filled > 0
+    thr = s.jump_m + s.jump_rel * filled * filled
+    w = 2   # over two pixels: a sensed or rendered occluding contour often spreads over two
     for axis in (0, 1):
         n = z.shape[axis]
-        sl = lambda i, j: tuple(slice(i, j) if ax == axis else slice(None) for ax in range(2))  # noqa: E731
-        d = np.abs(z[sl(w, n)] - z[sl(0, n - w)])
-        d[~(ok[sl(w, n)] & ok[sl(0, n - w)])] = 0.0
+        a, b = _shifted(axis, w, n), _shifted(axis, 0, n - w)
+        d = np.abs(filled[a] - filled[b])
+        d[~(ok[a] & ok[b])] = 0.0
         # a step stands out of the differences beside it: a face seen at a grazing angle does not
         near = np.zeros_like(d)
-        near[sl(w, n - w)] = np.maximum(near[sl(w, n - w)], d[sl(0, n - 2 * w)])
-        near[sl(0, n - 2 * w)] = np.maximum(near[sl(0, n - 2 * w)], d[sl(w, n - w)])
-        step = (d > np.maximum(thr[sl(w, n)], thr[sl(0, n - w)])) & (d > 2.0 * near)
+        near[_shifted(axis, w, n - w)] = d[_shifted(axis, 0, n - 2 * w)]
+        near[_shifted(axis, 0, n - 2 * w)] = np.maximum(near[_shifted(axis, 0, n - 2 * w)], d[_shifted(axis, w, n - w)])
+        step = (d > np.maximum(thr[a], thr[b])) & (d > 2.0 * near)
         for shift in range(w + 1):
-            edges[sl(shift, n - w + shift)] |= step
-    # creases at half resolution (2x2 block means): normals from single pixels are quantisation noise
-    f = 2
-    h2, w2 = z.shape[0] // f, z.shape[1] // f
-    blocks = depth[:h2 * f, :w2 * f].reshape(h2, f, w2, f)
-    cnt = (blocks > 0).sum(axis=(1, 3))
-    z2 = np.divide(blocks.sum(axis=(1, 3)), cnt, out=np.zeros((h2, w2)), where=cnt == f * f)
-    k = view.intrinsics
-    u = ((np.arange(w2) * f + (f - 1) / 2.0) - k.cx) / k.fx
-    v = ((np.arange(h2) * f + (f - 1) / 2.0) - k.cy) / k.fy
-    p = np.stack([z2 * u[None, :], z2 * v[:, None], z2], axis=-1)
-    ok2 = z2 > 0
-    o = s.crease_px
-    n = np.zeros_like(p)
-    dx = p[o:-o, 2 * o:] - p[o:-o, :-2 * o]
-    dy = p[2 * o:, o:-o] - p[:-2 * o, o:-o]
-    n[o:-o, o:-o] = np.cross(dx, dy)
-    okn = np.zeros_like(ok2)
-    okn[o:-o, o:-o] = ok2[o:-o, 2 * o:] & ok2[o:-o, :-2 * o] & ok2[2 * o:, o:-o] & ok2[:-2 * o, o:-o] & ok2[o:-o, o:-o]
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
-    n *= np.where(np.sum(n * p, axis=-1, keepdims=True) > 0, -1.0, 1.0)   # facing the camera
-    turn = 2.0 * np.sin(np.radians(s.crease_deg) / 2.0)
-    crease = np.zeros_like(ok2)
-    for axis in (0, 1):
-        a = [slice(None)] * 2
-        b = [slice(None)] * 2
-        a[axis], b[axis] = slice(0, -o), slice(o, None)
-        a, b = tuple(a), tuple(b)
-        dn = n[a] - n[b]
-        dp = p[a] - p[b]
-        ldn, ldp = np.linalg.norm(dn, axis=-1), np.linalg.norm(dp, axis=-1)
-        # concave: the normals turn towards each other along the displacement (LCCP's sign test), by more
-        # than crease_deg, and mostly along it (noise turns them in any direction)
-        concave = okn[a] & okn[b] & (ldn > turn) & (np.sum(dn * dp, axis=-1) < -0.5 * ldn * ldp)
-        for shift in range(o + 1):   # the pixels between the test's two ends, where the crease is
-            c = [slice(None)] * 2
-            c[axis] = slice(shift, ok2.shape[axis] - o + shift)
-            crease[tuple(c)] |= concave
-    full = np.zeros(z.shape, bool)
-    full[:h2 * f, :w2 * f] = np.repeat(np.repeat(crease, f, axis=0), f, axis=1)
-    edges |= full
+            edges[_shifted(axis, shift, n - w + shift)] |= step
+    edges |= _concave_creases(z, k, s)
     return ndimage.binary_dilation(edges, iterations=1)
 
 
+def _concave_creases(z: np.ndarray, k: tuple, s: CrossViewSettings) -> np.ndarray:
+    """Pixels between two points ``crease_px`` apart whose normals turn inwards by over ``crease_deg``."""
+    fx, fy, cx, cy = k
+    h, w = z.shape
+    u = (np.arange(w, dtype=np.float32) - cx) / fx
+    v = (np.arange(h, dtype=np.float32) - cy) / fy
+    p = np.stack([z * u[None, :], z * v[:, None], z], axis=-1)
+    ok = z > 0
+    o = s.crease_px
+    n = np.zeros_like(p)
+    n[o:-o, o:-o] = np.cross(p[o:-o, 2 * o:] - p[o:-o, :-2 * o], p[2 * o:, o:-o] - p[:-2 * o, o:-o])
+    okn = np.zeros_like(ok)
+    okn[o:-o, o:-o] = ok[o:-o, 2 * o:] & ok[o:-o, :-2 * o] & ok[2 * o:, o:-o] & ok[:-2 * o, o:-o] & ok[o:-o, o:-o]
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+    n *= np.where(np.sum(n * p, axis=-1, keepdims=True) > 0, -1.0, 1.0).astype(np.float32)   # facing the camera
+    turn = 2.0 * np.sin(np.radians(s.crease_deg) / 2.0)
+    crease = np.zeros_like(ok)
+    for axis in (0, 1):
+        size = z.shape[axis]
+        a, b = _shifted(axis, 0, size - o), _shifted(axis, o, size)
+        dn, dp = n[a] - n[b], p[a] - p[b]
+        ldn, ldp = np.linalg.norm(dn, axis=-1), np.linalg.norm(dp, axis=-1)
+        # concave: the normals turn towards each other along the displacement (LCCP's sign test), by more
+        # than crease_deg, and mostly along it (noise turns them any way)
+        concave = okn[a] & okn[b] & (ldn > turn) & (np.sum(dn * dp, axis=-1) < -0.5 * ldn * ldp)
+        for shift in range(o + 1):   # the pixels between the test's two ends, where the crease is
+            crease[_shifted(axis, shift, size - o + shift)] |= concave
+    return crease
+
+
 def _geometry(view: View, s: CrossViewSettings) -> _ViewGeometry:
+    f = s.factor
     k = view.intrinsics
-    rows, cols = np.nonzero(view.valid[::s.stride, ::s.stride])
-    rows, cols = rows * s.stride, cols * s.stride
-    z = view.depth[rows, cols].astype(np.float64)
-    cam = np.stack([(cols - k.cx) * z / k.fx, (rows - k.cy) * z / k.fy, z], axis=1)
-    world = cam @ view.pose[:3, :3].T + view.pose[:3, 3]
-    edges = geometric_edges(view, s)
-    pieces, _ = ndimage.label(view.valid & ~edges)
-    return _ViewGeometry(view.depth, edges, pieces.astype(np.int32), (rows, cols), world,
-                         np.asarray(view.pose, float), (k.fx, k.fy, k.cx, k.cy))
+    # the coarse pixel (r, c) covers full pixels r*f .. r*f+f-1: its centre is at r*f + (f-1)/2
+    kc = (k.fx / f, k.fy / f, (k.cx - (f - 1) / 2.0) / f, (k.cy - (f - 1) / 2.0) / f)
+    z = coarse_depth(view.depth, f)
+    edges = geometric_edges(z, kc, s)
+    pieces, _ = ndimage.label((z > 0) & ~edges)
+    step = s.sample_stride
+    rows, cols = np.nonzero(z[::step, ::step] > 0)
+    rows, cols = rows * step, cols * step
+    zs = z[rows, cols].astype(np.float64)
+    cam = np.stack([(cols - kc[2]) * zs / kc[0], (rows - kc[3]) * zs / kc[1], zs], axis=1)
+    pose = np.asarray(view.pose, np.float64)
+    world = cam @ pose[:3, :3].T + pose[:3, 3]
+    return _ViewGeometry(f, z, edges, pieces.astype(np.int32), (rows, cols), world, pose, kc)
 
 
 def _seen_pixels(src: _ViewGeometry, dst: _ViewGeometry, s: CrossViewSettings) -> np.ndarray:
-    """For every grid sample of ``src``: the flat pixel index where ``dst`` sees that point, else -1.
+    """For every sample of ``src``: the flat coarse pixel where ``dst`` sees that point, else -1.
 
     Seen: in front of ``dst``'s camera, inside its image, and within the depth tolerance of its reading
     there (farther: hidden behind something; nearer: ``dst`` looks past it).
@@ -238,7 +249,7 @@ def _relation(stats: dict, a: int, b: int, s: CrossViewSettings) -> str:
 
 # ---------------------------------------------------------------- the two steps
 
-def _merge_view(lab: np.ndarray, grid: tuple, stats: dict, others: list[tuple[np.ndarray, np.ndarray, dict]],
+def _merge_view(lab: np.ndarray, region_of: np.ndarray, stats: dict, others: list[tuple[np.ndarray, np.ndarray, dict]],
                 s: CrossViewSettings) -> np.ndarray:
     """One view's labels with smooth-bounded regions merged where the other views see one surface.
 
@@ -249,7 +260,6 @@ def _merge_view(lab: np.ndarray, grid: tuple, stats: dict, others: list[tuple[np
     """
     valid = max(int(np.count_nonzero(lab)), 1)
     sizes = np.bincount(lab.ravel())
-    region_of = lab[grid]
     parent = np.arange(len(sizes))
 
     def find(x: int) -> int:
@@ -297,9 +307,11 @@ def _dominant(region_of: np.ndarray, seen: np.ndarray, s: CrossViewSettings) -> 
 
 
 def _cut_view(lab: np.ndarray, grid: tuple, seen: list[np.ndarray], s: CrossViewSettings) -> np.ndarray:
-    """One view's labels with each region cut where another view sees its points on separate pieces."""
+    """One view's labels (full resolution) with each region cut where another view sees its points on
+    separate pieces (``seen``: per neighbouring view, the piece of every sample; ``grid`` in coarse pixels)."""
     lab = lab.copy()
-    rows, cols = grid
+    factor = s.factor
+    rows, cols = grid[0] * factor, grid[1] * factor
     largest = s.max_merge_share * max(int(np.count_nonzero(lab)), 1)
     for sn in seen:
         region_of = lab[rows, cols]
@@ -395,9 +407,10 @@ def _merge_and_cut(views: list[View], labels: list[np.ndarray],
     # where each view's grid samples are seen by its neighbours: the regions' changes do not move them
     pixels = [[_seen_pixels(geo[a], geo[b], s) for b in nbrs[a]] for a in range(len(views))]
     pieces = [[_lookup(geo[b].pieces, px) for b, px in zip(nbrs[a], pixels[a])] for a in range(len(views))]
-    stats = [boundary_stats(lab, g.edges) for lab, g in zip(labels, geo)]
-    merged = [_merge_view(labels[a], geo[a].grid, stats[a],
-                          [(pc, _lookup(labels[b], px), stats[b]) for b, px, pc in zip(nbrs[a], pixels[a], pieces[a])], s)
+    coarse = [coarse_labels(lab, s.factor) for lab in labels]
+    stats = [boundary_stats(lab, g.edges) for lab, g in zip(coarse, geo)]
+    merged = [_merge_view(labels[a], coarse[a][geo[a].grid], stats[a],
+                          [(pc, _lookup(coarse[b], px), stats[b]) for b, px, pc in zip(nbrs[a], pixels[a], pieces[a])], s)
               for a in range(len(views))]
     cut = [_cut_view(lab, g.grid, pc, s) for lab, g, pc in zip(merged, geo, pieces)]
     return merged, cut
