@@ -41,9 +41,11 @@ class CrossViewSettings:
     jump_m: float = 0.006           # depth step between neighbouring pixels that is a boundary ...
     jump_rel: float = 0.012         # ... plus this share of the depth squared (per metre)
     crease_deg: float = 30.0        # normals turning by more than this, inwards, are a concave crease
+    noise_k: float = 4.0            # a step is this many times the view's depth noise (depth_noise) at least
     hole_px: int = 3                # holes up to twice this wide are bridged by the step test
     crease_px: int = 3              # pixel offset of the normals and of the crease test
     min_samples: int = 8            # lifted points of a region a view must see to vote or to cut
+    cut_seen_share: float = 0.2     # a view cuts a region only when it sees this share of its points
     cut_share: float = 0.2          # each part of a cut holds at least this share of the region's seen points
     min_pairs: int = 6              # coarse boundary pixel pairs two regions need to count as adjacent
     apart_share: float = 0.5        # boundary pairs on a step/crease from which two regions are apart
@@ -76,7 +78,8 @@ class _ViewGeometry:
     factor: int
     depth: np.ndarray       # hxw coarse depth (mean of the readings in each block), 0 = none
     edges: np.ndarray       # hxw bool: depth step or concave crease (dilated by one pixel)
-    pieces: np.ndarray      # hxw int32: connected parts of the readings between edges (0 = edge or none)
+    blind: np.ndarray       # hxw bool: too noisy (or no reading) to tell a crease from a smooth surface
+    pieces: np.ndarray      # hxw int32: connected parts between edges, across holes (0 = edge or none)
     grid: tuple             # (rows, cols) of the lifted samples, coarse pixels
     world: np.ndarray       # Mx3 world points of the samples
     pose: np.ndarray        # 4x4 camera-to-world
@@ -117,7 +120,8 @@ def geometric_edges(z: np.ndarray, k: tuple, s: CrossViewSettings) -> np.ndarray
         filled = np.where(filled > 0, filled,
                           ndimage.maximum_filter1d(filled, size=2 * s.hole_px + 1, axis=axis))
     ok = filled > 0
-    thr = s.jump_m + s.jump_rel * filled * filled
+    noise = depth_noise(z)
+    thr = s.jump_m + max(s.jump_rel, s.noise_k * np.sqrt(2.0) * noise) * filled * filled
     w = 2   # over two pixels: a sensed or rendered occluding contour often spreads over two
     for axis in (0, 1):
         n = z.shape[axis]
@@ -131,19 +135,38 @@ def geometric_edges(z: np.ndarray, k: tuple, s: CrossViewSettings) -> np.ndarray
         step = (d > np.maximum(thr[a], thr[b])) & (d > 2.0 * near)
         for shift in range(w + 1):
             edges[_shifted(axis, shift, n - w + shift)] |= step
-    edges |= _concave_creases(z, k, s)
+    edges |= _concave_creases(z, k, s, noise)
     return ndimage.binary_dilation(edges, iterations=1)
 
 
-def _concave_creases(z: np.ndarray, k: tuple, s: CrossViewSettings) -> np.ndarray:
-    """Pixels between two points ``crease_px`` apart whose normals turn inwards by over ``crease_deg``."""
+def depth_noise(z: np.ndarray) -> float:
+    """The depth noise of image ``z`` as sigma / depth^2 (1/m), from the second differences along rows.
+
+    Robust (median absolute value; object contours are few): structured-light and stereo noise grow with
+    depth squared, so one number per view scales the step and crease tests to the sensor.
+    """
+    a, b, c = z[:, :-2], z[:, 1:-1], z[:, 2:]
+    ok = (a > 0) & (b > 0) & (c > 0)
+    if not ok.any():
+        return 0.0
+    dd = np.abs(a[ok] - 2.0 * b[ok] + c[ok]) / (b[ok] * b[ok])
+    return float(1.4826 * np.median(dd) / np.sqrt(6.0))
+
+
+def _concave_creases(z: np.ndarray, k: tuple, s: CrossViewSettings, noise: float) -> np.ndarray:
+    """Pixels between two points ``crease_px`` apart whose normals turn inwards by over ``crease_deg``.
+
+    Tested only where the depth noise (``noise`` * z^2) tilts a normal by under half of ``crease_deg``
+    over the test's baseline: beyond that a noisy sensor draws creases everywhere.
+    """
     fx, fy, cx, cy = k
     h, w = z.shape
     u = (np.arange(w, dtype=np.float32) - cx) / fx
     v = (np.arange(h, dtype=np.float32) - cy) / fy
     p = np.stack([z * u[None, :], z * v[:, None], z], axis=-1)
-    ok = z > 0
     o = s.crease_px
+    # the normal's tilt from noise: depth noise across a baseline of o pixels (o * z / fx metres)
+    ok = crease_testable(z, fx, s, noise)
     n = np.zeros_like(p)
     n[o:-o, o:-o] = np.cross(p[o:-o, 2 * o:] - p[o:-o, :-2 * o], p[2 * o:, o:-o] - p[:-2 * o, o:-o])
     okn = np.zeros_like(ok)
@@ -166,6 +189,12 @@ def _concave_creases(z: np.ndarray, k: tuple, s: CrossViewSettings) -> np.ndarra
     return crease
 
 
+def crease_testable(z: np.ndarray, fx: float, s: CrossViewSettings, noise: float) -> np.ndarray:
+    """Pixels where the depth noise (``noise`` * z^2 across ``crease_px`` pixels) tilts a normal by under
+    half of ``crease_deg``: only there can a boundary be told smooth."""
+    return (z > 0) & (np.sqrt(2.0) * noise * z * fx / s.crease_px < np.tan(np.radians(s.crease_deg / 2.0)))
+
+
 def _geometry(view: View, s: CrossViewSettings) -> _ViewGeometry:
     f = s.factor
     k = view.intrinsics
@@ -173,7 +202,11 @@ def _geometry(view: View, s: CrossViewSettings) -> _ViewGeometry:
     kc = (k.fx / f, k.fy / f, (k.cx - (f - 1) / 2.0) / f, (k.cy - (f - 1) / 2.0) / f)
     z = coarse_depth(view.depth, f)
     edges = geometric_edges(z, kc, s)
-    pieces, _ = ndimage.label((z > 0) & ~edges)
+    blind = ~crease_testable(z, kc[0], s, depth_noise(z))
+    # pieces: parts of the image between edges; holes (no reading) join rather than separate them, as a
+    # sensor's hole in a dark or glossy face is no evidence of two objects
+    pieces, _ = ndimage.label(~edges)
+    pieces[z <= 0] = 0
     step = s.sample_stride
     rows, cols = np.nonzero(z[::step, ::step] > 0)
     rows, cols = rows * step, cols * step
@@ -181,7 +214,7 @@ def _geometry(view: View, s: CrossViewSettings) -> _ViewGeometry:
     cam = np.stack([(cols - kc[2]) * zs / kc[0], (rows - kc[3]) * zs / kc[1], zs], axis=1)
     pose = np.asarray(view.pose, np.float64)
     world = cam @ pose[:3, :3].T + pose[:3, 3]
-    return _ViewGeometry(f, z, edges, pieces.astype(np.int32), (rows, cols), world, pose, kc)
+    return _ViewGeometry(f, z, edges, blind, pieces.astype(np.int32), (rows, cols), world, pose, kc)
 
 
 def _seen_pixels(src: _ViewGeometry, dst: _ViewGeometry, s: CrossViewSettings) -> np.ndarray:
@@ -215,36 +248,44 @@ def _lookup(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     return out
 
 
-def boundary_stats(labels: np.ndarray, edges: np.ndarray) -> dict[tuple[int, int], tuple[int, int]]:
-    """(a, b) with a < b -> (boundary pixel pairs, those on a step or crease), over 1- and 2-pixel neighbours."""
-    keys, geo = [], []
+def boundary_stats(labels: np.ndarray, edges: np.ndarray,
+                   blind: np.ndarray | None = None) -> dict[tuple[int, int], tuple[int, int, int]]:
+    """(a, b) with a < b -> (boundary pixel pairs, those on a step or crease, those in ``blind`` pixels).
+
+    Over 1- and 2-pixel neighbours: region boundaries often leave a pixel unlabelled between them.
+    """
+    blind = np.zeros(labels.shape, bool) if blind is None else blind
+    keys, on_edge, unseen = [], [], []
     m = int(labels.max()) + 1
     for axis in (0, 1):
-        for off in (1, 2):   # 2 too: region boundaries often leave a pixel unlabelled between them
-            a = [slice(None)] * 2
-            b = [slice(None)] * 2
-            a[axis], b[axis] = slice(0, -off), slice(off, None)
-            la, lb = labels[tuple(a)], labels[tuple(b)]
+        for off in (1, 2):
+            a, b = _shifted(axis, off, labels.shape[axis]), _shifted(axis, 0, labels.shape[axis] - off)
+            la, lb = labels[a], labels[b]
             sel = (la != lb) & (la > 0) & (lb > 0)
             lo, hi = np.minimum(la[sel], lb[sel]), np.maximum(la[sel], lb[sel])
             keys.append(lo.astype(np.int64) * m + hi)
-            geo.append(edges[tuple(a)][sel] | edges[tuple(b)][sel])
-    keys, geo = np.concatenate(keys), np.concatenate(geo)
+            on_edge.append(edges[a][sel] | edges[b][sel])
+            unseen.append(blind[a][sel] | blind[b][sel])
+    keys = np.concatenate(keys)
     uniq, inv = np.unique(keys, return_inverse=True)
-    total = np.bincount(inv)
-    on_edge = np.bincount(inv, weights=geo.astype(float))
-    return {(int(k // m), int(k % m)): (int(t), int(e)) for k, t, e in zip(uniq, total, on_edge)}
+    total = np.bincount(inv, minlength=len(uniq))
+    edge_n = np.bincount(inv, weights=np.concatenate(on_edge).astype(float), minlength=len(uniq))
+    blind_n = np.bincount(inv, weights=np.concatenate(unseen).astype(float), minlength=len(uniq))
+    return {(int(k // m), int(k % m)): (int(t), int(e), int(u)) for k, t, e, u in zip(uniq, total, edge_n, blind_n)}
 
 
 def _relation(stats: dict, a: int, b: int, s: CrossViewSettings) -> str:
     """'apart', 'smooth' or 'unknown' for regions ``a`` and ``b`` of one view, from their shared boundary."""
     if a == b:
         return "smooth"
-    total, on_edge = stats.get((min(a, b), max(a, b)), (0, 0))
+    total, on_edge, blind = stats.get((min(a, b), max(a, b)), (0, 0, 0))
     if total < s.min_pairs:
         return "unknown"
     share = on_edge / total
-    return "apart" if share >= s.apart_share else "smooth" if share <= s.smooth_share else "unknown"
+    if share >= s.apart_share:
+        return "apart"
+    # smooth: tested and found neither step nor crease (a noisy sensor cannot tell)
+    return "smooth" if share <= s.smooth_share and blind <= 0.5 * total else "unknown"
 
 
 # ---------------------------------------------------------------- the two steps
@@ -319,8 +360,10 @@ def _cut_view(lab: np.ndarray, grid: tuple, seen: list[np.ndarray], s: CrossView
         for r in np.unique(region_of[region_of > 0]):
             if sizes[r] > largest:   # support surfaces and walls: other objects' shadows cut them in pieces
                 continue
-            mine = np.nonzero((region_of == r) & (sn > 0))[0]
-            if len(mine) < s.min_samples:
+            own = region_of == r
+            mine = np.nonzero(own & (sn > 0))[0]
+            # a view that sees only a corner of the region has too little of it to cut it
+            if len(mine) < max(s.min_samples, s.cut_seen_share * np.count_nonzero(own)):
                 continue
             vals, counts = np.unique(sn[mine], return_counts=True)
             big = vals[counts >= max(s.min_samples, s.cut_share * len(mine))]
@@ -408,7 +451,7 @@ def _merge_and_cut(views: list[View], labels: list[np.ndarray],
     pixels = [[_seen_pixels(geo[a], geo[b], s) for b in nbrs[a]] for a in range(len(views))]
     pieces = [[_lookup(geo[b].pieces, px) for b, px in zip(nbrs[a], pixels[a])] for a in range(len(views))]
     coarse = [coarse_labels(lab, s.factor) for lab in labels]
-    stats = [boundary_stats(lab, g.edges) for lab, g in zip(coarse, geo)]
+    stats = [boundary_stats(lab, g.edges, g.blind) for lab, g in zip(coarse, geo)]
     merged = [_merge_view(labels[a], coarse[a][geo[a].grid], stats[a],
                           [(pc, _lookup(coarse[b], px), stats[b]) for b, px, pc in zip(nbrs[a], pixels[a], pieces[a])], s)
               for a in range(len(views))]

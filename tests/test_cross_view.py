@@ -83,7 +83,7 @@ TOUCHING = [(-0.16, 0.0, -0.08, 0.08, 0.0, 0.12), (0.0, 0.16, -0.08, 0.08, 0.0, 
 
 def test_touching_boxes_merged_in_one_view_are_cut_where_another_view_sees_them_apart():
     view_a, ids_a = make_view(look_at(-90, 35, 0.9), TOUCHING, "front")      # from -y: both front faces
-    view_b, ids_b = make_view(look_at(180, 30, 0.9), TOUCHING, "left")       # from -x: the step between them
+    view_b, ids_b = make_view(look_at(180, 50, 0.9), TOUCHING, "left")       # from -x: the step between them
     view_c, ids_c = make_view(look_at(-135, 40, 0.95), TOUCHING, "front-left")
     lab_a = truth_labels(ids_a)
     lab_a[lab_a == 3] = 2          # view A's segmentation joined the two boxes
