@@ -163,27 +163,31 @@ def _concave_creases(z: np.ndarray, k: tuple, s: CrossViewSettings, noise: float
     h, w = z.shape
     u = (np.arange(w, dtype=np.float32) - cx) / fx
     v = (np.arange(h, dtype=np.float32) - cy) / fy
-    p = np.stack([z * u[None, :], z * v[:, None], z], axis=-1)
+    p = np.stack([z * u[None, :], z * v[:, None], z])          # 3 x h x w: one plane per coordinate (fast)
     o = s.crease_px
     # the normal's tilt from noise: depth noise across a baseline of o pixels (o * z / fx metres)
     ok = crease_testable(z, fx, s, noise)
+    dx = p[:, o:-o, 2 * o:] - p[:, o:-o, :-2 * o]
+    dy = p[:, 2 * o:, o:-o] - p[:, :-2 * o, o:-o]
     n = np.zeros_like(p)
-    n[o:-o, o:-o] = np.cross(p[o:-o, 2 * o:] - p[o:-o, :-2 * o], p[2 * o:, o:-o] - p[:-2 * o, o:-o])
+    n[:, o:-o, o:-o] = (dx[1] * dy[2] - dx[2] * dy[1], dx[2] * dy[0] - dx[0] * dy[2], dx[0] * dy[1] - dx[1] * dy[0])
     okn = np.zeros_like(ok)
     okn[o:-o, o:-o] = ok[o:-o, 2 * o:] & ok[o:-o, :-2 * o] & ok[2 * o:, o:-o] & ok[:-2 * o, o:-o] & ok[o:-o, o:-o]
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
-    n *= np.where(np.sum(n * p, axis=-1, keepdims=True) > 0, -1.0, 1.0).astype(np.float32)   # facing the camera
+    norm = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    facing = np.where(n[0] * p[0] + n[1] * p[1] + n[2] * p[2] > 0, -1.0, 1.0).astype(np.float32)   # to the camera
+    n *= np.divide(facing, norm, out=np.zeros_like(norm), where=norm > 0)
     turn = 2.0 * np.sin(np.radians(s.crease_deg) / 2.0)
     crease = np.zeros_like(ok)
     for axis in (0, 1):
         size = z.shape[axis]
         a, b = _shifted(axis, 0, size - o), _shifted(axis, o, size)
-        dn, dp = n[a] - n[b], p[a] - p[b]
-        ldn, ldp = np.linalg.norm(dn, axis=-1), np.linalg.norm(dp, axis=-1)
+        dn = [n[c][a] - n[c][b] for c in range(3)]
+        dp = [p[c][a] - p[c][b] for c in range(3)]
+        ldn = np.sqrt(dn[0] * dn[0] + dn[1] * dn[1] + dn[2] * dn[2])
+        ldp = np.sqrt(dp[0] * dp[0] + dp[1] * dp[1] + dp[2] * dp[2])
         # concave: the normals turn towards each other along the displacement (LCCP's sign test), by more
         # than crease_deg, and mostly along it (noise turns them any way)
-        concave = okn[a] & okn[b] & (ldn > turn) & (np.sum(dn * dp, axis=-1) < -0.5 * ldn * ldp)
+        concave = okn[a] & okn[b] & (ldn > turn) & (dn[0] * dp[0] + dn[1] * dp[1] + dn[2] * dp[2] < -0.5 * ldn * ldp)
         for shift in range(o + 1):   # the pixels between the test's two ends, where the crease is
             crease[_shifted(axis, shift, size - o + shift)] |= concave
     return crease
@@ -351,25 +355,29 @@ def _cut_view(lab: np.ndarray, grid: tuple, seen: list[np.ndarray], s: CrossView
     """One view's labels (full resolution) with each region cut where another view sees its points on
     separate pieces (``seen``: per neighbouring view, the piece of every sample; ``grid`` in coarse pixels)."""
     lab = lab.copy()
-    factor = s.factor
-    rows, cols = grid[0] * factor, grid[1] * factor
+    rows, cols = grid[0] * s.factor, grid[1] * s.factor
     largest = s.max_merge_share * max(int(np.count_nonzero(lab)), 1)
     for sn in seen:
-        region_of = lab[rows, cols]
+        region_of = lab[rows, cols].astype(np.int64)
         sizes = np.bincount(lab.ravel())
-        for r in np.unique(region_of[region_of > 0]):
-            if sizes[r] > largest:   # support surfaces and walls: other objects' shadows cut them in pieces
+        own = np.bincount(region_of, minlength=len(sizes))
+        ok = (region_of > 0) & (sn > 0)
+        if not ok.any():
+            continue
+        m = int(sn.max()) + 1
+        keys, counts = np.unique(region_of[ok] * m + sn[ok], return_counts=True)
+        regions, pieces = keys // m, keys % m
+        seen_n = np.bincount(regions, weights=counts, minlength=len(sizes))
+        for r in np.unique(regions):
+            # a view that sees only a corner of the region has too little of it to cut it; support
+            # surfaces and walls are left whole (other objects' shadows cut them in pieces)
+            if sizes[r] > largest or seen_n[r] < max(s.min_samples, s.cut_seen_share * own[r]):
                 continue
-            own = region_of == r
-            mine = np.nonzero(own & (sn > 0))[0]
-            # a view that sees only a corner of the region has too little of it to cut it
-            if len(mine) < max(s.min_samples, s.cut_seen_share * np.count_nonzero(own)):
-                continue
-            vals, counts = np.unique(sn[mine], return_counts=True)
-            big = vals[counts >= max(s.min_samples, s.cut_share * len(mine))]
+            mine = regions == r
+            big = pieces[mine][counts[mine] >= max(s.min_samples, s.cut_share * seen_n[r])]
             if len(big) < 2:
                 continue
-            keep = mine[np.isin(sn[mine], big)]
+            keep = np.nonzero((region_of == r) & np.isin(sn, big))[0]
             lab = _split_region(lab, int(r), rows[keep], cols[keep], sn[keep], int(lab.max()) + 1)
     return lab
 
