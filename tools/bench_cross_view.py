@@ -106,9 +106,11 @@ def main() -> None:
     ap.add_argument("--given-poses", action="store_true", help="use the scenes' poses instead of registering")
     ap.add_argument("--cache", type=Path, help="cache folder for registration and per-view stages")
     ap.add_argument("--no-before", action="store_true", help="skip the run without the step")
+    ap.add_argument("--before", type=Path, help="take the runs without the step from this earlier --out file")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     settings = CrossViewSettings.of(parse_settings(args.set))
+    earlier = json.loads(args.before.read_text())["domains"] if args.before else {}
     config = make_config({"regions": "segment", "given_poses": args.given_poses})
     rows, report = [], {"settings": dataclasses.asdict(settings), "given_poses": args.given_poses, "domains": {}}
     seconds: list[float] = []
@@ -117,25 +119,25 @@ def main() -> None:
         before, after = [], []
         for scene in scenes:
             cache = args.cache / domain / scene.name if args.cache else None
-            if not args.no_before:
+            if not (args.no_before or domain in earlier):
                 before.append(score_scene(scene, config, None, cache, seconds=[]))
             after.append(score_scene(scene, config, settings, cache, seconds))
-        b, a = (totals(before) if before else None), totals(after)
+        b, a = (totals(before) if before else earlier.get(domain, {}).get("before")), totals(after)
         report["domains"][domain] = {"before": b, "after": a}
         rows.append((domain, a["scenes"], a["objects"], b, a))
         print(f"{domain}: done", flush=True)
     all_b = [r for r in rows if r[3]]
-    print("\n| domain | scenes | objects | one region before | after | type-aware before | after | baseline |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("\n| domain | scenes | objects | one region before | after | type-aware before | after | baseline before | after |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for domain, ns, no, b, a in rows:
         fb = (lambda k: f"{b[k]:.3f}") if b else (lambda k: "-")
         print(f"| {domain} | {ns} | {no} | {fb('one_region')} | {a['one_region']:.3f} | {fb('aware')} | "
-              f"{a['aware']:.3f} | {a['baseline_aware']:.3f} |")
+              f"{a['aware']:.3f} | {fb('baseline_aware')} | {a['baseline_aware']:.3f} |")
     if rows:
         n = sum(r[2] for r in rows)
         pool = lambda key, k: sum(r[key][k] * r[2] for r in rows if r[key]) / n  # noqa: E731
         print(f"| all (object-weighted) | {sum(r[1] for r in rows)} | {n} | "
-              f"{pool(3, 'one_region') if all_b else float('nan'):.3f} | {pool(4, 'one_region'):.3f} | | | |")
+              f"{pool(3, 'one_region') if all_b else float('nan'):.3f} | {pool(4, 'one_region'):.3f} | | | | |")
     ms = 1000.0 * float(np.mean(seconds)) if seconds else float("nan")
     print(f"\ncross-view step: {ms:.0f} ms per view (wall, mean over scenes)")
     report["ms_per_view"] = ms
