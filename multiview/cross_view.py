@@ -1,20 +1,20 @@
 """Segmentation across views: per-view regions made consistent with every registered view's geometry.
 
 A boundary seen in any view is a boundary, and a surface every view sees as one is one surface. Each
-view's local regions (``inference.segmentation.segment_view``) are lifted to world points on a pixel
-grid and projected into the nearest other views (visible where the projected depth meets that view's
-depth). Two steps, geometric evidence only (depth steps and concave creases, never colour):
+view is worked on a coarse grid (2x2 blocks): its edges (depth steps and concave creases, scaled to the
+view's measured depth noise; convex creases are a box's own edges, not boundaries) and the pieces
+between them. Every fourth pixel is lifted to the world and projected into the nearest other views
+(seen where its depth meets theirs). Two steps, geometric evidence only (never colour):
 
-1. merge: two adjacent regions of a view whose shared boundary is neither a depth step nor a concave
-   crease there are merged when another view that sees both sees them as one region or across a
-   boundary that is again smooth or convex, and no view sees a step or crease between them (the
-   colour cuts of a printed box);
-2. cut: a region whose points fall, in another view, on two regions that view separates by a step or
-   a concave crease along their shared boundary is cut into those parts (two touching boxes flush in
-   one view, apart in another); pixels not seen by that view go to the nearest part.
+1. merge: two adjacent regions of a view whose shared boundary there is smooth (neither step nor crease,
+   and not too noisy to tell) merge when another view sees both on one piece and one smooth surface,
+   and no view sees a step, a crease or two pieces between them (the colour cuts of a printed box);
+2. cut: a region whose points fall, in another view that sees a fair share of them, on two or more
+   pieces of that view is cut into those parts (two touching boxes flush in one view, apart in
+   another); pixels that view does not see go to the nearest part.
 
-Local ids are renumbered 1..n per view (0 stays "none"); the region table then starts from regions that
-agree across views. Costs a few tens of milliseconds per view (grid stride 2, ``neighbours`` views).
+Local ids are renumbered 1..n per view (0 stays "none"), so the region table starts from regions that
+agree across views. About 50 ms of CPU per view (6 views, 640x480, 4 neighbours each); docs/cross_view.md.
 """
 
 from __future__ import annotations
