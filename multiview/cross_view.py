@@ -444,8 +444,8 @@ def consistent_segments(views: list[View], labels: list[np.ndarray],
     _check(views, labels)
     s = CrossViewSettings.of(settings)
     labels = [np.asarray(lab, np.int32) for lab in labels]
-    if len(views) < 2:
-        return [lab.copy() for lab in labels]
+    if len(views) < 2:   # nothing to compare with
+        return [_renumber(lab) for lab in labels]
     merged, cut = _merge_and_cut(views, labels, s)
     return [_renumber(lab) for lab in cut]
 
