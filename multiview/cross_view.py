@@ -50,6 +50,7 @@ class CrossViewSettings:
     min_pairs: int = 6              # coarse boundary pixel pairs two regions need to count as adjacent
     apart_share: float = 0.5        # boundary pairs on a step/crease from which two regions are apart
     smooth_share: float = 0.35      # boundary pairs on a step/crease up to which a boundary is smooth
+    min_votes: int = 1              # other views that must see two regions as one surface to merge them
     max_merge_share: float = 0.12   # regions over this share of a view's valid pixels (table, walls) never merge
 
     @classmethod
@@ -327,7 +328,7 @@ def _merge_view(lab: np.ndarray, region_of: np.ndarray, stats: dict, others: lis
                 apart += 1
             elif rel == "smooth":
                 one += 1
-        if one and not apart:
+        if one >= s.min_votes and not apart:
             parent[find(p)] = find(q)
     roots = np.array([find(x) for x in range(len(sizes))])
     roots[0] = 0
