@@ -45,6 +45,7 @@ class CrossViewSettings:
     hole_px: int = 3                # holes up to twice this wide are bridged by the step test
     crease_px: int = 3              # pixel offset of the normals and of the crease test
     min_samples: int = 8            # lifted points of a region a view must see to vote or to cut
+    cut: bool = True                # run the cut step (docs/cross_view.md: its measured effect)
     cut_seen_share: float = 0.2     # a view cuts a region only when it sees this share of its points
     cut_share: float = 0.2          # each part of a cut holds at least this share of the region's seen points
     min_pairs: int = 6              # coarse boundary pixel pairs two regions need to count as adjacent
@@ -464,5 +465,5 @@ def _merge_and_cut(views: list[View], labels: list[np.ndarray],
     merged = [_merge_view(labels[a], coarse[a][geo[a].grid], stats[a],
                           [(pc, _lookup(coarse[b], px), stats[b]) for b, px, pc in zip(nbrs[a], pixels[a], pieces[a])], s)
               for a in range(len(views))]
-    cut = [_cut_view(lab, g.grid, pc, s) for lab, g, pc in zip(merged, geo, pieces)]
+    cut = [_cut_view(lab, g.grid, pc, s) for lab, g, pc in zip(merged, geo, pieces)] if s.cut else merged
     return merged, cut

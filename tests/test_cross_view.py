@@ -99,6 +99,9 @@ def test_touching_boxes_merged_in_one_view_are_cut_where_another_view_sees_them_
     assert left[main_left] >= 0.8 * np.sum(ids_a == 1) and right[main_right] >= 0.8 * np.sum(ids_a == 2)
     # the views that had them right keep them apart
     assert len(set(regions_over(out[1], ids_b, 1)) & set(regions_over(out[1], ids_b, 2))) == 0
+    # without the cut step view A keeps its joined region
+    kept = consistent_segments([view_a, view_b, view_c], labels, {"cut": False})
+    assert set(regions_over(kept[0], ids_a, 1)) == set(regions_over(kept[0], ids_a, 2))
 
 
 ONE_BOX = [(-0.1, 0.1, -0.07, 0.07, 0.0, 0.16)]
