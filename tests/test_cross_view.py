@@ -90,7 +90,7 @@ def test_touching_boxes_merged_in_one_view_are_cut_where_another_view_sees_them_
     labels = [lab_a, truth_labels(ids_b), truth_labels(ids_c)]
     assert len(regions_over(lab_a, ids_a, 1)) == 1 and set(regions_over(lab_a, ids_a, 1)) == set(regions_over(lab_a, ids_a, 2))
 
-    out = consistent_segments([view_a, view_b, view_c], labels)
+    out = consistent_segments([view_a, view_b, view_c], labels, {"cut": True})
 
     left, right = regions_over(out[0], ids_a, 1), regions_over(out[0], ids_a, 2)
     main_left, main_right = max(left, key=left.get), max(right, key=right.get)
@@ -99,8 +99,8 @@ def test_touching_boxes_merged_in_one_view_are_cut_where_another_view_sees_them_
     assert left[main_left] >= 0.8 * np.sum(ids_a == 1) and right[main_right] >= 0.8 * np.sum(ids_a == 2)
     # the views that had them right keep them apart
     assert len(set(regions_over(out[1], ids_b, 1)) & set(regions_over(out[1], ids_b, 2))) == 0
-    # without the cut step view A keeps its joined region
-    kept = consistent_segments([view_a, view_b, view_c], labels, {"cut": False})
+    # without the cut step (the default) view A keeps its joined region
+    kept = consistent_segments([view_a, view_b, view_c], labels)
     assert set(regions_over(kept[0], ids_a, 1)) == set(regions_over(kept[0], ids_a, 2))
 
 
