@@ -9,9 +9,10 @@ between them. Every fourth pixel is lifted to the world and projected into the n
 1. merge: two adjacent regions of a view whose shared boundary there is smooth (neither step nor crease,
    and not too noisy to tell) merge when another view sees both on one piece and one smooth surface,
    and no view sees a step, a crease or two pieces between them (the colour cuts of a printed box);
-2. cut (``cut=True``; off by default, docs/cross_view.md): a region whose points fall, in another view that sees a fair share of them, on two or more
-   pieces of that view is cut into those parts (two touching boxes flush in one view, apart in
-   another); pixels that view does not see go to the nearest part.
+2. cut (``cut=True``; off by default, docs/cross_view.md): a region whose points fall, in another view
+   that sees a fair share of them, on two or more pieces of that view is cut into those parts (two
+   touching boxes flush in one view, apart in another); pixels that view does not see go to the
+   nearest part.
 
 Local ids are renumbered 1..n per view (0 stays "none"), so the region table starts from regions that
 agree across views. About 50 ms of CPU per view (6 views, 640x480, 4 neighbours each); docs/cross_view.md.
@@ -462,8 +463,9 @@ def _merge_and_cut(views: list[View], labels: list[np.ndarray],
     pieces = [[_lookup(geo[b].pieces, px) for b, px in zip(nbrs[a], pixels[a])] for a in range(len(views))]
     coarse = [coarse_labels(lab, s.factor) for lab in labels]
     stats = [boundary_stats(lab, g.edges, g.blind) for lab, g in zip(coarse, geo)]
-    merged = [_merge_view(labels[a], coarse[a][geo[a].grid], stats[a],
-                          [(pc, _lookup(coarse[b], px), stats[b]) for b, px, pc in zip(nbrs[a], pixels[a], pieces[a])], s)
-              for a in range(len(views))]
+    merged = []
+    for a in range(len(views)):
+        others = [(pc, _lookup(coarse[b], px), stats[b]) for b, px, pc in zip(nbrs[a], pixels[a], pieces[a])]
+        merged.append(_merge_view(labels[a], coarse[a][geo[a].grid], stats[a], others, s))
     cut = [_cut_view(lab, g.grid, pc, s) for lab, g, pc in zip(merged, geo, pieces)] if s.cut else merged
     return merged, cut

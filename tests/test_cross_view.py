@@ -88,7 +88,8 @@ def test_touching_boxes_merged_in_one_view_are_cut_where_another_view_sees_them_
     lab_a = truth_labels(ids_a)
     lab_a[lab_a == 3] = 2          # view A's segmentation joined the two boxes
     labels = [lab_a, truth_labels(ids_b), truth_labels(ids_c)]
-    assert len(regions_over(lab_a, ids_a, 1)) == 1 and set(regions_over(lab_a, ids_a, 1)) == set(regions_over(lab_a, ids_a, 2))
+    joined = regions_over(lab_a, ids_a, 1)
+    assert len(joined) == 1 and set(joined) == set(regions_over(lab_a, ids_a, 2))
 
     out = consistent_segments([view_a, view_b, view_c], labels, {"cut": True})
 

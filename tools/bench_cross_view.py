@@ -1,7 +1,7 @@
 """Measure segmentation across views: objects with exactly one global region, with and without the step.
 
     .venv/bin/python tools/bench_cross_view.py --data ROOT [--domains printed,geometry] [--scenes 4] \
-        [--set min_samples=40] [--given-poses] [--cache DIR] [--out result.json]
+        [--set cut=1] [--given-poses] [--cache DIR] [--out result.json]
 
 ROOT holds one folder per generator domain (``supportmap synth --domain D --out ROOT/D``, docs/domains.md).
 Every scene runs through the pipeline twice with its own segmentation (``--regions segment``): as it is,
@@ -127,7 +127,8 @@ def main() -> None:
         rows.append((domain, a["scenes"], a["objects"], b, a))
         print(f"{domain}: done", flush=True)
     all_b = [r for r in rows if r[3]]
-    print("\n| domain | scenes | objects | one region before | after | type-aware before | after | baseline before | after |")
+    print("\n| domain | scenes | objects | one region before | after | type-aware before | after "
+          "| baseline before | after |")
     print("|---|---|---|---|---|---|---|---|---|")
     for domain, ns, no, b, a in rows:
         fb = (lambda k: f"{b[k]:.3f}") if b else (lambda k: "-")
