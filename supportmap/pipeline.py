@@ -223,14 +223,37 @@ def compute_view(view: View, index: int, settings: ViewSettings) -> tuple[np.nda
             model = load_merge_model(settings.merge_model)
         labels = np.asarray(segment_view(dataclasses.replace(view, labels=None), up=up, model=model,
                                          **settings.segment), dtype=np.int32)
+    classes, relations = view_support(view, labels, settings)
+    return labels, classes, relations
+
+
+def view_support(view: View, labels: np.ndarray, settings: ViewSettings) -> tuple[dict, list]:
+    """Structure classes and support relations (local ids) of one view's regions ``labels``."""
     from supportmap.inference.support import infer_view_support, load_models
 
+    up = None if view.pose is None else view.pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
     model, structure_model = load_models(settings.models)
     vs = infer_view_support(dataclasses.replace(view, labels=None), labels, method=settings.method, up=up,
                             model=model, structure_model=structure_model, max_points=settings.max_points,
                             rule_thresholds=dict(settings.rule_thresholds), **settings.geometry)
     classes = {int(k): StructureClass(c).value for k, c in vs.classes.items()}
-    return labels, classes, sorted(set(vs.relations))
+    return classes, sorted(set(vs.relations))
+
+
+def cross_view_stage(views: list[View], labels: list[np.ndarray], classes: list[dict], relations: list[list],
+                     config: Config) -> tuple[list[np.ndarray], list[dict], list[list]]:
+    """Segmentation across views (``segmentation.cross_view``, multiview/cross_view.py): regions merged where
+    other views see one smooth surface (and cut where one sees them apart, with ``cross_view_cut``); the views
+    whose regions changed get their support inferred again. Depends on all views, so it is not cached."""
+    from supportmap.multiview.cross_view import consistent_segments
+
+    settings = view_settings(config)
+    new = consistent_segments(views, labels, {"cut": config.segmentation.cross_view_cut})
+    out_classes, out_relations = list(classes), list(relations)
+    for k, (old, lab) in enumerate(zip(labels, new)):
+        if not np.array_equal(old, lab):
+            out_classes[k], out_relations[k] = view_support(views[k], lab, settings)
+    return new, out_classes, out_relations
 
 
 def view_key(view: View, index: int, settings: ViewSettings) -> str:
@@ -372,6 +395,10 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
         outs = runner.each(stage, [(v, i) for i, v in zip(ids, vws)], [f"view {v.name or i}" for i, v in zip(ids, vws)],
                            warm=_warm_view_stage(stage.settings))
     labels, classes, local_rels = [o[0] for o in outs], [o[1] for o in outs], [o[2] for o in outs]
+    # 2b. segmentation across views (segmentation.cross_view): a boundary seen in any view is a boundary
+    if config.segmentation.cross_view and config.segmentation.regions == "segment" and len(vws) > 1:
+        with runner.timer("cross_view"):
+            labels, classes, local_rels = cross_view_stage(vws, labels, classes, local_rels, config)
 
     # the fused map needs only the poses: it is built on a background thread beside steps 3-5
     stage_views = [dataclasses.replace(v, labels=None) for v in vws]
@@ -381,7 +408,7 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
         beside = config.output.map and len(vws) <= BACKGROUND_MAP_VIEWS and not runner.stops_after("fusion")
         mapper = map_stage(config)
         if beside:
-            import supportmap.registration.fusion  # noqa: F401 - imported here, called on the thread
+            import supportmap.registration.tsdf  # noqa: F401 - imported here, called on the thread
         map_future = background.submit(mapper.run, stage_views, mapper.settings) if beside else None
         res = _after_per_view(seq, config, runner, targets, templates, ids, vws, stage_views, labels, classes,
                               local_rels, run.circular, pairs, warnings, map_future)

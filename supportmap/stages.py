@@ -363,7 +363,7 @@ def view_settings(config: Config) -> ViewSettings:
         models=inf.models, max_points=inf.max_points, rule_thresholds=inf.rules.model_dump(),
         geometry=dict(boundary_px=inf.boundary_px, band_px=inf.band_px, baseline_tol=inf.baseline_tol,
                       region_min_pixels=inf.region_min_pixels),
-        key={"segmentation": seg.model_dump(), "seed": config.seed, "inference": inf.model_dump()})
+        key={"segmentation": seg.model_dump(exclude={"cross_view", "cross_view_cut"}), "seed": config.seed, "inference": inf.model_dump()})
 
 
 @dataclasses.dataclass(frozen=True)

@@ -18,6 +18,7 @@ from supportmap.inference.regions import compute_regions
 from supportmap.inference.rules import rules_support
 from supportmap.inference.segmentation import segment_view
 from supportmap.inference.support import infer_view_support
+from supportmap.multiview.cross_view import CrossViewSettings
 from supportmap.multiview.fusion import fuse_support
 from supportmap.multiview.mapping import map_two_views
 from supportmap.multiview.physics import check_support
@@ -30,7 +31,8 @@ CONFIG = Config()
 
 # fields with no function keyword: choices of the pipeline itself, or read by a stage as a whole
 NOT_KEYWORDS = {
-    "segmentation.regions", "segmentation.merge", "segmentation.merge_model", "inference.models",
+    "segmentation.regions", "segmentation.merge", "segmentation.merge_model", "segmentation.cross_view",
+    "inference.models",
     "inference.rules",  # its fields are rules_support's keywords, below
     "pipeline.use_given_poses", "pipeline.per_view_workers", "pipeline.prewarm",
     "output.overlays", "output.report", "output.map", "output.redwood_log", "verify.physics",
@@ -59,6 +61,7 @@ RENAMED = [  # (config field, function, keyword) where the names differ or one f
     ("mapping.behind", map_two_views, "behind"),
     ("inference.method", infer_view_support, "method"),
     ("inference.max_points", infer_view_support, "max_points"),
+    ("segmentation.cross_view_cut", CrossViewSettings, "cut"),
     ("inference.boundary_px", infer_view_support, "boundary_px"),
     ("inference.band_px", infer_view_support, "band_px"),
     ("inference.baseline_tol", infer_view_support, "baseline_tol"),

@@ -187,3 +187,29 @@ def test_bad_input_raises_a_clear_error():
         consistent_segments(views, [labels[0].astype(float), labels[1]])
     with pytest.raises(ValueError, match="unknown key"):
         consistent_segments(views, labels, {"no_such_setting": 1})
+
+
+def test_pipeline_runs_the_step_when_configured(tmp_path):
+    """segmentation.cross_view in a run: the per-view regions of a printed-props scene are merged (never split
+    by the merge-only default), the changed views' support inferred again, and the result stays consistent."""
+    from supportmap.config import load_config
+    from supportmap.datasets.native import read_sequence
+    from supportmap.datasets.synthetic import generate_sequence
+    from supportmap.pipeline import run_pipeline
+
+    seq = read_sequence(generate_sequence(tmp_path / "scene", seed=4101, n_views=5, n_props=6, templates=0,
+                                          domain="printed"))
+    runs = {}
+    for on in (False, True):
+        cfg = load_config(segmentation={"regions": "segment", "cross_view": on}, pipeline={"use_given_poses": True},
+                          output={"map": False, "overlays": False, "report": False})
+        runs[on] = run_pipeline(seq, cfg, cache_dir=tmp_path / "cache")
+    before = [len(np.unique(r[r > 0])) for r in runs[False].regions]
+    after = [len(np.unique(r[r > 0])) for r in runs[True].regions]
+    # measured: [12, 12, 17, 15, 11] -> [11, 12, 17, 13, 10] regions per view, 27 -> 26 global regions
+    assert all(a <= b for a, b in zip(after, before)) and sum(after) < sum(before), (before, after)
+    assert "cross_view" in runs[True].timings and "cross_view" not in runs[False].timings
+    ids = set(runs[True].region_ids)
+    assert len(ids) <= len(runs[False].region_ids)
+    for rel in runs[True].support["global"]:
+        assert rel["supported"] in ids and rel["supporter"] in ids
