@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -48,3 +49,21 @@ def run_cli(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
         code = exc.code if isinstance(exc.code, int) else 1
     out = capsys.readouterr()
     return code, out.out, out.err
+
+
+def rigid(rotvec, t) -> np.ndarray:
+    """4x4 rigid transform from a rotation vector (radians) and a translation."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def transform_error(est: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """(rotation degrees, translation metres) of ``est`` relative to ``truth``."""
+    from supportmap.registration.metrics import rotation_angle_deg
+
+    e = np.linalg.inv(truth) @ est
+    return float(rotation_angle_deg(e[:3, :3])), float(np.linalg.norm(e[:3, 3]))

@@ -9,25 +9,12 @@ from supportmap.datasets.errors import ConfigError
 from supportmap.datasets.types import View
 from supportmap.registration import fuse_map, register_pair, register_sequence
 from supportmap.registration.features import extract_features
-from supportmap.registration.metrics import ate_rmse, pose_errors, rotation_angle_deg, rpe
+from supportmap.registration.metrics import ate_rmse, pose_errors, rpe
 from supportmap.registration.pairwise import free_space_violation, geometric_score, view_cloud
 from supportmap.registration.ransac import kabsch, kabsch_batch, ransac_rigid, ransac_rigid_models
 
 
-def rigid(rotvec, t) -> np.ndarray:
-    """4x4 rigid transform from a rotation vector (radians) and a translation."""
-    from scipy.spatial.transform import Rotation
-
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
-    T[:3, 3] = t
-    return T
-
-
-def transform_error(est: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    """(rotation degrees, translation metres) of est relative to truth."""
-    e = np.linalg.inv(truth) @ est
-    return float(rotation_angle_deg(e[:3, :3])), float(np.linalg.norm(e[:3, 3]))
+from conftest import rigid, transform_error  # noqa: E402 - shared test helpers
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,6 @@ from supportmap.datasets.native import read_sequence
 from supportmap.registration.diagnosis import ViewEvidence, registration_warnings
 from supportmap.registration.fallbacks import fallback_pairs
 from supportmap.registration.gravity import find_support_plane, rotation_between
-from supportmap.registration.metrics import rotation_angle_deg
 from supportmap.registration.pairwise import PairReport
 from supportmap.registration.posegraph import pose_graph_poses
 from supportmap.registration.prepare import prepare_views
@@ -22,20 +21,8 @@ from supportmap.registration.sequence import align_gravity, candidate_pairs, reg
 from supportmap.registration.settings import RegistrationSettings, pair_keywords
 
 
-def rigid(rotvec, t) -> np.ndarray:
-    """4x4 rigid transform from a rotation vector (radians) and a translation."""
-    from scipy.spatial.transform import Rotation
-
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
-    T[:3, 3] = t
-    return T
-
-
-def error(est: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    """(rotation degrees, translation metres) of ``est`` relative to ``truth``."""
-    e = np.linalg.inv(truth) @ est
-    return float(rotation_angle_deg(e[:3, :3])), float(np.linalg.norm(e[:3, 3]))
+from conftest import rigid  # noqa: E402 - shared test helpers
+from conftest import transform_error as error  # noqa: E402
 
 
 def truth(views, i: int, j: int) -> np.ndarray:
