@@ -40,8 +40,9 @@ from supportmap.startup import await_prewarm
 log = logging.getLogger(__name__)
 
 __all__ = ["run_pipeline", "register", "n_steps", "PixelTarget", "TemplateTarget", "Target", "Registered",
-           "RegisteredViews", "compute_view", "register_views", "registration_stage", "view_stage", "map_stage",
-           "screen_views", "select_views", "content_hash", "view_key", "local_labels", "read_templates", "STAGES", "UNTIL"]
+           "RegisteredViews", "PerView", "per_view", "compute_view", "view_support", "cross_view_stage",
+           "register_views", "registration_stage", "view_stage", "map_stage", "screen_views", "select_views",
+           "content_hash", "view_key", "local_labels", "read_templates", "STAGES", "UNTIL"]
 
 FIXED_STEPS = 5  # registration, mapping, fusion, order, outputs (plus one step per view)
 
@@ -390,18 +391,13 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
         return _finish(runner, _partial(seq, config, ids, vws, pairs, warnings), t_start)
 
     # 2. per view: regions and support relations in local ids (cached for --resume)
-    stage = view_stage(config)
-    with runner.timer("per_view"):
-        outs = runner.each(stage, [(v, i) for i, v in zip(ids, vws)], [f"view {v.name or i}" for i, v in zip(ids, vws)],
-                           warm=_warm_view_stage(stage.settings))
-    labels, classes, local_rels = [o[0] for o in outs], [o[1] for o in outs], [o[2] for o in outs]
+    pv = per_view(vws, ids, config, runner)
     # 2b. segmentation across views (segmentation.cross_view): a boundary seen in any view is a boundary
     if config.segmentation.cross_view and config.segmentation.regions == "segment" and len(vws) > 1:
         with runner.timer("cross_view"):
-            labels, classes, local_rels = cross_view_stage(vws, labels, classes, local_rels, config)
+            pv.labels, pv.classes, pv.relations = cross_view_stage(vws, pv.labels, pv.classes, pv.relations, config)
 
-    # the fused map needs only the poses: it is built on a background thread beside steps 3-5
-    stage_views = [dataclasses.replace(v, labels=None) for v in vws]
+    # 3-6. T_R, fused support, orders and outputs; the map (poses only) on a background thread beside them
     background = ThreadPoolExecutor(1, thread_name_prefix="map")
     try:
         # beyond BACKGROUND_MAP_VIEWS the map waits for mapping: their peaks together passed 2 GiB at 200 views
@@ -409,9 +405,8 @@ def run_pipeline(seq: Sequence, config: Config, targets: list[Target] | None = N
         mapper = map_stage(config)
         if beside:
             import supportmap.registration.tsdf  # noqa: F401 - imported here, called on the thread
-        map_future = background.submit(mapper.run, stage_views, mapper.settings) if beside else None
-        res = _after_per_view(seq, config, runner, targets, templates, ids, vws, stage_views, labels, classes,
-                              local_rels, run.circular, pairs, warnings, map_future)
+        map_future = background.submit(mapper.run, pv.stage_views, mapper.settings) if beside else None
+        res = _after_per_view(seq, config, runner, run, pv, targets, templates, map_future)
     finally:
         background.shutdown(wait=True, cancel_futures=True)
     res = _finish(runner, res, t_start)
@@ -448,14 +443,40 @@ def _partial(seq: Sequence, config: Config, ids: list[int], vws: list[View], pai
         timestamps=[v.timestamp for v in vws])
 
 
-def _after_per_view(seq: Sequence, config: Config, runner: Runner, targets: list[Target] | None,
-                    templates: dict[Path, list[np.ndarray]], ids: list[int], vws: list[View],
-                    stage_views: list[View], labels: list[np.ndarray], classes: list[dict], local_rels: list[list],
-                    circular: bool, pairs: list[dict], warnings: list[str], map_future) -> Results:
+@dataclasses.dataclass
+class PerView:
+    """Step 2's outputs for the registered views, in view order: local regions, classes, support relations."""
+
+    ids: list[int]              # input view indices
+    views: list[View]           # the registered views (pose set)
+    labels: list[np.ndarray]    # local region ids per pixel (0 = none)
+    classes: list[dict]         # local id -> structure class
+    relations: list[list]       # SupportRelation in local ids
+
+    @property
+    def stage_views(self) -> list[View]:
+        """The views as the later stages see them: ground-truth labels never reach the mapper."""
+        return [dataclasses.replace(v, labels=None) for v in self.views]
+
+
+def per_view(vws: list[View], ids: list[int], config: Config, runner: Runner) -> PerView:
+    """Step 2 on every registered view: cache hits first, the rest on the runner's per-view executor."""
+    stage = view_stage(config)
+    with runner.timer("per_view"):
+        outs = runner.each(stage, [(v, i) for i, v in zip(ids, vws)], [f"view {v.name or i}" for i, v in zip(ids, vws)],
+                           warm=_warm_view_stage(stage.settings))
+    return PerView(ids, vws, [o[0] for o in outs], [o[1] for o in outs], [o[2] for o in outs])
+
+
+def _after_per_view(seq: Sequence, config: Config, runner: Runner, run: RegisteredViews, pv: PerView,
+                    targets: list[Target] | None, templates: dict[Path, list[np.ndarray]], map_future) -> Results:
     """Steps 3-6 of ``run_pipeline``: T_R, fused support, orders, and the result data with map and overlays."""
     from supportmap.multiview.region_table import region_table
 
     timer, tick = runner.timer, runner.tick
+    ids, vws, stage_views = pv.ids, pv.views, pv.stage_views
+    labels, classes, local_rels = pv.labels, pv.classes, pv.relations
+    circular, pairs, warnings = run.circular, run.registered.pairs, list(run.warnings)
     # 3. region-mapping table T_R (thesis 4.3), built and unmerged; ground-truth labels never reach the mapper
     with timer("mapping"):
         m = mapping_settings(config)
