@@ -15,7 +15,7 @@ import typer
 
 from supportmap import __version__
 from supportmap.commands import capture, data, evaluate, pipeline_cmd, register, synth, train
-from supportmap.commands import next_view
+from supportmap.commands import next_view, watch
 from supportmap.datasets.errors import SupportMapError
 from supportmap.commands.common import state
 
@@ -41,7 +41,7 @@ def _root(
                         format="%(levelname)s %(name)s: %(message)s")
 
 
-for module in (data, capture, synth, register, pipeline_cmd, train, evaluate, next_view):
+for module in (data, capture, synth, register, pipeline_cmd, train, evaluate, next_view, watch):
     module.add_commands(app)
 
 

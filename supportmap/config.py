@@ -300,6 +300,11 @@ class PipelineConfig(_Section):
                          "writing (the target machine has 2 cores)")
     prewarm: bool = Field(True, description="`supportmap run`: import the stages on a background thread "
                           "while the views load (their imports cost ~1 CPU s; decoding leaves a core idle)")
+    full_optimise_every: int = Field(5, ge=1, description="`run --resume` and `watch` on a grown sequence: "
+                                     "the cached poses are kept and only new views are registered, against "
+                                     "their registered neighbours; once this many views have been added so "
+                                     "since the last full registration, every view is registered again "
+                                     "(pairs, pose graph, gravity), which keeps drift out (1 = always)")
 
 
 class OutputConfig(_Section):

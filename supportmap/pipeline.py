@@ -98,12 +98,19 @@ Target = int | PixelTarget | TemplateTarget
 @dataclasses.dataclass
 class Registered:
     """Registration's output: a camera-to-world pose per view (+z up; None = not registered), the per-pair
-    quality named by view (the result's ``registration``), warnings, and registration.json's report."""
+    quality named by view (the result's ``registration``), warnings, and registration.json's report.
+
+    ``view_keys`` (each view's content digest), ``settings_key`` (the settings') and ``since_full`` (views
+    added incrementally since the last full registration) let a grown sequence keep these poses
+    (supportmap/incremental.py)."""
 
     poses: list[np.ndarray | None]
     pairs: list[dict]
     warnings: list[str]
     report: dict
+    view_keys: list[str] = dataclasses.field(default_factory=list)
+    settings_key: str = ""
+    since_full: int = 0
 
 
 def register_views(views: list[View], circular: bool, settings: RegistrationSettings) -> Registered:
@@ -114,6 +121,7 @@ def register_views(views: list[View], circular: bool, settings: RegistrationSett
         report = {"backend": "given poses", "failed_views": [], "warnings": [], "seconds": {"total": 0.0},
                   "failed_pairs": [], "pairs": []}
         return Registered([v.pose for v in views], [], [], report)
+    from supportmap.incremental import settings_digest, view_digests
     from supportmap.registration.sequence import register_sequence
 
     stage_views = [dataclasses.replace(v, labels=None, pose=None) for v in views]
@@ -124,31 +132,29 @@ def register_views(views: list[View], circular: bool, settings: RegistrationSett
         d.pop("transform", None)
         d["i"], d["j"] = views[p.i].name or p.i, views[p.j].name or p.j
         pairs.append(d)
-    return Registered(list(reg.poses), pairs, list(reg.warnings), reg.as_json())
+    return Registered(list(reg.poses), pairs, list(reg.warnings), reg.as_json(), view_digests(views),
+                      settings_digest(settings))
 
 
 def _registration_key(views: list[View], circular: bool, settings: RegistrationSettings) -> str:
     """The cache key of a registration: the views' colour and depth, ``circular`` and the settings that shape
     the poses (not the thread count); a camera-pose file by its content, not its name."""
-    keywords = {k: v for k, v in settings.keywords.items() if k != "workers"}
-    h = hashlib.sha256(json.dumps({"reg": {"backend": settings.backend, **keywords}, "circular": circular},
-                                  sort_keys=True, default=str).encode())
-    pose_file = keywords.get("camera_pose")
-    if pose_file and Path(pose_file).is_file():
-        h.update(Path(pose_file).read_bytes())
-    for v in views:
-        h.update(content_hash(dataclasses.replace(v, labels=None, pose=None), 0, {}).encode())
-    return "reg-" + h.hexdigest()[:32]
+    from supportmap.incremental import registration_key, view_digests
+
+    return registration_key(view_digests(views), circular, settings)
 
 
 def _registration_save(out: Registered) -> tuple[dict, dict]:
     stack = np.stack([np.full((4, 4), np.nan) if p is None else p for p in out.poses])
-    return {"poses": stack}, {"pairs": out.pairs, "warnings": out.warnings, "report": out.report}
+    return {"poses": stack}, {"pairs": out.pairs, "warnings": out.warnings, "report": out.report,
+                              "view_keys": out.view_keys, "settings_key": out.settings_key,
+                              "since_full": out.since_full}
 
 
 def _registration_load(arrays: dict, info: dict) -> Registered:
     poses = [None if np.isnan(p).any() else p for p in arrays["poses"]]
-    return Registered(poses, info["pairs"], info["warnings"], info["report"])
+    return Registered(poses, info["pairs"], info["warnings"], info["report"], list(info.get("view_keys", [])),
+                      str(info.get("settings_key", "")), int(info.get("since_full", 0)))
 
 
 def registration_stage(config: Config) -> Stage[Registered]:
@@ -191,7 +197,15 @@ def register(seq: Sequence, config: Config, runner: Runner, views: list[int] | N
         runner.tick(f"view {seq.views[i].name or i} left out")
     # 1. registration: camera-to-world poses, +z up; views that fail are reported and left out
     with runner.timer("registration"):
-        reg = runner.run(registration_stage(config), selected, circular)
+        stage = registration_stage(config)
+        reg = None
+        if stage.saved is not None:   # a grown sequence: keep the cached poses, register the new views only
+            from supportmap.incremental import resume_registration
+
+            reg = resume_registration(runner.cache, selected, circular, stage.settings,
+                                      config.pipeline.full_optimise_every)
+        if reg is None:
+            reg = runner.run(stage, selected, circular)
         keep = [k for k, p in enumerate(reg.poses) if p is not None]
         if not keep:
             raise RegistrationError(f"{seq.root or 'sequence'}: no view could be registered")

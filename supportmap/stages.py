@@ -116,6 +116,24 @@ class Cache:
         self.misses += 1
         return None
 
+    def entries(self, prefix: str, arrays: tuple[str, ...] = (), keys: tuple[str, ...] = ()
+                ) -> Iterator[tuple[str, dict[str, np.ndarray], dict]]:
+        """(key, arrays, info) of every readable, checked entry whose key starts with ``prefix`` (newest first);
+        not counted as hits or misses, damaged entries skipped without a warning (a lookup for a subset of a
+        run's inputs, supportmap/incremental.py)."""
+        if self.root is None or not self.read or not self.root.is_dir():
+            return
+        found = sorted(self.root.glob(f"{prefix}*.json"), key=lambda p: p.stat().st_mtime, reverse=True)
+        for js in found:
+            npz = js.with_suffix(".npz")
+            if not npz.is_file():
+                continue
+            try:
+                got, info = Cache._read_entry(npz, js, arrays, keys)
+            except Exception:  # noqa: BLE001 - a damaged entry is no candidate; load() warns when it is asked for
+                continue
+            yield js.stem, got, info
+
     @staticmethod
     def _read_entry(npz: Path, js: Path, arrays: tuple[str, ...], keys: tuple[str, ...]
                     ) -> tuple[dict[str, np.ndarray], dict]:

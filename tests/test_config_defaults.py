@@ -13,6 +13,7 @@ import inspect
 import pytest
 
 from supportmap.config import Config
+from supportmap.incremental import resume_registration
 from supportmap.inference.detection import detect_target
 from supportmap.inference.regions import compute_regions
 from supportmap.inference.rules import rules_support
@@ -68,6 +69,7 @@ RENAMED = [  # (config field, function, keyword) where the names differ or one f
     ("inference.baseline_tol", compute_regions, "baseline_tol"),
     ("inference.region_min_pixels", compute_regions, "min_pixels"),
     ("pipeline.workers", register_sequence, "workers"),
+    ("pipeline.full_optimise_every", resume_registration, "full_optimise_every"),
     ("pipeline.workers", build_region_table, "workers"),
     ("seed", register_sequence, "seed"),
     ("seed", segment_view, "seed"),
