@@ -137,16 +137,18 @@ def _find_base(cache, digests: list[str], settings_key: str):
     return best
 
 
-def resume_registration(cache, views: list[View], circular: bool, settings, full_optimise_every: int = 5):
+def resume_registration(cache, stage, views: list[View], circular: bool, full_optimise_every: int = 5):
     """A ``Registered`` for ``views`` from a cached registration of a subset of them, or None (register all).
 
+    ``stage``: the pipeline's registration stage (its settings, and how its output is saved).
     None when the cache holds the whole selection already (the stage's own hit), holds no usable subset,
     or ``full_optimise_every`` views have been added since the last full registration (counting these). The result
     is stored under the whole selection's key, so the next run of the same views is a plain hit.
     """
     from supportmap.pipeline import Registered
 
-    if cache.root is None or not cache.read or settings.use_given_poses or settings.backend == "colmap":
+    settings = stage.settings
+    if stage.saved is None or cache.root is None or not cache.read or settings.use_given_poses or settings.backend == "colmap":
         return None
     t0 = time.perf_counter()
     digests = view_digests(views)
@@ -190,9 +192,7 @@ def resume_registration(cache, views: list[View], circular: bool, settings, full
         named.append(d)
     out = Registered(poses, list(info["pairs"]) + named, list(info["warnings"]) + warnings, report,
                      view_keys=digests, settings_key=skey, since_full=since)
-    from supportmap.pipeline import _registration_save
-
-    cache.store(key, *_registration_save(out))
+    cache.store(key, *stage.saved.save(out))
     return out
 
 

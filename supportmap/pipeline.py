@@ -31,6 +31,7 @@ from supportmap.config import Config
 from supportmap.datasets.errors import ConfigError, DataFormatError, RegistrationError
 from supportmap.datasets.labels import display_names, local_labels
 from supportmap.datasets.types import Sequence, StructureClass, SupportRelation, SupportType, View
+from supportmap.incremental import registration_key, resume_registration, settings_digest, view_digests
 from supportmap.results import Results
 from supportmap.stages import (STAGES, UNTIL, Progress, RegistrationSettings, Runner, Saved, Stage, ViewSettings,
                                detection_keywords, fusion_settings, map_settings, mapping_settings,
@@ -121,7 +122,6 @@ def register_views(views: list[View], circular: bool, settings: RegistrationSett
         report = {"backend": "given poses", "failed_views": [], "warnings": [], "seconds": {"total": 0.0},
                   "failed_pairs": [], "pairs": []}
         return Registered([v.pose for v in views], [], [], report)
-    from supportmap.incremental import settings_digest, view_digests
     from supportmap.registration.sequence import register_sequence
 
     stage_views = [dataclasses.replace(v, labels=None, pose=None) for v in views]
@@ -139,8 +139,6 @@ def register_views(views: list[View], circular: bool, settings: RegistrationSett
 def _registration_key(views: list[View], circular: bool, settings: RegistrationSettings) -> str:
     """The cache key of a registration: the views' colour and depth, ``circular`` and the settings that shape
     the poses (not the thread count); a camera-pose file by its content, not its name."""
-    from supportmap.incremental import registration_key, view_digests
-
     return registration_key(view_digests(views), circular, settings)
 
 
@@ -198,12 +196,8 @@ def register(seq: Sequence, config: Config, runner: Runner, views: list[int] | N
     # 1. registration: camera-to-world poses, +z up; views that fail are reported and left out
     with runner.timer("registration"):
         stage = registration_stage(config)
-        reg = None
-        if stage.saved is not None:   # a grown sequence: keep the cached poses, register the new views only
-            from supportmap.incremental import resume_registration
-
-            reg = resume_registration(runner.cache, selected, circular, stage.settings,
-                                      config.pipeline.full_optimise_every)
+        # a grown sequence: the cached poses kept, only the new views registered (supportmap/incremental.py)
+        reg = resume_registration(runner.cache, stage, selected, circular, config.pipeline.full_optimise_every)
         if reg is None:
             reg = runner.run(stage, selected, circular)
         keep = [k for k, p in enumerate(reg.poses) if p is not None]

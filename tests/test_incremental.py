@@ -110,15 +110,15 @@ def test_full_registration_every_n_views(work, circular_scene):
     _copy_view(circular_scene, work / "seq", N - 1)
     seq = read_sequence(work / "seq")
     _, views, _ = screen_views(seq.views, list(range(len(seq))))
-    settings = registration_stage(_config()).settings
+    stage = registration_stage(_config())
     cache = Cache(cache_dir_for(work / "out"))
     # one view added, a full registration due every view: the whole sequence is registered again
-    assert resume_registration(cache, views, seq.circular, settings, 1) is None
-    reg = resume_registration(cache, views, seq.circular, settings, 5)
+    assert resume_registration(cache, stage, views, seq.circular, 1) is None
+    reg = resume_registration(cache, stage, views, seq.circular, 5)
     assert reg is not None and reg.since_full == 1
     assert reg.report["incremental"]["added"] == [f"{N - 1:06d}"]
     # stored under the whole selection's key: asked again, the stage's own entry answers
-    assert resume_registration(cache, views, seq.circular, settings, 5) is None
+    assert resume_registration(cache, stage, views, seq.circular, 5) is None
 
 
 def test_watch_once_processes_the_new_view(work, circular_scene, monkeypatch):
