@@ -127,11 +127,13 @@ def test_watch_once_processes_the_new_view(work, circular_scene, monkeypatch):
     from supportmap.cli import app
 
     _copy_view(circular_scene, work / "seq", N - 1)
-    _calls(monkeypatch)
+    pairs = _calls(monkeypatch)
     result = CliRunner().invoke(app, ["watch", str(work / "seq"), "--out", str(work / "out"), "--once",
                                       "--interval", "0.05", "--regions", "labels"])
     assert result.exit_code == 0, result.output
-    assert f"{N - 1:06d}: " in result.output and f"{N}/{N} views kept" in result.output
+    # one run over the views there, on the cached poses: only the new view was registered
+    assert f"({N} views): " in result.output and f"{N}/{N} views kept" in result.output
+    assert pairs and all(f"{N - 1:06d}" in p for p in pairs)
     assert read_results(work / "out").view_ids == list(range(N))
 
 

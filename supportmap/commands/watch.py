@@ -80,11 +80,7 @@ def watch_folder(seq: Path, out: Path, config, interval: float = 0.5, once: bool
                  echo=typer.echo) -> int:
     """Poll ``seq`` every ``interval`` seconds; after each new view, run and rewrite ``out``. Returns the number
     of runs. ``once``: process the views there now (two polls ``interval`` apart) and return."""
-    from supportmap.commands.pipeline_cmd import cache_dir_for
     from supportmap.datasets.atomic import RESULT, check_output, interrupt_guard
-    from supportmap.datasets.types import StructureClass
-    from supportmap.pipeline import run_pipeline
-    from supportmap.results import printable, write_results
 
     seq, out = Path(seq), Path(out)
     if not seq.is_dir():
@@ -95,6 +91,7 @@ def watch_folder(seq: Path, out: Path, config, interval: float = 0.5, once: bool
     out = check_output(out, RESULT, inputs=[seq])
     folder = _Folder(seq)
     done: list[str] = []
+    failed: dict[str, tuple[int, int]] = {}   # views a run failed on, by their sizes then: retried once rewritten
     runs = 0
     before = _sizes(seq)
     try:
@@ -102,35 +99,50 @@ def watch_folder(seq: Path, out: Path, config, interval: float = 0.5, once: bool
             while True:
                 time.sleep(interval)
                 now = _sizes(seq)
-                ready = [s for s in stable_views(before, now) if s not in done]
+                ready = [s for s in stable_views(before, now) if s not in done and failed.get(s) != now[s]]
                 before = now
-                # the first run takes every view there; after it, one view per run (in name order)
-                batches = [ready] if not done and ready else [[s] for s in ready]
-                for batch in batches:
-                    names = sorted(done + batch)
-                    t = time.perf_counter()
-                    try:
-                        res = run_pipeline(folder.sequence(names), config, cache_dir=cache_dir_for(out),
-                                           resume=True)
-                        write_results(out, res)
-                    except SupportMapError as exc:
-                        if once:
-                            raise
-                        echo(f"{batch[-1]}: error: {printable(str(exc))}")
-                        folder.views.pop(batch[-1], None)   # read again next time (it may have been rewritten)
-                        continue
-                    done = names
-                    runs += 1
-                    props = sum(r["class"] == StructureClass.PROP.value for r in res.support["regions"])
-                    echo(f"{batch[-1]}: {time.perf_counter() - t:.2f} s, {len(res.view_ids)}/{len(names)} views "
-                         f"kept, {props} props, {len(res.warnings)} warnings")
-                    for w in res.warnings:
-                        echo(f"  warning: {printable(w)}")
+                # one run for the views that became ready since the last poll: one view at a time while
+                # the runs keep up with the capture, all that arrived meanwhile when they fall behind
+                if ready:
+                    if _run(folder, ready, done, out, config, once, echo):
+                        done = sorted(done + ready)
+                        runs += 1
+                    else:
+                        failed.update({s: now[s] for s in ready})
                 if once:
                     return runs
     except KeyboardInterrupt:
         echo(f"stopped: {len(done)} views processed; {out} holds the last result")
     return runs
+
+
+def _run(folder: _Folder, batch: list[str], done: list[str], out: Path, config, once: bool, echo) -> bool:
+    """One run over ``done`` and the new views ``batch``, OUT rewritten and one line printed; False when it
+    failed (the error printed; raised with ``once``)."""
+    from supportmap.commands.pipeline_cmd import cache_dir_for
+    from supportmap.datasets.types import StructureClass
+    from supportmap.pipeline import run_pipeline
+    from supportmap.results import printable, write_results
+
+    names = sorted(done + batch)
+    label = ",".join(batch) if len(batch) <= 3 else f"{batch[0]}..{batch[-1]} ({len(batch)} views)"
+    t = time.perf_counter()
+    try:
+        res = run_pipeline(folder.sequence(names), config, cache_dir=cache_dir_for(out), resume=True)
+        write_results(out, res)
+    except SupportMapError as exc:
+        if once:
+            raise
+        echo(f"{label}: error: {printable(str(exc))}")
+        for name in batch:   # read again next time (they may have been rewritten)
+            folder.views.pop(name, None)
+        return False
+    props = sum(r["class"] == StructureClass.PROP.value for r in res.support["regions"])
+    echo(f"{label}: {time.perf_counter() - t:.2f} s, {len(res.view_ids)}/{len(names)} views kept, "
+         f"{props} props, {len(res.warnings)} warnings")
+    for w in res.warnings:
+        echo(f"  warning: {printable(w)}")
+    return True
 
 
 def add_commands(app: typer.Typer) -> None:
