@@ -48,7 +48,9 @@ def run_register(seq_path: Path, out: Path, backend: str | None = None, config: 
     from supportmap.datasets.atomic import RESULT, check_output
     from supportmap.pipeline import register
     from supportmap.stages import Runner
+    from supportmap.startup import skip_open3d_plotly
 
+    skip_open3d_plotly()   # before registration imports open3d: its plotly drawing (dash) is ~0.4 s of start-up
     check_output(out, RESULT, inputs=[seq_path])
     if rerun is not None:
         from supportmap.datasets.atomic import check_output_file
