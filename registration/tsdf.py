@@ -2,8 +2,9 @@
 
 :func:`build_map` integrates every posed view into Open3D's tensor ``VoxelBlockGrid`` (a hashed grid of
 8^3-voxel blocks holding a truncated signed distance, a weight and a colour) and extracts the zero
-crossing with marching cubes; the voxel-averaged point cloud of :func:`fusion.fuse_map` is kept beside it
-(``map_points.ply``). :func:`label_map` then gives every mesh vertex the global region id that most views
+crossing with marching cubes; the mesh's own vertices are the point cloud kept beside it (``map_points.ply``;
+the voxel-averaged pixels of :func:`fusion.fuse_map` with ``points_from="pixels"``, a second pass over every
+pixel that cost a third of the TSDF's time on 12 7-Scenes frames). :func:`label_map` then gives every mesh vertex the global region id that most views
 see at its pixel.
 
 Depth is ``View.depth``: float32 metres, so Open3D's ``depth_scale`` is 1 (its default 1000 is for uint16
@@ -125,16 +126,20 @@ def integrate_views(used: list[tuple[View, np.ndarray]], voxel_size: float = VOX
 def build_map(views: list[View], poses: list[np.ndarray | None], voxel_size: float = VOXEL_SIZE,
               trunc_voxels: float = TRUNC_VOXELS, depth_max: float = DEPTH_MAX,
               weight_threshold: float = WEIGHT_THRESHOLD,
-              points: bool = True, points_voxel_size: float = 0.005, points_stride: int = 3,
-              points_max_depth: float = 4.0, points_max_points: int = 2_000_000) -> FusedMap:
+              points: bool = True, points_from: str = "mesh", points_voxel_size: float = 0.005,
+              points_stride: int = 3, points_max_depth: float = 4.0,
+              points_max_points: int = 2_000_000) -> FusedMap:
     """The TSDF mesh of ``views`` at camera-to-world ``poses`` (views without a pose are skipped: an empty map
     when none has one, as registration leaves views it could not place without a pose).
 
     ``voxel_size`` metres, truncation ``trunc_voxels`` voxels, readings beyond ``depth_max`` metres ignored;
-    a vertex needs more than ``weight_threshold`` views to see it. With ``points`` the voxel-averaged cloud of
-    :func:`fuse_map` (``points_voxel_size``, every ``points_stride``-th pixel, readings within
-    ``points_max_depth``, at most ``points_max_points`` points) is built too.
+    a vertex needs more than ``weight_threshold`` views to see it. With ``points`` the map's point cloud is set
+    too: ``points_from="mesh"`` the mesh's vertices and colours (no further work); ``"pixels"`` the
+    voxel-averaged cloud of :func:`fuse_map` (``points_voxel_size``, every ``points_stride``-th pixel, readings
+    within ``points_max_depth``, at most ``points_max_points`` points), which passes over every pixel again.
     """
+    if points_from not in ("mesh", "pixels"):
+        raise SupportMapError(f"map: points_from must be 'mesh' or 'pixels', got {points_from!r}")
     used = _check_views(views, poses)
     if voxel_size <= 0 or trunc_voxels <= 0 or depth_max <= 0:
         raise SupportMapError(f"map: voxel size {voxel_size}, truncation {trunc_voxels} voxels and depth cut "
@@ -149,7 +154,9 @@ def build_map(views: list[View], poses: list[np.ndarray | None], voxel_size: flo
                              np.clip(mesh.vertex.colors.numpy() + 0.5, 0, 255))
         else:   # no voxel seen often enough
             fused = FusedMap.empty()
-    if points and used:
+    if points and points_from == "mesh":
+        fused.points, fused.point_colors = fused.vertices.copy(), fused.colors.copy()
+    elif points and used:
         from supportmap.registration.fusion import fuse_map
 
         cloud = fuse_map([v for v, _ in used], [p for _, p in used], voxel_size=points_voxel_size,

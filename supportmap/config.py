@@ -325,7 +325,11 @@ class OutputConfig(_Section):
     mesh_trunc_voxels: float = Field(3.0, gt=0, description="TSDF truncation in voxels (24 mm at 8 mm): above the sensor noise at the pile, below thin props; 3 beat 4 on seeds 5000-5002")
     mesh_max_depth: float = Field(2.5, gt=0, description="the mesh ignores depth readings beyond this, metres: 2.0 m is 0.5 mm better on generated scenes but cuts 46% of the 7-Scenes kitchen's depth, 2.5 m 20%")
     mesh_weight_threshold: float = Field(0.0, ge=0, description="a mesh vertex needs more than this many views: 0 keeps what one view alone sees (99% of the seen true surface within 1 cm, median 1.5 mm; 1: 83%, 0.9 mm)")
-    map_max_depth: float = Field(4.0, gt=0, description="map_points.ply ignores depth readings beyond this, metres "
+    map_points_from: Literal["mesh", "pixels"] = Field(
+        "mesh", description="map_points.ply: mesh = the vertices of the map.ply mesh (no second pass over the "
+        "pixels; 0.5 CPU s less on 12 7-Scenes frames); pixels = every map_stride-th pixel of every view averaged "
+        "in registration.map_voxel_size voxels (registration/tsdf.py's value)")
+    map_max_depth: float = Field(4.0, gt=0, description="map_points.ply (map_points_from pixels) ignores depth readings beyond this, metres "
                                  "(registration/fusion.py's value)")
     map_max_points: int = Field(2_000_000, ge=1, description="map_points.ply holds at most this many points "
                                 "(registration/fusion.py's value)")

@@ -425,8 +425,8 @@ def map_settings(config: Config) -> dict:
     """build_map's keywords (registration/tsdf.py: the map.ply mesh and the map_points.ply cloud)."""
     o = config.output
     return dict(voxel_size=o.mesh_voxel_size, trunc_voxels=o.mesh_trunc_voxels, depth_max=o.mesh_max_depth,
-                weight_threshold=o.mesh_weight_threshold, points_voxel_size=config.registration.map_voxel_size,
-                points_stride=o.map_stride, points_max_depth=o.map_max_depth, points_max_points=o.map_max_points)
+                weight_threshold=o.mesh_weight_threshold, points_from=o.map_points_from,
+                points_voxel_size=config.registration.map_voxel_size, points_stride=o.map_stride, points_max_depth=o.map_max_depth, points_max_points=o.map_max_points)
 
 
 def verify_keywords(config: Config) -> dict:

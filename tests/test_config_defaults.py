@@ -55,6 +55,7 @@ RENAMED = [  # (config field, function, keyword) where the names differ or one f
     ("fusion.split_mixed_min_views", split_mixed_regions, "min_views"),
     ("fusion.split_stacked_min_views", split_stacked_regions, "min_views"),
     ("output.map_stride", build_map, "points_stride"),
+    ("output.map_points_from", build_map, "points_from"),
     ("output.map_max_depth", build_map, "points_max_depth"),
     ("output.map_max_points", build_map, "points_max_points"),
     ("mapping.ratio", map_two_views, "ratio"),                 # build_region_table passes them on (**params)

@@ -97,6 +97,19 @@ def test_one_view_alone_gives_its_surface(views, scene):
     assert len(one.points) > 1000 and one.point_colors.dtype == np.uint8
 
 
+def test_map_points_from_the_mesh_or_the_pixels(views, scene):
+    """The default cloud is the mesh's own vertices; "pixels" voxel-averages the views' pixels, on the same surfaces."""
+    mesh = build_map(views[:2], [v.pose for v in views[:2]], voxel_size=0.006)
+    np.testing.assert_array_equal(mesh.points, mesh.vertices)
+    np.testing.assert_array_equal(mesh.point_colors, mesh.colors)
+    pix = build_map(views[:2], [v.pose for v in views[:2]], voxel_size=0.006, points_from="pixels",
+                    points_voxel_size=0.01)
+    assert len(pix.points) > 1000 and len(pix.points) != len(pix.vertices)
+    assert np.median(scene.compute_distance(o3d.core.Tensor(pix.points)).numpy()) < 0.003
+    with pytest.raises(SupportMapError, match="points_from"):
+        build_map(views[:1], [views[0].pose], points_from="voxels")
+
+
 def test_label_map_gives_each_surface_its_region(fused, views):
     label_map(fused, views, [v.labels for v in views])
     on_box = _box_distance(fused.vertices.astype(np.float64)) < 0.003
