@@ -14,7 +14,6 @@ from pathlib import Path
 
 import lzf
 import numpy as np
-from pypcd4 import Encoding, PointCloud
 
 from supportmap.datasets.errors import DataFormatError
 
@@ -140,6 +139,8 @@ def read_pcd(path: str | Path) -> tuple[dict[str, np.ndarray], int, int]:
     """Read a PCD file into ({field: array of POINTS values}, width, height); ascii, binary or binary_compressed."""
     path = Path(path)
     raw, (fields, dtypes, counts, width, height, npts, kind, pos) = _checked_file(path)
+    from pypcd4 import PointCloud   # here, not at import: pypcd4 is ~0.2 s of every command's start-up
+
     try:
         cloud = PointCloud.from_fileobj(io.BytesIO(raw))
     except Exception as exc:  # noqa: BLE001 - pypcd4 raises ValueError, RuntimeError, struct.error, ...
@@ -218,6 +219,8 @@ def write_pcd(path: str | Path, fields: dict[str, np.ndarray], width: int, heigh
                                   for x, a in zip(row, arrays)) for row in cols)
         Path(path).write_bytes(("\n".join(head) + "\n" + body + "\n").encode("ascii"))
         return
+    from pypcd4 import Encoding, PointCloud
+
     encoding = {"binary": Encoding.BINARY, "binary_compressed": Encoding.BINARY_COMPRESSED}.get(data)
     if encoding is None:
         raise ValueError(f"unknown PCD data kind {data!r}")
