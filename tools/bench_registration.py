@@ -12,7 +12,9 @@ Runs on the first 12 and all 40 7-Scenes kitchen frames, the TUM fr1/xyz pair,
 ``--sparse N``: the generator's sparse domain at its reporting seed (docs/domains.md: 6200, 8 views at most),
 ``--circle4 N``: 4-view circles 90 degrees apart (seeds 300..), both beside Open3D's odometry and multiway
 recipe; ``--kitchen-from K``: the 7-Scenes frames start at frame K (frames 0-11 were used for tuning);
-``--process``: whole-process seconds of ``supportmap register`` against a process running Open3D's odometry.
+``--process``: whole-process seconds of ``supportmap register`` against a process running Open3D's odometry
+(``--repeat N``: N alternating pairs of runs, medians and the median of the per-pair ratios, as one pair's
+ratio moves by 0.2 on a shared machine); ``--frames "" --no-tum --process`` runs that alone.
 """
 
 from __future__ import annotations
@@ -269,7 +271,7 @@ def bench_sparse(n_scenes: int, circles: int) -> None:
             bench_sparse_set("4-view circles, 90 degrees apart (seeds 300..)", seqs)
 
 
-def bench_process(n: int = 12, start: int = 12) -> None:
+def bench_process(n: int = 12, start: int = 12, repeat: int = 1) -> None:
     """Whole-process wall / CPU seconds: ``supportmap register`` against Open3D's chained odometry in a process."""
     import resource
     import subprocess
@@ -291,15 +293,24 @@ def bench_process(n: int = 12, start: int = 12) -> None:
         return time.perf_counter() - t, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
     views = load_sevenscenes(DATA / "sevenscenes-kitchen", max_views=start + n).views[start:]
-    with tempfile.TemporaryDirectory() as tmp:
-        ours = run([str(exe), "-q", "register", str(DATA / "sevenscenes-kitchen"), "--out", f"{tmp}/out",
-                    "--start", str(start), "--max-views", str(n)])
+    pairs = []
+    for i in range(max(1, repeat)):
+        with tempfile.TemporaryDirectory() as tmp:
+            ours = run([str(exe), "-q", "register", str(DATA / "sevenscenes-kitchen"), "--out", f"{tmp}/out",
+                        "--start", str(start), "--max-views", str(n)])
         odo = run([sys.executable, "-c", odo_code])
+        pairs.append((ours, odo))
+    ours = tuple(float(np.median([p[0][k] for p in pairs])) for k in range(2))
+    odo = tuple(float(np.median([p[1][k] for p in pairs])) for k in range(2))
     print(f"\n### Whole process, {n} 7-Scenes frames from frame {start} ({views[0].shape[1]}x{views[0].shape[0]})\n")
     print("| process | wall s | CPU s |\n|---|---|---|")
     print(f"| supportmap register | {ours[0]:.2f} | {ours[1]:.2f} |")
     print(f"| Open3D chained RGB-D odometry (python -c) | {odo[0]:.2f} | {odo[1]:.2f} |")
     print(f"\nratio supportmap / Open3D odometry: wall {ours[0] / odo[0]:.2f}, CPU {ours[1] / odo[1]:.2f}")
+    if len(pairs) > 1:
+        cpu = sorted(o[1] / d[1] for o, d in pairs)
+        print(f"{len(pairs)} pairs (medians above); CPU ratio per pair: median {np.median(cpu):.2f}, "
+              f"range {cpu[0]:.2f}-{cpu[-1]:.2f}")
 
 
 def main() -> None:
@@ -313,6 +324,7 @@ def main() -> None:
     ap.add_argument("--sparse", type=int, default=0, help="number of sparse-domain scenes (reporting seed 6200)")
     ap.add_argument("--circle4", type=int, default=0, help="number of 4-view 90-degree circles")
     ap.add_argument("--process", action="store_true", help="whole-process times on 12 frames from --kitchen-from")
+    ap.add_argument("--repeat", type=int, default=1, help="--process: alternating pairs of runs (medians)")
     ap.add_argument("--no-tum", action="store_true", help="leave out the TUM pair")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
@@ -323,7 +335,7 @@ def main() -> None:
     if args.sparse or args.circle4:
         bench_sparse(args.sparse, args.circle4)
     if args.process:
-        bench_process(12, args.kitchen_from)
+        bench_process(12, args.kitchen_from, args.repeat)
     if args.synthetic:
         bench_synthetic(args.synthetic)
     if args.scenes is not None:
