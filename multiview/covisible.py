@@ -33,7 +33,7 @@ def _dense_lut(c) -> np.ndarray:
 
 
 def covisible_counts(cues: list, v: int, tolerance: float = 0.02, search: int = 12, cell: int = 3, step: int = 2,
-                     neighbours: int = 16) -> list[tuple[int, np.ndarray]]:
+                     neighbours: int = 16, memo=None, keys: list | None = None) -> list[tuple[int, np.ndarray]]:
     """Per other view o: (1+n_v)x(1+n_o) votes of o's points for view ``v``'s regions, by o's region.
 
     A point votes for the region ``v`` sees where it projects when ``v``'s depth agrees
@@ -44,6 +44,8 @@ def covisible_counts(cues: list, v: int, tolerance: float = 0.02, search: int = 
     the ``neighbours`` views whose cameras are nearest vote (all of them up to 17 views), so the
     pass grows linearly, not quadratically, with long captures. Rows and columns are dense
     indices (``c.ids`` order, 0 = no region); the counts depend on geometry only, not on the table.
+    ``memo`` (a mapping with ``get``/``put``) and ``keys`` (per view, a digest of its cues' inputs) keep each
+    pair's votes and hole candidates, so only the pairs with a new view are projected again.
     """
     c = cues[v]
     if c.depth is None or c.pose is None:
@@ -57,13 +59,16 @@ def covisible_counts(cues: list, v: int, tolerance: float = 0.02, search: int = 
     if len(others) > neighbours:
         gap = [float(np.linalg.norm(cues[o].pose[:3, 3] - c.pose[:3, 3])) for o in others]
         others = sorted(o for _, o in sorted(zip(gap, others))[:neighbours])
-    projections = [project(cues[o].half_points if step == 2 and cues[o].half_points is not None
-                           else cues[o].points[::step], c.pose, c.intrinsics) for o in others]
-    padded = np.pad(c.depth, search) if search > 0 else None
-    shifts = image_shifts(projections, c.depth, tolerance, search, padded=padded)
-    out, holes = [], []
-    for k, (o, (u, vv, z), (du, dv)) in enumerate(zip(others, projections, shifts)):
-        co = cues[o]
+    pair_keys = [None if memo is None or keys is None else (keys[v], keys[o], tolerance, search, step)
+                 for o in others]
+    done = {k: memo.get(pk) for k, pk in enumerate(pair_keys) if pk is not None}
+    todo = [k for k in range(len(others)) if done.get(k) is None]
+    projections = [project(cues[others[k]].half_points if step == 2 and cues[others[k]].half_points is not None
+                           else cues[others[k]].points[::step], c.pose, c.intrinsics) for k in todo]
+    padded = np.pad(c.depth, search) if search > 0 and todo else None
+    shifts = image_shifts(projections, c.depth, tolerance, search, padded=padded) if todo else []
+    for k, (u, vv, z), (du, dv) in zip(todo, projections, shifts):
+        co = cues[others[k]]
         if du or dv:
             u, vv = u + du, vv + dv
         # negative pixels read as huge unsigned ones: one comparison per axis
@@ -75,9 +80,15 @@ def covisible_counts(cues: list, v: int, tolerance: float = 0.02, search: int = 
         seen = ok & (zb > 0) & (np.abs(zb - z) < tolerance + 0.01 * z)
         n_o = len(co.ids) + 1
         cells = lab_idx[lab[seen]] * n_o + dl[seen]
-        out.append((o, np.bincount(cells, minlength=(len(c.ids) + 1) * n_o).reshape(-1, n_o)))
         hole = ok & (zb == 0)
-        holes.append((pix[hole], z[hole], dl[hole], np.full(int(hole.sum()), k)))
+        done[k] = (np.bincount(cells, minlength=(len(c.ids) + 1) * n_o).reshape(-1, n_o), pix[hole], z[hole], dl[hole])
+        if pair_keys[k] is not None:
+            memo.put(pair_keys[k], done[k])
+    out, holes = [], []
+    for k, o in enumerate(others):
+        m, hp, hz, hd = done[k]
+        out.append((o, m.copy()))  # the hole votes below add to it: the memo keeps its own
+        holes.append((hp, hz, hd, np.full(len(hp), k)))
     if holes and sum(len(x[0]) for x in holes):
         pix, z, dl, src = (np.concatenate(x) for x in zip(*holes))
         lab = flat_l[pix]

@@ -20,7 +20,11 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
+import json
 import logging
+import threading
+from collections import OrderedDict
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +46,117 @@ from supportmap.multiview.reappear import (
 )
 
 log = logging.getLogger(__name__)
+
+
+class MappingMemo:
+    """What T_R computes per view and per pair of views, kept between builds (``supportmap watch``, ``run --resume``).
+
+    Entries are keyed by ``view_digest`` of the views involved (labels, depth, pose, camera) and the settings
+    that shape them, so a build over a grown sequence recomputes only the new view's cues, the pairs with it
+    and the co-visible votes it casts or receives; the table is the same as without the memo. A key's first
+    element is its kind ("cues", "match", "covisible"); each kind keeps its ``sizes`` most recently used
+    entries (the cues hold a view's depth and points: few of them). Safe to share between the build's threads.
+    """
+
+    SIZES = {"cues": 32, "match": 4096, "covisible": 8192}
+
+    def __init__(self, sizes: dict[str, int] | None = None) -> None:
+        self.sizes = dict(self.SIZES, **(sizes or {}))
+        self._items: dict[str, OrderedDict] = {kind: OrderedDict() for kind in self.sizes}
+        self._lock = threading.Lock()
+        self.hits = 0
+        self.misses = 0
+        self.last_keys: list[str] = []  # the view digests of the latest build that used the memo
+
+    def get(self, key):
+        """The value stored under ``key`` (marked as recently used), or None."""
+        with self._lock:
+            items = self._items[key[0]]
+            value = items.get(key)
+            if value is None:
+                self.misses += 1
+                return None
+            items.move_to_end(key)
+            self.hits += 1
+            return value
+
+    def put(self, key, value) -> None:
+        """Store ``value`` under ``key``, dropping its kind's least recently used entries beyond its size."""
+        with self._lock:
+            items = self._items[key[0]]
+            items[key] = value
+            items.move_to_end(key)
+            while len(items) > self.sizes[key[0]]:
+                items.popitem(last=False)
+
+    def items(self, kind: str) -> list:
+        """(key, value) of the entries of one kind, least recently used first."""
+        with self._lock:
+            return list(self._items[kind].items())
+
+    def clear(self) -> None:
+        """Forget every entry (a new process starts with none)."""
+        with self._lock:
+            for items in self._items.values():
+                items.clear()
+            self.hits = self.misses = 0
+
+
+MEMO = MappingMemo()  # the process's memo, as the pipeline passes it
+
+
+def view_digest(view: View, labels: np.ndarray) -> str:
+    """sha256 over what a view's region cues are made of: its labels, depth, pose and camera."""
+    h = hashlib.sha256()
+    for arr in (labels, view.depth, view.pose):
+        if arr is None:
+            h.update(b"none")
+            continue
+        a = np.ascontiguousarray(arr)
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    h.update(repr(view.intrinsics).encode())
+    return h.hexdigest()[:32]
+
+
+def memo_entry(memo: MappingMemo, keys: list[str]) -> tuple[dict[str, np.ndarray], dict]:
+    """The pair matches and co-visible votes among the views ``keys`` as a cache entry (arrays, info), so a later
+    process (``run --resume``) starts from them (``memo_load``); the cues are left out (a view's depth and points:
+    recomputed for less than reading them back)."""
+    wanted = set(keys)
+    matches = [[list(k[1:]), [list(p) for p in m.pairs], m.omitted, m.new,
+                [[i, j, float(v)] for (i, j), v in m.scores.items()], m.log]
+               for k, m in memo.items("match") if k[1] in wanted and k[2] in wanted]
+    votes = [(k, v) for k, v in memo.items("covisible") if k[1] in wanted and k[2] in wanted]
+    flat = [v[0].ravel() for _, v in votes]
+    arrays = {"counts": np.concatenate(flat).astype(np.int64) if flat else np.zeros(0, np.int64),
+              "shapes": np.array([v[0].shape for _, v in votes], dtype=np.int64).reshape(-1, 2),
+              "hole_len": np.array([len(v[1]) for _, v in votes], dtype=np.int64),
+              "hole_pix": np.concatenate([v[1] for _, v in votes]).astype(np.int64) if votes else np.zeros(0, np.int64),
+              "hole_z": np.concatenate([v[2] for _, v in votes]).astype(np.float64) if votes else np.zeros(0),
+              "hole_dense": np.concatenate([v[3] for _, v in votes]).astype(np.int64) if votes else np.zeros(0, np.int64)}
+    return arrays, {"match": matches, "covisible": [list(k[1:]) for k, _ in votes]}
+
+
+def memo_load(memo: MappingMemo, arrays: dict[str, np.ndarray], info: dict) -> int:
+    """Put a ``memo_entry``'s matches and votes into ``memo``; how many entries were loaded."""
+    for k, pairs, omitted, new, scores, notes in info["match"]:
+        memo.put(("match", *k), RegionMatch(pairs=[tuple(p) for p in pairs], omitted=list(omitted), new=list(new),
+                                            scores={(int(i), int(j)): float(v) for i, j, v in scores}, log=list(notes)))
+    sizes = np.prod(arrays["shapes"], axis=1) if len(arrays["shapes"]) else np.zeros(0, np.int64)
+    at = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    hat = np.concatenate([[0], np.cumsum(arrays["hole_len"])]).astype(np.int64)
+    for n, k in enumerate(info["covisible"]):
+        m = arrays["counts"][at[n]:at[n + 1]].reshape(tuple(arrays["shapes"][n]))
+        sl = slice(hat[n], hat[n + 1])
+        memo.put(("covisible", k[0], k[1], float(k[2]), int(k[3]), int(k[4]), k[5]),
+                 (m, arrays["hole_pix"][sl], arrays["hole_z"][sl], arrays["hole_dense"][sl]))
+    return len(info["match"]) + len(info["covisible"])
+
+
+def _settings_digest(**settings) -> str:
+    """A short digest of the settings that shape a memo entry."""
+    return hashlib.sha256(json.dumps(settings, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 @dataclass
@@ -154,7 +269,7 @@ def build_region_table(views: list[View], labels: list[np.ndarray], circular: bo
                        min_share: float = 0.5, depth_tolerance: float = 0.02, split_share: float = 0.8,
                        search: int = 12, seed: int = 0, features: list | None = None, orphan_gap: float = 0.02,
                        covisible: bool = True, covisible_points: int = 10, workers: int = 2,
-                       **params) -> RegionTable:
+                       memo: MappingMemo | None = None, **params) -> RegionTable:
     """Build T_R over N views (thesis 4.3.2) from each view's local label image.
 
     ``poses`` (camera-to-world) override the views' own. Pairs of views are matched by
@@ -170,7 +285,8 @@ def build_region_table(views: list[View], labels: list[np.ndarray], circular: bo
     of the other views: 10 ~ the pairwise ``min_points``; measured on 20 generated scenes).
     ``features``: per-view SIFT features to reuse. ``workers``: threads (the caller's included) for
     the work that needs no table (cues, pair matches, co-visible counts; ``executor.Tasks``); the table
-    does not depend on it.
+    does not depend on it. ``memo``: the per-view cues, pair matches and co-visible votes of earlier builds
+    (``MappingMemo``; None: computed afresh); the table does not depend on it either.
     """
     params = dict(params, min_matches=min_matches, min_points=min_points, min_share=min_share,
                   depth_tolerance=depth_tolerance, split_share=split_share, search=search, seed=seed)
@@ -180,27 +296,56 @@ def build_region_table(views: list[View], labels: list[np.ndarray], circular: bo
         views = [dataclasses.replace(v, pose=p) for v, p in zip(views, poses)]
     helpers = workers - 1 if workers > 1 and len(views) > 1 else 0
     with Tasks(helpers, name="mapping") as tasks:
+        # with given features the cues depend on more than the digest covers: no memo
+        keys = None if memo is None or features is not None else \
+            [t.result() for t in tasks.map(lambda i: view_digest(views[i], labels[i]), range(len(views)))]
+        if keys is not None:
+            memo.last_keys = keys
         return _build(views, labels, circular, evidence, nonadjacent, min_overlap, max_gap, voxel_size,
-                      features, orphan_gap, covisible, covisible_points, params, tasks)
+                      features, orphan_gap, covisible, covisible_points, params, tasks,
+                      None if keys is None else memo, keys)
 
 
 def _build(views: list[View], labels: list[np.ndarray], circular: bool, evidence: str, nonadjacent: bool,
            min_overlap: float, max_gap: float, voxel_size: float, features: list | None, orphan_gap: float,
-           covisible: bool, covisible_points: int, params: dict, tasks: Tasks) -> RegionTable:
-    """``build_region_table`` once its arguments are checked; the work that needs no table queued on ``tasks``."""
+           covisible: bool, covisible_points: int, params: dict, tasks: Tasks,
+           memo: MappingMemo | None = None, keys: list[str] | None = None) -> RegionTable:
+    """``build_region_table`` once its arguments are checked; the work that needs no table queued on ``tasks``
+    (``memo`` and ``keys``, the views' digests, given together: what earlier builds computed is reused)."""
     n = len(views)
     depth_tolerance, search, min_share = params["depth_tolerance"], params["search"], params["min_share"]
+    cue_set = _settings_digest(evidence=evidence, voxel_size=voxel_size)
+    match_set = _settings_digest(evidence=evidence, voxel_size=voxel_size, **params)
+
+    def cues_of(i: int):
+        key = None if memo is None else ("cues", keys[i], cue_set)
+        got = None if key is None else memo.get(key)
+        if got is None:
+            got = region_cues(views[i], labels[i], evidence, voxel_size,
+                              features=None if features is None else features[i])
+            if key is not None:
+                memo.put(key, got)
+        return got
+
+    def match_of(a: int, b: int) -> RegionMatch:
+        key = None if memo is None else ("match", keys[a], keys[b], match_set)
+        got = None if key is None else memo.get(key)
+        if got is None:
+            got = map_two_views(cues[a], None, cues[b], None, evidence=evidence, voxel_size=voxel_size, **params)
+            if key is not None:
+                memo.put(key, got)
+        return dataclasses.replace(got, pairs=list(got.pairs), log=list(got.log))
+
     # 1. each view's region cues: labels, depth points, voxels, neighbouring regions (and SIFT features)
-    cues = [t.result() for t in tasks.map(lambda i: region_cues(
-        views[i], labels[i], evidence, voxel_size, features=None if features is None else features[i]), range(n))]
+    cues = [t.result() for t in tasks.map(cues_of, range(n))]
     # 2. the pairs mapped (thesis 4.3.1): each view to the previous one; a circular capture also last -> first
     pairs = [(i - 1, i) for i in range(1, n)] + ([(n - 1, 0)] if circular and n > 2 else [])
     nonadjacent = nonadjacent and evidence != "sift" and n > 2
     # the work that needs no table, queued in the order it is needed: pair matches, co-visible counts, region points
-    matches = tasks.map(lambda ab: map_two_views(cues[ab[0]], None, cues[ab[1]], None, evidence=evidence,
-                                                 voxel_size=voxel_size, **params), pairs)
-    counts = tasks.map(lambda v: covisible_counts(cues, v, depth_tolerance, search), range(n)) \
-        if nonadjacent and covisible else []
+    matches = tasks.map(lambda ab: match_of(*ab), pairs)
+    pair_memo = None if memo is None else _CovisibleMemo(memo, cue_set)
+    counts = tasks.map(lambda v: covisible_counts(cues, v, depth_tolerance, search, memo=pair_memo, keys=keys),
+                       range(n)) if nonadjacent and covisible else []
     grouped = tasks.map(points_and_boxes, cues) if nonadjacent else []
     # 3. T_R from the first view on: matched regions share a column, the others open new ones
     nodes = [(i, int(loc)) for i, c in enumerate(cues) for loc in c.ids]
@@ -220,6 +365,19 @@ def _build(views: list[View], labels: list[np.ndarray], circular: bool, evidence
             merge_orphans(comps, cues, notes, orphan_gap, clouds=clouds)
     # 5. one column per component
     return _table_from(comps, nodes, n, notes)
+
+
+class _CovisibleMemo:
+    """``covisible_counts``'s view of a ``MappingMemo``: its pair keys, tagged with their kind and the cue settings."""
+
+    def __init__(self, memo: MappingMemo, cue_set: str) -> None:
+        self.memo, self.cue_set = memo, cue_set
+
+    def get(self, key):
+        return self.memo.get(("covisible", *key, self.cue_set))
+
+    def put(self, key, value) -> None:
+        self.memo.put(("covisible", *key, self.cue_set), value)
 
 
 def _join_matched(comps: RegionComponents, a: int, b: int, match: RegionMatch) -> list[str]:

@@ -21,7 +21,9 @@ import dataclasses
 import hashlib
 import json
 import logging
+import threading
 import time
+import weakref
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -53,14 +55,47 @@ def n_steps(n_views: int) -> int:
     return n_views + FIXED_STEPS
 
 
+_IMAGE_HASHES: dict[tuple[int, int], tuple] = {}  # (id colour, id depth) -> (weakrefs, sha256 state after them)
+_IMAGE_HASHES_LOCK = threading.Lock()
+
+
+def _update(h, arr) -> None:
+    """Feed one array (dtype, shape, bytes) to the hash ``h``."""
+    a = np.ascontiguousarray(arr)
+    h.update(f"{a.dtype}{a.shape}".encode())
+    h.update(a.tobytes())
+
+
+def _image_hash(color: np.ndarray | None, depth: np.ndarray | None):
+    """sha256 state after a view's colour and depth, kept while both arrays live: a run hashes each view's
+    images up to three times (screening, registration's digests, the per-view key), the bytes are read once."""
+    if color is None or depth is None:
+        h = hashlib.sha256()
+        for arr in (color, depth):
+            if arr is not None:
+                _update(h, arr)
+        return h
+    key = (id(color), id(depth))
+    with _IMAGE_HASHES_LOCK:
+        got = _IMAGE_HASHES.get(key)
+    if got is not None and got[0]() is color and got[1]() is depth:
+        return got[2].copy()
+    h = hashlib.sha256()
+    _update(h, color)
+    _update(h, depth)
+    with _IMAGE_HASHES_LOCK:
+        for k in [k for k, v in _IMAGE_HASHES.items() if v[0]() is None or v[1]() is None]:
+            del _IMAGE_HASHES[k]   # the arrays of finished runs
+        _IMAGE_HASHES[key] = (weakref.ref(color), weakref.ref(depth), h.copy())
+    return h
+
+
 def content_hash(view: View, index: int, extra: dict) -> str:
     """sha256 over a view's input content (colour, depth, labels) and the settings that shape its outputs."""
-    h = hashlib.sha256()
-    for arr in (view.color, view.depth, view.labels, view.pose):
+    h = _image_hash(view.color, view.depth)
+    for arr in (view.labels, view.pose):
         if arr is not None:
-            a = np.ascontiguousarray(arr)
-            h.update(f"{a.dtype}{a.shape}".encode())
-            h.update(a.tobytes())
+            _update(h, arr)
     h.update(json.dumps({"index": int(index), **extra}, sort_keys=True, default=str).encode())
     return h.hexdigest()[:32]
 
@@ -476,10 +511,35 @@ def per_view(vws: list[View], ids: list[int], config: Config, runner: Runner) ->
     return PerView(ids, vws, [o[0] for o in outs], [o[1] for o in outs], [o[2] for o in outs])
 
 
+MEMO_KEY = "tr-memo"  # the cache entry of the latest T_R's pair matches and co-visible votes (region_table.memo_entry)
+
+
+def _memo_from_cache(cache) -> None:
+    """A process whose T_R memo is empty (``run --resume``) starts from the newest memo entry of the run's cache."""
+    from supportmap.multiview.region_table import MEMO, memo_load
+
+    if cache.root is None or not cache.read or MEMO.items("match") or MEMO.items("covisible"):
+        return
+    for _, arrays, info in cache.entries(MEMO_KEY, arrays=("counts", "shapes"), keys=("match", "covisible")):
+        memo_load(MEMO, arrays, info)
+        return
+
+
+def _memo_to_cache(cache) -> None:
+    """The pair matches and co-visible votes among the views of the T_R just built, stored in the run's cache
+    (one entry, replaced by each run: it holds every pair a grown sequence needs again)."""
+    from supportmap.multiview.region_table import MEMO, memo_entry
+
+    if cache.root is None or not MEMO.last_keys:
+        return
+    arrays, info = memo_entry(MEMO, MEMO.last_keys)
+    cache.store(MEMO_KEY, arrays, info)
+
+
 def _after_per_view(seq: Sequence, config: Config, runner: Runner, run: RegisteredViews, pv: PerView,
                     targets: list[Target] | None, templates: dict[Path, list[np.ndarray]], map_future) -> Results:
     """Steps 3-6 of ``run_pipeline``: T_R, fused support, orders, and the result data with map and overlays."""
-    from supportmap.multiview.region_table import region_table
+    from supportmap.multiview.region_table import MEMO, region_table
 
     timer, tick = runner.timer, runner.tick
     ids, vws, stage_views = pv.ids, pv.views, pv.stage_views
@@ -488,9 +548,11 @@ def _after_per_view(seq: Sequence, config: Config, runner: Runner, run: Register
     # 3. region-mapping table T_R (thesis 4.3), built and unmerged; ground-truth labels never reach the mapper
     with timer("mapping"):
         m = mapping_settings(config)
+        _memo_from_cache(runner.cache)
         rt = region_table(stage_views, labels, classes, local_rels, poses=[v.pose for v in vws],
                           circular=circular, split_mixed_min_views=m.split_mixed_min_views,
-                          split_stacked_min_views=m.split_stacked_min_views, **m.keywords)
+                          split_stacked_min_views=m.split_stacked_min_views, memo=MEMO, **m.keywords)
+        _memo_to_cache(runner.cache)
         table, region_ids = _table_arrays(rt)
         # global-id images (split regions included); 16 bits as in regions/*.png, half the memory of int32
         regions = [rt.relabel(v, lab).astype(np.uint16) for v, lab in enumerate(labels)]

@@ -49,3 +49,39 @@ def test_one_call_reproduces_the_pipelines_table(circular_scene, monkeypatch):
     bare = rtm.region_table(views, labels, classes, relations, split_mixed_min_views=0, split_stacked_min_views=0,
                             **mapping)
     assert np.array_equal(bare.table, built.table) and bare.aliases == built.aliases
+
+
+def test_memo_gives_the_same_table_on_a_grown_sequence(circular_scene):
+    """A build over one more view reuses the earlier build's cues, pair matches and co-visible votes
+    (in memory, and read back from a cache entry) and gives the table a build without the memo gives."""
+    from supportmap.config import load_config
+    from supportmap.datasets.native import read_sequence
+    from supportmap.multiview import region_table as rtm
+    from supportmap.stages import mapping_settings
+
+    seq = read_sequence(circular_scene)
+    kw = mapping_settings(load_config()).keywords
+    views, labels = seq.views, [v.labels for v in seq.views]
+    memo = rtm.MappingMemo()
+    rtm.build_region_table(views[:-1], labels[:-1], circular=True, memo=memo, **kw)
+    assert memo.hits == 0 and memo.items("match") and memo.items("covisible")
+    fresh = rtm.build_region_table(views, labels, circular=True, **kw)
+    grown = rtm.build_region_table(views, labels, circular=True, memo=memo, **kw)
+    assert np.array_equal(grown.table, fresh.table) and grown.aliases == fresh.aliases and grown.log == fresh.log
+    # 5 views' cues, pairs 0-1 .. 3-4 and the co-visible votes among views 0-4 came from the memo
+    assert memo.hits >= 5 + 4 + 5 * 4
+    # the same from a cache entry (run --resume in a new process): no cues kept, the pairs and votes read back
+    arrays, info = rtm.memo_entry(memo, memo.last_keys)
+    loaded = rtm.MappingMemo()
+    assert rtm.memo_load(loaded, arrays, info) == len(info["match"]) + len(info["covisible"])
+    again = rtm.build_region_table(views, labels, circular=True, memo=loaded, **kw)
+    assert np.array_equal(again.table, fresh.table) and again.aliases == fresh.aliases and again.log == fresh.log
+    # every pair of the 6-view circle (the 5-view circle's closing pair 4->0 is stored but not asked for) and
+    # every ordered pair's votes
+    assert loaded.hits == 6 + 6 * 5 and len(info["match"]) == 7
+    # another pose for view 2 is another key: its pairs are computed again
+    moved = [v.pose.copy() for v in views]
+    moved[2][:3, 3] += 0.01
+    before = loaded.misses
+    rtm.build_region_table(views, labels, circular=True, memo=loaded, poses=moved, **kw)
+    assert loaded.misses - before >= 1 + 2 + 2 * 5

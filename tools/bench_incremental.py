@@ -55,6 +55,9 @@ def main() -> None:
     ap.add_argument("--regions", default="labels", choices=("labels", "segment"))
     ap.add_argument("--outputs", action="store_true", help="also build the map, overlays and report (off: the "
                     "result's data only)")
+    ap.add_argument("--in-process", action="store_true", help="keep what the process holds in memory between "
+                    "the two runs (prepared views, T_R's memo), as `supportmap watch` does (off: as a new "
+                    "`run --resume` process, from the run's cache only)")
     ap.add_argument("--keep", type=Path, default=None, help="folder for the scenes (default: a temporary one)")
     args = ap.parse_args()
 
@@ -62,6 +65,7 @@ def main() -> None:
     from supportmap.config import load_config
     from supportmap.datasets.native import read_sequence
     from supportmap.datasets.synthetic import generate_sequence
+    from supportmap.multiview.region_table import MEMO
     from supportmap.pipeline import run_pipeline
 
     out_cfg = {} if args.outputs else {"output": {"report": False, "overlays": False, "map": False}}
@@ -91,7 +95,9 @@ def main() -> None:
             add(k)
         run_pipeline(read_sequence(grow), cfg, cache_dir=cache)
         add(n - 1)
-        incremental._PREPARED.clear()   # as a new `run --resume` process: nothing prepared in memory
+        if not args.in_process:   # as a new `run --resume` process: nothing prepared or memoised in memory
+            incremental._PREPARED.clear()
+            MEMO.clear()
         t = time.perf_counter()
         res = run_pipeline(read_sequence(grow), cfg, cache_dir=cache)
         adds.append(time.perf_counter() - t)
