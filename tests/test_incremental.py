@@ -102,6 +102,33 @@ def test_resume_registers_only_the_new_view(work, circular_scene, monkeypatch):
     assert after.cache["hits"] >= N - 1
 
 
+def test_resume_reads_the_region_tables_pair_matches_from_the_cache(work, circular_scene, tmp_path):
+    """A new process (nothing in memory) resuming a grown sequence takes the old views' pair matches and co-visible
+    votes from the run's cache (the tr-memo entry) and gives the table computed without them."""
+    from supportmap.multiview.region_table import MEMO
+
+    _copy_view(circular_scene, work / "seq", N - 1)
+    spare = tmp_path / "spare"
+    shutil.copytree(work, spare, ignore=shutil.ignore_patterns("spare"))
+    MEMO.clear()
+    assert (cache_dir_for(work / "out") / "tr-memo.json").is_file()
+    run_and_write(work / "seq", work / "out", _config(), resume=True)
+    # the N - 2 pairs of neighbours among the old views and the old views' votes for each other were read back
+    assert MEMO.hits >= (N - 2) + (N - 1) * (N - 2)
+    for p in cache_dir_for(spare / "out").glob("tr-memo.*"):
+        p.unlink()
+    MEMO.clear()
+    from supportmap import incremental
+
+    incremental._PREPARED.clear()
+    run_and_write(spare / "seq", spare / "out", _config(), resume=True)
+    assert MEMO.hits == 0
+    a, b = read_results(work / "out"), read_results(spare / "out")
+    assert a.view_ids == b.view_ids == list(range(N))
+    np.testing.assert_array_equal(a.table, b.table)
+    assert a.support["global"] == b.support["global"] and a.orders == b.orders
+
+
 def test_full_registration_every_n_views(work, circular_scene):
     from supportmap.incremental import resume_registration
     from supportmap.pipeline import registration_stage, screen_views
