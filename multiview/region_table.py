@@ -54,11 +54,11 @@ class MappingMemo:
     Entries are keyed by ``view_digest`` of the views involved (labels, depth, pose, camera) and the settings
     that shape them, so a build over a grown sequence recomputes only the new view's cues, the pairs with it
     and the co-visible votes it casts or receives; the table is the same as without the memo. A key's first
-    element is its kind ("cues", "match", "covisible"); each kind keeps its ``sizes`` most recently used
+    element is its kind ("cues", "grouped": a view's points by region, "match", "covisible"); each kind keeps its ``sizes`` most recently used
     entries (the cues hold a view's depth and points: few of them). Safe to share between the build's threads.
     """
 
-    SIZES = {"cues": 32, "match": 4096, "covisible": 8192}
+    SIZES = {"cues": 32, "grouped": 32, "match": 4096, "covisible": 8192}
 
     def __init__(self, sizes: dict[str, int] | None = None) -> None:
         self.sizes = dict(self.SIZES, **(sizes or {}))
@@ -336,6 +336,15 @@ def _build(views: list[View], labels: list[np.ndarray], circular: bool, evidence
                 memo.put(key, got)
         return dataclasses.replace(got, pairs=list(got.pairs), log=list(got.log))
 
+    def grouped_of(i: int):
+        key = None if memo is None else ("grouped", keys[i], cue_set)
+        got = None if key is None else memo.get(key)
+        if got is None:
+            got = points_and_boxes(cues[i])
+            if key is not None:
+                memo.put(key, got)
+        return got
+
     # 1. each view's region cues: labels, depth points, voxels, neighbouring regions (and SIFT features)
     cues = [t.result() for t in tasks.map(cues_of, range(n))]
     # 2. the pairs mapped (thesis 4.3.1): each view to the previous one; a circular capture also last -> first
@@ -346,7 +355,7 @@ def _build(views: list[View], labels: list[np.ndarray], circular: bool, evidence
     pair_memo = None if memo is None else _CovisibleMemo(memo, cue_set)
     counts = tasks.map(lambda v: covisible_counts(cues, v, depth_tolerance, search, memo=pair_memo, keys=keys),
                        range(n)) if nonadjacent and covisible else []
-    grouped = tasks.map(points_and_boxes, cues) if nonadjacent else []
+    grouped = tasks.map(grouped_of, range(n)) if nonadjacent else []
     # 3. T_R from the first view on: matched regions share a column, the others open new ones
     nodes = [(i, int(loc)) for i, c in enumerate(cues) for loc in c.ids]
     comps = RegionComponents(nodes, [c.neighbours for c in cues])
