@@ -54,8 +54,9 @@ class MappingMemo:
     Entries are keyed by ``view_digest`` of the views involved (labels, depth, pose, camera) and the settings
     that shape them, so a build over a grown sequence recomputes only the new view's cues, the pairs with it
     and the co-visible votes it casts or receives; the table is the same as without the memo. A key's first
-    element is its kind ("cues", "grouped": a view's points by region, "match", "covisible"); each kind keeps its ``sizes`` most recently used
-    entries (the cues hold a view's depth and points: few of them). Safe to share between the build's threads.
+    element is its kind ("cues", "grouped": a view's points by region, "match", "covisible"); each kind keeps
+    its ``sizes`` most recently used entries (the cues hold a view's depth and points: few of them). Safe to
+    share between the build's threads.
     """
 
     SIZES = {"cues": 32, "grouped": 32, "match": 4096, "covisible": 8192}
@@ -134,7 +135,8 @@ def memo_entry(memo: MappingMemo, keys: list[str]) -> tuple[dict[str, np.ndarray
               "hole_len": np.array([len(v[1]) for _, v in votes], dtype=np.int64),
               "hole_pix": np.concatenate([v[1] for _, v in votes]).astype(np.int64) if votes else np.zeros(0, np.int64),
               "hole_z": np.concatenate([v[2] for _, v in votes]).astype(np.float64) if votes else np.zeros(0),
-              "hole_dense": np.concatenate([v[3] for _, v in votes]).astype(np.int64) if votes else np.zeros(0, np.int64)}
+              "hole_dense": (np.concatenate([v[3] for _, v in votes]).astype(np.int64) if votes
+                             else np.zeros(0, np.int64))}
     return arrays, {"match": matches, "covisible": [list(k[1:]) for k, _ in votes]}
 
 
