@@ -19,17 +19,12 @@ K = CameraIntrinsics(width=W, height=H, fx=260.0, fy=260.0, cx=(W - 1) / 2.0, cy
 
 def look_at(azimuth_deg: float, elevation_deg: float, distance: float, target=(0.0, 0.0, 0.06)) -> np.ndarray:
     """Camera-to-world pose (x right, y down, z forward) of a camera looking at ``target``, +z up."""
+    from supportmap.datasets.synthetic.render import look_at as pose_at
+
     a, e = np.radians(azimuth_deg), np.radians(elevation_deg)
     target = np.asarray(target, float)
     centre = target + distance * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
-    forward = (target - centre) / np.linalg.norm(target - centre)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([right, down, forward], axis=1)
-    pose[:3, 3] = centre
-    return pose
+    return pose_at(centre, target)
 
 
 def render(pose: np.ndarray, boxes: list[tuple]) -> tuple[np.ndarray, np.ndarray]:

@@ -28,14 +28,9 @@ def _scene() -> o3d.t.geometry.RaycastingScene:
 
 def _look_at(eye, target=(0.0, 0.0, 0.05)) -> np.ndarray:
     """Camera-to-world pose (x right, y down, z forward) at ``eye`` looking at ``target``."""
-    z = np.asarray(target, float) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    pose[:3, 3] = eye
-    return pose
+    from supportmap.datasets.synthetic.render import look_at
+
+    return look_at(np.asarray(eye, float), np.asarray(target, float))
 
 
 def _render(scene, pose: np.ndarray) -> View:
