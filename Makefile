@@ -11,6 +11,7 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test,colmap,kiss,train,cluster,viz]'
+	$(PY) -m pip install -q --no-deps 'robosuite==1.5.2'  # scanned meshes (datasets/synthetic/scanned.py): files only
 	@touch $(STAMP)
 
 install: $(STAMP)

@@ -18,7 +18,7 @@ from supportmap.cli import app
 from supportmap.datasets.errors import SupportMapError
 from supportmap.datasets.native import read_sequence
 from supportmap.datasets.synthetic import (
-    DOMAINS, generate_dataset, generate_sequence, leave_one_domain_out, parse_domains, replay_order,
+    DOMAINS, domain_seed, generate_dataset, generate_sequence, leave_one_domain_out, parse_domains, replay_order,
     resolve_domain, scene_seed,
 )
 from supportmap.datasets.synthetic.capture import sparse_poses
@@ -57,7 +57,7 @@ def _check_valid(path: Path, aspects: list[str]) -> None:
 # ---------------------------------------------------------------- names and protocol
 
 def test_domain_names_and_protocol() -> None:
-    assert set(DOMAINS) == {"base", "printed", "geometry", "sparse", "stereo", "mixed"}
+    assert set(DOMAINS) == {"base", "printed", "geometry", "sparse", "stereo", "mixed", "scanned"}
     assert parse_domains(None) == ("base",) and parse_domains(["printed,sparse", "sparse"]) == ("printed", "sparse")
     assert parse_domains("base,stereo") == ("stereo",)
     with pytest.raises(SupportMapError, match="unknown domain"):
@@ -287,3 +287,105 @@ def test_synth_cli_domain_and_size(tmp_path: Path) -> None:
     assert not (tmp_path / "bad").exists()
     base = json.loads((tmp_path / "ds" / "scene_000" / "camera.json").read_text())
     assert base["height"] == 120
+
+
+# ---------------------------------------------------------------- scanned meshes
+
+def _scanned_kinds(path: Path) -> dict[int, str]:
+    return {int(k): v for k, v in _state(path)["domain"]["scanned"]["props"].items()}
+
+
+def _settled_vertices(path: Path) -> dict[int, np.ndarray]:
+    """World vertices of every scanned prop's mesh at its settled pose (from simulation.json)."""
+    from supportmap.datasets.synthetic.bodies import layout_from_dict, quat_to_rot
+    from supportmap.datasets.synthetic.scanned import geom_vertices
+
+    state = _state(path)
+    layout = layout_from_dict(state["layout"])
+    qpos = np.asarray(state["qpos"])
+    out = {}
+    for k, b in enumerate(sorted(layout.props, key=lambda b: b.id)):
+        if b.geoms[0].kind.startswith("mesh:"):
+            pos, quat = qpos[7 * k:7 * k + 3], qpos[7 * k + 3:7 * k + 7]
+            out[b.id] = geom_vertices(b.geoms[0]) @ quat_to_rot(quat).T + pos
+    return out
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_scanned_props_have_their_mesh_size_and_physics_truth(tmp_path: Path, seed: int) -> None:
+    from supportmap.datasets.synthetic.physics import free_poses, run, set_state
+    from supportmap.datasets.synthetic.replay import load_simulation
+    from supportmap.datasets.synthetic.scanned import KINDS
+
+    path = generate_sequence(tmp_path / "s", seed=seed, n_views=4, domain="scanned", templates=0, size=SMALL)
+    _check_valid(path, ["scanned"])
+    kinds = _scanned_kinds(path)
+    scene = json.loads((path / "scene.json").read_text())
+    names = {o["id"]: o["name"] for o in scene["objects"]}
+    assert len(kinds) >= 4 and all(names[i] == f"scanned {k}" for i, k in kinds.items())
+    assert scene["arrangements"][0] == "scanned_on_box"
+    seq = read_sequence(path)
+    verts = _settled_vertices(path)
+    top = _state(path)["layout"]["table_top"]
+    on_table = {a for a, b, t in scene["support"] if b == 4}
+    measured = 0
+    for i, kind in kinds.items():
+        pts = np.concatenate([v.points((v.labels == i) & (v.depth > 0), world=True) for v in seq.views])
+        assert len(pts) >= 30, (i, kind)  # every scanned prop is in the depth and label images
+        want_top = float(verts[i][:, 2].max())
+        assert abs(float(np.percentile(pts[:, 2], 99)) - want_top) < 0.012, (i, kind)
+        # nothing of the prop's pixels lies outside its mesh (the mesh is what was rendered)
+        lo, hi = verts[i].min(axis=0) - 0.012, verts[i].max(axis=0) + 0.012
+        assert np.mean(np.all((pts >= lo) & (pts <= hi), axis=1)) > 0.97, (i, kind)
+        spec = KINDS[kind]
+        if spec.axis == 2 and i in on_table and float(verts[i][:, 2].min()) < top + 0.005:
+            # upright on the table: the measured height is a plausible size of the kind (bottle 18-25 cm ...)
+            height = float(np.percentile(pts[:, 2], 99)) - top
+            assert spec.size[0] - 0.012 < height < spec.size[1] + 0.012, (i, kind, height)
+            measured += 1
+        if kind == "can":  # the soda can's red print, through the OBJ's UV map
+            rgb = np.concatenate([v.color[v.labels == i] for v in seq.views]).astype(int)
+            assert np.mean((rgb[:, 0] > rgb[:, 1] + 30) & (rgb[:, 0] > rgb[:, 2] + 30)) > 0.5
+    assert measured >= 1
+    # settled scenes stay at rest
+    sim, qpos = load_simulation(path)
+    set_state(sim, qpos)
+    before = free_poses(sim)
+    run(sim, 1.0)
+    after = free_poses(sim)
+    assert max(float(np.linalg.norm(after[i][0] - before[i][0])) for i in before) < 0.003
+    # the scanned item on the box: supported by it from below, must leave first, and falls if it does not
+    box = next(b for a, b, t in scene["support"] if a in kinds and t == 1 and names.get(b, "").endswith(" box"))
+    item = next(a for a, b, t in scene["support"] if b == box and a in kinds)
+    assert item in scene["must_remove"][str(box)]
+    assert replay_order(path, box, scene["must_remove"][str(box)]).damaged == []
+    assert item in replay_order(path, box, []).damaged
+    if seed == 2:  # the book leaning against the cereal box is side support
+        cereal = [i for i, k in kinds.items() if k == "cereal"]
+        assert any(b in cereal and t == 2 and names[a].endswith(" book") for a, b, t in scene["support"])
+
+
+def test_scanned_combines_and_keeps_mixed(tmp_path: Path) -> None:
+    path = generate_sequence(tmp_path / "sp", seed=4, n_views=2, domain="scanned,printed", templates=1,
+                             size=(160, 120))
+    _check_valid(path, ["printed", "scanned"])
+    dom = _state(path)["domain"]
+    kinds = _scanned_kinds(path)
+    assert kinds and all(dom["styles"][str(i)] == "scanned" for i in kinds)  # scanned props keep their texture
+    assert set(dom["styles"].values()) - {"scanned"}  # the other props are styled
+    assert all((path / "templates" / str(i)).is_dir() for i in kinds)
+    assert not any(resolve_domain("mixed", s).scanned for s in range(200))
+    assert (domain_seed("scanned", "tune"), domain_seed("scanned", "report")) == (5600, 6600)
+    assert domain_seed("mixed", "report") == 6400 and domain_seed("base", "tune") == 5500
+
+
+def test_scanned_without_robosuite_names_the_install(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from supportmap.datasets.synthetic import scanned
+
+    monkeypatch.setattr(scanned.importlib.util, "find_spec", lambda name: None)
+    with pytest.raises(SupportMapError, match=r"pip install --no-deps 'robosuite==1\.5\.2'"):
+        generate_sequence(tmp_path / "x", seed=0, n_views=1, domain="scanned", templates=0, size=(32, 32))
+    res = CliRunner().invoke(app, ["--quiet", "synth", "--out", str(tmp_path / "ds"), "--domain", "scanned",
+                                   "--workers", "2"])
+    assert isinstance(res.exception, SupportMapError) and "robosuite" in str(res.exception)
+    assert not (tmp_path / "x").exists() and not (tmp_path / "ds" / "scene_000").exists()

@@ -14,6 +14,9 @@ A domain changes one thing perception is sensitive to and leaves the rest as the
               1/32 px disparity steps, edge fattening, holes on low texture and in the second camera's
               occlusion, an invalid band on the left) beside the base's Kinect v1
     mixed     a random non-empty combination of printed, geometry, sparse and stereo, drawn per scene
+    scanned   shape: real scanned object meshes (robosuite's textured can, bottle, cereal box, lemon,
+              milk bottle and bread roll) at plausible sizes, on boxes, in rows, in baskets, leaning
+              (needs ``pip install --no-deps 'robosuite==1.5.2'``; never drawn by mixed)
 
 Several names combine (``--domain printed,sparse``: printed props captured sparsely); ``base`` alone
 is the default and writes byte for byte what the generator wrote before domains existed (its
@@ -51,9 +54,13 @@ DOMAINS: dict[str, str] = {
     "stereo": "sensor: active stereo depth at 848x480, disparity noise growing with depth squared, edge "
               "fattening, holes on low texture and in the second camera's occlusion",
     "mixed": "a random non-empty combination of printed, geometry, sparse and stereo, drawn per scene",
+    "scanned": "shape: real scanned object meshes (robosuite 1.5.2's can, bottle, cereal box, lemon, milk "
+               "bottle, bread roll) textured by their UV maps, on boxes, in rows, in baskets, leaning",
 }
-ASPECTS = ("printed", "geometry", "sparse", "stereo")  # the domains that each change one thing
-TUNABLE = ASPECTS  # domains data may be tuned on (mixed is reporting only)
+MIXED_ASPECTS = ("printed", "geometry", "sparse", "stereo")  # what mixed draws from (unchanged since it existed)
+ASPECTS = (*MIXED_ASPECTS, "scanned")  # the domains that each change one thing
+TUNABLE = MIXED_ASPECTS  # domains data may be tuned on by default (mixed is reporting only; scanned has its own seeds)
+SEED_ORDER = (*MIXED_ASPECTS, "mixed", "base", "scanned")  # k of the dataset seeds 5000/6000 + 100 k
 TUNE_SEED0, REPORT_SEED0, SEED_STEP = 5000, 6000, 100
 MIXED_STREAM = 4243  # seed-stream tag of the per-scene draw of "mixed"
 
@@ -67,11 +74,12 @@ class Domain:
     geometry: bool = False
     sparse: bool = False
     stereo: bool = False
+    scanned: bool = False
 
     @property
     def is_base(self) -> bool:
         """True when nothing differs from the base scenes."""
-        return not (self.printed or self.geometry or self.sparse or self.stereo)
+        return not (self.printed or self.geometry or self.sparse or self.stereo or self.scanned)
 
     @property
     def aspects(self) -> list[str]:
@@ -111,17 +119,17 @@ def resolve_domain(names: str | Iterable[str] | None, seed: int) -> Domain:
     on = {a: a in parsed for a in ASPECTS}
     if "mixed" in parsed:
         rng = np.random.default_rng([seed, MIXED_STREAM])
-        draw = rng.random(len(ASPECTS)) < 0.5
+        draw = rng.random(len(MIXED_ASPECTS)) < 0.5
         if not draw.any():
-            draw[int(rng.integers(len(ASPECTS)))] = True
-        for a, d in zip(ASPECTS, draw):
+            draw[int(rng.integers(len(MIXED_ASPECTS)))] = True
+        for a, d in zip(MIXED_ASPECTS, draw):
             on[a] = on[a] or bool(d)
     return Domain(parsed, **on)
 
 
 def domain_seed(domain: str, split: str) -> int:
     """The dataset seed of ``domain``'s tuning ("tune") or reporting ("report") scenes."""
-    order = [*ASPECTS, "mixed", "base"]
+    order = list(SEED_ORDER)
     if domain not in order:
         raise SupportMapError(f"unknown domain {domain!r} (known: {', '.join(DOMAINS)})")
     if split not in ("tune", "report"):

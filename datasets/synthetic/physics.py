@@ -1,4 +1,8 @@
-"""MuJoCo physics of a synthetic scene: model from the layout, settling, removal of bodies, contacts."""
+"""MuJoCo physics of a synthetic scene: model from the layout, settling, removal of bodies, contacts.
+
+Primitives are MuJoCo boxes, cylinders and spheres; a scanned mesh (scanned.py) is a mesh geom of its
+convex hull, written into the MJCF itself.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +12,7 @@ import mujoco
 import numpy as np
 
 from supportmap.datasets.synthetic.bodies import SceneLayout
+from supportmap.datasets.synthetic.scanned import ROLLING, hull_vertices, mesh_kind
 
 TIMESTEP = 0.002  # seconds; small enough for 1 cm plates and 8 mm basket walls
 FRICTION = "1.0 0.01 0.001"  # slide, torsion, rolling: high sliding friction keeps leaning books up
@@ -22,21 +27,40 @@ def scene_xml(layout: SceneLayout, timestep: float = TIMESTEP) -> str:
     """The MJCF text of a layout: fixed room and furniture, props on free joints."""
     lines = ['<mujoco model="supportmap-scene">',
              f'  <option timestep="{timestep!r}" gravity="0 0 -9.81" cone="elliptic" impratio="10"/>',
-             f'  <default><geom friction="{FRICTION}" condim="4" solref="0.005 1"/></default>',
-             "  <worldbody>"]
+             f'  <default><geom friction="{FRICTION}" condim="4" solref="0.005 1"/></default>']
+    lines += _mesh_assets(layout)
+    lines.append("  <worldbody>")
     for b in layout.bodies:
         lines.append(f'    <body name="b{b.id}" pos="{_f(b.pos)}" quat="{_f(b.quat)}">')
         if b.free:
             lines.append(f'      <freejoint name="j{b.id}"/>')
         for k, g in enumerate(b.geoms):
+            dens = f' density="{b.density!r}"' if b.free else ""
+            scanned = mesh_kind(g)
+            if scanned is not None:  # MuJoCo collides the convex hull written under <asset>
+                extra = f' friction="{BALL_FRICTION}" condim="6"' if scanned in ROLLING else ""
+                lines.append(f'      <geom name="b{b.id}g{k}" type="mesh" mesh="m{b.id}g{k}" pos="{_f(g.pos)}" '
+                             f'quat="{_f(g.quat)}"{dens}{extra}/>')
+                continue
             gtype = {"box": "box", "cylinder": "cylinder", "sphere": "sphere"}[g.kind]
             extra = f' friction="{BALL_FRICTION}" condim="6"' if g.kind == "sphere" else ""
-            dens = f' density="{b.density!r}"' if b.free else ""
             lines.append(f'      <geom name="b{b.id}g{k}" type="{gtype}" size="{_f(g.size)}" pos="{_f(g.pos)}" '
                          f'quat="{_f(g.quat)}"{dens}{extra}/>')
         lines.append("    </body>")
     lines += ["  </worldbody>", "</mujoco>"]
     return "\n".join(lines) + "\n"
+
+
+def _mesh_assets(layout: SceneLayout) -> list[str]:
+    """The <asset> block of a layout's scanned meshes: each mesh geom's convex hull vertices, in micrometres
+    (the MJCF stays self-contained, so replay needs no asset files); nothing for a layout of primitives."""
+    out = []
+    for b in layout.bodies:
+        for k, g in enumerate(b.geoms):
+            if mesh_kind(g) is not None:
+                hull = np.round(hull_vertices(g), 6).ravel()
+                out.append(f'    <mesh name="m{b.id}g{k}" vertex="{" ".join(f"{v:.6f}" for v in hull)}"/>')
+    return ["  <asset>", *out, "  </asset>"] if out else []
 
 
 @dataclass

@@ -9,6 +9,7 @@ import numpy as np
 import open3d as o3d
 
 from supportmap.datasets.synthetic.bodies import Body, quat_to_rot
+from supportmap.datasets.synthetic.scanned import body_uv, geom_vertices, load_mesh, mesh_kind
 from supportmap.datasets.synthetic.textures import make_texture
 from supportmap.datasets.types import CameraIntrinsics
 
@@ -47,10 +48,14 @@ def body_mesh(body: Body) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (body frame) and triangles of all geoms of ``body`` merged."""
     verts, tris, n = [], [], 0
     for g in body.geoms:
-        m = geom_mesh(g.kind, g.size)
-        v = _mul(np.asarray(m.vertices), quat_to_rot(g.quat).T) + np.asarray(g.pos)
+        if mesh_kind(g) is not None:  # a scanned mesh: its own triangles, scaled
+            v0, t0 = geom_vertices(g), load_mesh(mesh_kind(g)).triangles
+        else:
+            m = geom_mesh(g.kind, g.size)
+            v0, t0 = np.asarray(m.vertices), np.asarray(m.triangles)
+        v = _mul(v0, quat_to_rot(g.quat).T) + np.asarray(g.pos)
         verts.append(v)
-        tris.append(np.asarray(m.triangles) + n)
+        tris.append(t0 + n)
         n += len(v)
     return np.concatenate(verts), np.concatenate(tris)
 
@@ -67,6 +72,7 @@ class Renderer:
     texel: np.ndarray  # metres per texel
     specular: np.ndarray  # bool per geometry
     face_shift: np.ndarray | None = None  # texels per geometry between face windows (None = one print for all)
+    uv: dict[int, tuple[np.ndarray, np.ndarray]] | None = None  # geometry index -> (corner UVs, texture): scanned
 
 
 def make_renderer(bodies: list[Body], poses: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
@@ -78,7 +84,11 @@ def make_renderer(bodies: list[Body], poses: dict[int, tuple[np.ndarray, np.ndar
     """
     scene = o3d.t.geometry.RaycastingScene()
     ids, rots, trans, atlas = [], [], [], []
+    uv = {}
     for b in bodies:
+        mapped = body_uv(b)
+        if mapped is not None:
+            uv[len(ids)] = mapped
         pos, quat = (poses or {}).get(b.id, (np.asarray(b.pos), np.asarray(b.quat)))
         r = quat_to_rot(quat)
         v, t = body_mesh(b)
@@ -94,7 +104,7 @@ def make_renderer(bodies: list[Body], poses: dict[int, tuple[np.ndarray, np.ndar
     shift = np.asarray([FACE_SHIFT if b.id in face_prints else 0 for b in bodies], np.int64)
     return Renderer(scene, np.asarray(ids, np.int32), np.asarray(rots), np.asarray(trans), np.stack(atlas),
                     np.asarray([b.texel for b in bodies]), np.asarray([b.specular for b in bodies]),
-                    shift if shift.any() else None)
+                    shift if shift.any() else None, uv or None)
 
 
 def _mul(v: np.ndarray, m: np.ndarray) -> np.ndarray:
@@ -150,8 +160,14 @@ def render(r: Renderer, intr: CameraIntrinsics, pose: np.ndarray, projector: flo
     p = pose[:3, 3].astype(np.float32) + dh * th[:, None]
     tex = np.empty((hit.size, 3), np.float32)
     size = r.atlas.shape[1]
+    if r.uv:
+        prim = ans["primitive_ids"].numpy()[hit].astype(np.int64)
+        bary = ans["primitive_uvs"].numpy()[hit]
     for k in np.unique(g):
         sel = g == k
+        if r.uv and int(k) in r.uv:  # a scanned mesh: its texture through the OBJ's UV map
+            tex[sel] = _uv_colour(*r.uv[int(k)], prim[sel], bary[sel])
+            continue
         rot = r.rot[k].astype(np.float32)
         local = _mul(p[sel] - r.trans[k].astype(np.float32), rot)
         n_l = _mul(n_w[sel], rot)
@@ -195,6 +211,18 @@ def render(r: Renderer, intr: CameraIntrinsics, pose: np.ndarray, projector: flo
         shadow = shadow.reshape(h, w)
     return Frame(color.reshape(h, w, 3), depth.reshape(h, w), labels.reshape(h, w), cos_view.reshape(h, w),
                  spec.reshape(h, w), shadow)
+
+
+def _uv_colour(corner_uv: np.ndarray, image: np.ndarray, prim: np.ndarray, bary: np.ndarray) -> np.ndarray:
+    """Texture colours at ray hits: barycentric (u, v) in triangles ``prim`` interpolate the corners' UVs
+    (point = (1 - u - v) p0 + u p1 + v p2, Open3D's convention); UVs wrap, v counts up from the bottom (OBJ)."""
+    c = corner_uv[prim]
+    w0 = (1.0 - bary[:, 0] - bary[:, 1])[:, None]
+    st = w0 * c[:, 0] + bary[:, 0:1] * c[:, 1] + bary[:, 1:2] * c[:, 2]
+    h, w = image.shape[:2]
+    col = np.floor(st[:, 0] * w).astype(np.int64) % w
+    row = np.floor((1.0 - st[:, 1]) * h).astype(np.int64) % h
+    return image[row, col]
 
 
 def _lit(r: Renderer, p: np.ndarray, n_w: np.ndarray, cos_h: np.ndarray, light: Lighting) -> np.ndarray:

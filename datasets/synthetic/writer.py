@@ -28,6 +28,9 @@ from supportmap.datasets.synthetic.noise import (
 )
 from supportmap.datasets.synthetic.physics import build_sim, free_poses, scene_xml, set_state
 from supportmap.datasets.synthetic.piles import GEOMETRY_MOVE_TOL, geometry_layout
+from supportmap.datasets.synthetic.scanned import ROLLING as SCANNED_ROLLING
+from supportmap.datasets.synthetic.scanned import SOURCE as SCANNED_SOURCE
+from supportmap.datasets.synthetic.scanned import assets_root, scanned_kinds, scanned_layout
 from supportmap.datasets.synthetic.render import (
     Frame, Lighting, circle_poses, frontal_pose, look_at, make_renderer, render,
 )
@@ -55,17 +58,22 @@ class BuiltScene:
 
 def build_scene(seed: int, n_props: tuple[int, int] | int | None = None, settle_seconds: float = 1.0,
                 truth_seconds: float = 1.5, max_attempts: int = MAX_ATTEMPTS,
-                arrangements: list[str] | None = None, geometry: bool = False) -> BuiltScene:
+                arrangements: list[str] | None = None, geometry: bool = False, scanned: bool = False) -> BuiltScene:
     """Draw a random layout, settle it and compute its physics ground truth (redrawn while unstable).
 
-    ``geometry``: the geometry domain's layouts (piles.py; ``arrangements`` then does not apply).
+    ``geometry``: the geometry domain's layouts (piles.py; ``arrangements`` then does not apply);
+    ``scanned``: the scanned domain's (scanned.py; with ``geometry``, mixed with the geometry domain's).
     """
     last = None
     for attempt in range(max_attempts):
         rng = np.random.default_rng([seed, attempt])
         try:
-            layout = (geometry_layout(rng, n_props) if geometry
-                      else random_layout(rng, n_props, arrangements=arrangements))
+            if scanned:
+                layout = scanned_layout(rng, n_props, geometry=geometry)
+            elif geometry:
+                layout = geometry_layout(rng, n_props)
+            else:
+                layout = random_layout(rng, n_props, arrangements=arrangements)
         except ValueError as exc:
             raise SupportMapError(str(exc)) from None
         try:
@@ -82,9 +90,15 @@ def settle_layout(layout: SceneLayout, settle_seconds: float = 1.0, truth_second
     """Settle a given layout and compute its ground truth (a prop moved by more than ``move_tol`` m)."""
     xml = scene_xml(layout)
     sim = build_sim(xml)
-    qpos = settle(sim, settle_seconds, rolling=frozenset(b.id for b in layout.props if b.kind == "ball"))
+    rolling = frozenset(b.id for b in layout.props if b.kind == "ball" or b.id in _rolling_scanned(layout))
+    qpos = settle(sim, settle_seconds, rolling=rolling)
     truth = physics_truth(sim, layout, qpos, truth_seconds, move_tol=move_tol)
     return BuiltScene(layout, xml, qpos, truth, attempts)
+
+
+def _rolling_scanned(layout: SceneLayout) -> set[int]:
+    """Scanned props that may roll while settling (lemons), as balls do."""
+    return {i for i, k in scanned_kinds(layout).items() if k in SCANNED_ROLLING}
 
 
 def annotations(scene: BuiltScene) -> SceneAnnotations:
@@ -168,6 +182,11 @@ def write_scene(scene: BuiltScene, out: Path, seed: int, n_views: int = 10, fron
     light, prints = None, frozenset()
     if domain.printed:
         layout, styles, light = draw_appearance(scene.layout, np.random.default_rng([seed, 7919, 1]))
+        scanned = scanned_kinds(scene.layout)
+        if scanned:  # scanned props keep their own look (their texture is the real print)
+            own = {b.id: b for b in scene.layout.bodies if b.id in scanned}
+            layout = replace(layout, bodies=[own.get(b.id, b) for b in layout.bodies])
+            styles = {i: ("scanned" if i in scanned else s) for i, s in styles.items()}
         scene = replace(scene, layout=layout)
         textures = appearance_textures(layout, styles)
         prints = frozenset(i for i, s in styles.items() if s in PRINTED_STYLES)
@@ -187,6 +206,9 @@ def write_scene(scene: BuiltScene, out: Path, seed: int, n_views: int = 10, fron
         record["sensor"] = {"profile": "active stereo", "baseline_m": STEREO_BASELINE, "focal_px": intr.fx}
     if domain.geometry:
         record["move_tol_m"] = GEOMETRY_MOVE_TOL
+    if domain.scanned:
+        record["scanned"] = {"source": SCANNED_SOURCE,
+                             "props": {str(k): v for k, v in sorted(scanned_kinds(scene.layout).items())}}
     offset = STEREO_BASELINE if domain.stereo else PROJECTOR_OFFSET
     with atomic_folder(out) as tmp:
         for sub in ("color", "depth", "labels"):
@@ -234,16 +256,19 @@ def generate_sequence(out: Path, seed: int, n_views: int = 10, frontal: bool = F
     """
     _check_arrangements(domain, arrangements)
     dom = resolve_domain(domain, seed)
-    scene = build_scene(seed, n_props, arrangements=arrangements, geometry=dom.geometry)
+    scene = build_scene(seed, n_props, arrangements=arrangements, geometry=dom.geometry, scanned=dom.scanned)
     return write_scene(scene, out, seed, n_views, frontal, radius, height, jitter, noise, templates, dom, size)
 
 
 def _check_arrangements(domain: str | list[str] | None, arrangements: list[str] | None) -> None:
-    """Fixed arrangements and the geometry domain (or mixed, which may draw it) exclude each other."""
+    """Fixed arrangements and the geometry or scanned domain (or mixed, which may draw geometry) exclude each
+    other; the scanned domain's meshes must be installed (a clear error before any scene is drawn)."""
     names = parse_domains(domain)
-    if arrangements and {"geometry", "mixed"} & set(names):
-        raise SupportMapError("the geometry domain (and mixed, which may draw it) places its own arrangements: "
-                              "--arrangement does not apply")
+    if arrangements and {"geometry", "mixed", "scanned"} & set(names):
+        raise SupportMapError("the geometry and scanned domains (and mixed, which may draw geometry) place their "
+                              "own arrangements: --arrangement does not apply")
+    if "scanned" in names:
+        assets_root()
 
 
 def hand_built(name: str, out: Path, n_views: int = 1, seed: int = 0, noise: bool = True) -> Path:

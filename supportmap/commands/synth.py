@@ -44,7 +44,8 @@ def add_commands(app: typer.Typer) -> None:
                                                    "two_level, leaning, containment1-3, occlusion, shelf1-2, single."),
         domain: list[str] = typer.Option(None, "--domain",
                                          help="Domain(s) (repeatable or comma list; default base = today's scenes): "
-                                              "printed, geometry, sparse, stereo, mixed. See docs/domains.md."),
+                                              "printed, geometry, sparse, stereo, mixed, scanned (robosuite's scanned "
+                                              "meshes: pip install --no-deps 'robosuite==1.5.2'). See docs/domains.md."),
         size: str = typer.Option(None, "--size", help="Image size WxH, e.g. 320x240 (field of view kept; default: "
                                                       "the camera's own, 640x480 Kinect, 848x480 stereo)."),
         templates: int = typer.Option(4, "--templates", min=0, help="Template views rendered per prop (0 = none)."),
