@@ -295,8 +295,9 @@ def _scanned_kinds(path: Path) -> dict[int, str]:
     return {int(k): v for k, v in _state(path)["domain"]["scanned"]["props"].items()}
 
 
-def _settled_vertices(path: Path) -> dict[int, np.ndarray]:
-    """World vertices of every scanned prop's mesh at its settled pose (from simulation.json)."""
+def _settled_vertices(path: Path) -> dict[int, tuple[np.ndarray, float]]:
+    """World vertices of every scanned prop's mesh at its settled pose (from simulation.json), and the
+    cosine between the mesh's up axis and the world's (1 = upright)."""
     from supportmap.datasets.synthetic.bodies import layout_from_dict, quat_to_rot
     from supportmap.datasets.synthetic.scanned import geom_vertices
 
@@ -307,7 +308,8 @@ def _settled_vertices(path: Path) -> dict[int, np.ndarray]:
     for k, b in enumerate(sorted(layout.props, key=lambda b: b.id)):
         if b.geoms[0].kind.startswith("mesh:"):
             pos, quat = qpos[7 * k:7 * k + 3], qpos[7 * k + 3:7 * k + 7]
-            out[b.id] = geom_vertices(b.geoms[0]) @ quat_to_rot(quat).T + pos
+            rot = quat_to_rot(quat)
+            out[b.id] = (geom_vertices(b.geoms[0]) @ rot.T + pos, float(rot[2, 2]))
     return out
 
 
@@ -325,7 +327,8 @@ def test_scanned_props_have_their_mesh_size_and_physics_truth(tmp_path: Path, se
     assert len(kinds) >= 4 and all(names[i] == f"scanned {k}" for i, k in kinds.items())
     assert scene["arrangements"][0] == "scanned_on_box"
     seq = read_sequence(path)
-    verts = _settled_vertices(path)
+    settled = _settled_vertices(path)
+    verts = {i: v for i, (v, _) in settled.items()}
     top = _state(path)["layout"]["table_top"]
     on_table = {a for a, b, t in scene["support"] if b == 4}
     measured = 0
@@ -338,7 +341,8 @@ def test_scanned_props_have_their_mesh_size_and_physics_truth(tmp_path: Path, se
         lo, hi = verts[i].min(axis=0) - 0.012, verts[i].max(axis=0) + 0.012
         assert np.mean(np.all((pts >= lo) & (pts <= hi), axis=1)) > 0.97, (i, kind)
         spec = KINDS[kind]
-        if spec.axis == 2 and i in on_table and float(verts[i][:, 2].min()) < top + 0.005:
+        upright = settled[i][1] > 0.97
+        if spec.axis == 2 and upright and i in on_table and float(verts[i][:, 2].min()) < top + 0.005:
             # upright on the table: the measured height is a plausible size of the kind (bottle 18-25 cm ...)
             height = float(np.percentile(pts[:, 2], 99)) - top
             assert spec.size[0] - 0.012 < height < spec.size[1] + 0.012, (i, kind, height)

@@ -271,7 +271,8 @@ def row(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, k:
 
 def basket(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
     """An open basket holding k - 1 (1-2) lemons, bread rolls or cans (containment)."""
-    hx, hy, hz = float(rng.uniform(0.1, 0.115)), float(rng.uniform(0.08, 0.09)), float(rng.uniform(0.04, 0.05))
+    # walls 5-7 cm high (the base baskets' 8-10 cm hide a 4 cm lemon from most views)
+    hx, hy, hz = float(rng.uniform(0.1, 0.115)), float(rng.uniform(0.08, 0.09)), float(rng.uniform(0.025, 0.035))
     geoms, inner = basket_geoms(hx, hy, hz)
     out = [prop_body(ids, rng, "basket", geoms, (x, y, z + 0.01 + GAP), inner=inner, density=250.0)]
     wall = 0.008
