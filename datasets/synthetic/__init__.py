@@ -7,8 +7,10 @@
     generate_sequence(Path("out/p0"), seed=0, domain="printed,sparse")  # a named domain (DOMAINS)
 
 Domains (domains.py): ``base`` (the default, the scenes as they always were), ``printed``
-(appearance), ``geometry`` (shape), ``sparse`` (capture), ``stereo`` (sensor) and ``mixed`` (a random
-combination per scene); the domain is recorded under "domain" in simulation.json (absent = base).
+(appearance), ``geometry`` (shape), ``sparse`` (capture), ``stereo`` (sensor), ``mixed`` (a random
+combination of those four per scene) and ``scanned`` (robosuite's textured scanned meshes as props;
+``pip install --no-deps 'robosuite==1.5.2'``); the domain is recorded under "domain" in simulation.json
+(absent = base).
 Leave-one-domain-out: ``leave_one_domain_out("printed")`` gives the (domain, dataset seed) pairs to
 tune on (the other domains, seeds 5000 + 100 k) and to report on (the held-out one, 6000 + 100 k);
 "mixed" is for reporting only, and no threshold is ever chosen on a reporting seed (docs/domains.md).
@@ -17,7 +19,7 @@ Modules: bodies (plain data), layout (room and arrangements), handbuilt (scenes 
 answers), physics (MuJoCo), truth (support from removal), render (ray casting), textures,
 noise (Kinect v1 and active stereo depth models), writer (native folders, datasets), replay (order
 replay), domains (names, protocol), appearance (printed domain), piles (geometry domain), capture
-(sparse domain).
+(sparse domain), scanned (scanned domain: meshes, UV textures, arrangements).
 """
 
 from supportmap.datasets.synthetic.domains import (
