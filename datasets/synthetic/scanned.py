@@ -230,7 +230,8 @@ def on_box(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float,
     yaw = float(rng.uniform(-0.4, 0.4))
     for _ in range(k - 1):
         hz = float(rng.uniform(0.025, 0.045))
-        out.append(prop_body(ids, rng, "box", box_geom(hx, hy, hz), (x, y, z + hz + GAP), axis_angle_quat((0, 0, 1), yaw)))
+        out.append(prop_body(ids, rng, "box", box_geom(hx, hy, hz), (x, y, z + hz + GAP),
+                             axis_angle_quat((0, 0, 1), yaw)))
         z += 2 * hz + GAP
         hx, hy = hx * float(rng.uniform(0.85, 0.95)), hy * float(rng.uniform(0.85, 0.95))
     kind = _pick(rng, ("can", "bread", "milk", "bottle", "lemon"), (0.35, 0.25, 0.15, 0.1, 0.15))
@@ -263,8 +264,8 @@ def row(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, k:
     out, at = [], -total / 2
     for n, s, w, g in zip(kinds, sizes, widths, [*gaps, 0.0]):
         c = at + w / 2
-        out.append(scanned_body(ids, rng, n, x + c * axis[0], y + c * axis[1], z, yaw + float(rng.uniform(-np.pi, np.pi)),
-                                size=s))
+        turn = yaw + float(rng.uniform(-np.pi, np.pi))
+        out.append(scanned_body(ids, rng, n, x + c * axis[0], y + c * axis[1], z, turn, size=s))
         at += w + g
     return out
 
@@ -282,8 +283,8 @@ def basket(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float,
     for sx in spots:
         kind = _pick(rng, ("lemon", "bread", "can"), (0.45, 0.3, 0.25))
         if kind == "lemon":  # lying along the basket's y, where there is more room
-            out.append(scanned_body(ids, rng, "lemon", x + sx * hx, y, z + 0.02, np.pi / 2 + float(rng.uniform(-0.3, 0.3)),
-                                    max_radius=min(room_x, room_y)))
+            turn = np.pi / 2 + float(rng.uniform(-0.3, 0.3))
+            out.append(scanned_body(ids, rng, "lemon", x + sx * hx, y, z + 0.02, turn, max_radius=min(room_x, room_y)))
         else:
             out.append(scanned_body(ids, rng, kind, x + sx * hx, y, z + 0.02, float(rng.uniform(-np.pi, np.pi)),
                                     max_radius=min(room_x, room_y)))
@@ -308,8 +309,7 @@ def occlusion(ids: PropIds, rng: np.random.Generator, x: float, y: float, z: flo
     back = float(footprint(cereal)[1][1])
     kind = _pick(rng, ("can", "bottle"), (0.6, 0.4))
     item = scanned_body(ids, rng, kind, x + float(rng.uniform(-0.02, 0.02)), 0.0, z, float(rng.uniform(-np.pi, np.pi)))
-    lo, hi = footprint(item)
-    shift = back + 0.01 - float(lo[1])  # 1 cm behind the box
+    shift = back + 0.01 - float(footprint(item)[0][1])  # 1 cm behind the box
     return [cereal, replace(item, pos=(item.pos[0], item.pos[1] + shift, item.pos[2]))]
 
 
