@@ -1,7 +1,14 @@
-"""SIFT keypoints per view, lifted to 3D through the depth image, and ratio-test matching."""
+"""SIFT keypoints per view, lifted to 3D through the depth image, and ratio-test matching.
+
+``start_features`` begins the SIFT of a capture's views on a thread of its own as soon as they are loaded,
+and ``view_features`` (registration's per-view preparation) takes the results: ``supportmap register`` spends
+its first second importing open3d and scipy on one core, and OpenCV's SIFT, which releases the GIL, fills
+the other core meanwhile.
+"""
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -90,3 +97,43 @@ def match_features(a: ViewFeatures, b: ViewFeatures, ratio: float = 0.75) -> np.
     _, first_of = np.unique(pairs[order, 1], return_index=True)
     pairs = pairs[order[first_of]]
     return pairs[:, :2].astype(int)
+
+
+# (id(colour), id(depth), keywords) -> (view, future of its features); the view keeps both arrays alive, so
+# their ids are not reused while an entry waits
+_early: dict[tuple, tuple[View, Future]] = {}
+
+
+def _early_key(view: View, keywords: dict) -> tuple:
+    return id(view.color), id(view.depth), tuple(sorted(keywords.items()))
+
+
+def start_features(views: list[View], **keywords) -> None:
+    """Begin ``extract_features(view, **keywords)`` of every view on one background thread, in order.
+
+    The thread runs only OpenCV and numpy code imported before it starts (it never imports beside the main
+    thread). A result is used by :func:`view_features` for a view with the very same colour and depth arrays
+    and intrinsics, so a view changed in between (screened depth) is simply computed again.
+    """
+    pool = ThreadPoolExecutor(1, thread_name_prefix="sift")
+    for v in views:
+        _early[_early_key(v, keywords)] = (v, pool.submit(extract_features, v, **keywords))
+    pool.shutdown(wait=False)
+
+
+def view_features(view: View, **keywords) -> ViewFeatures:
+    """``extract_features(view, **keywords)``: the result begun by :func:`start_features`, when there is one."""
+    entry = _early.pop(_early_key(view, keywords), None)
+    if entry is not None:
+        early, job = entry
+        if early.color is view.color and early.depth is view.depth and early.intrinsics == view.intrinsics:
+            return job.result()
+    return extract_features(view, **keywords)
+
+
+def drop_early_features() -> None:
+    """Forget the results of :func:`start_features` not taken (a cached registration needs none); those not
+    begun yet are cancelled."""
+    for _, job in _early.values():
+        job.cancel()
+    _early.clear()

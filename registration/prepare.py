@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from supportmap.datasets.types import View
 from supportmap.registration.consistency import grid_surface
 from supportmap.registration.diagnosis import ViewEvidence, view_problems
-from supportmap.registration.features import ViewFeatures, extract_features
+from supportmap.registration.features import ViewFeatures, view_features
 from supportmap.registration.icp import IcpTarget, icp_target
 from supportmap.registration.pairwise import PairReport, icp_source, register_pair, view_cloud
 from supportmap.registration.photometric import prepare_source
@@ -52,7 +52,7 @@ def prepare_views(views: list[View], settings: RegistrationSettings = Registrati
     sift = sift_keywords(s)
 
     def features(v: View) -> ViewFeatures:
-        return extract_features(v, **sift)
+        return view_features(v, **sift)   # begun early by ``features.start_features`` when the caller did
 
     def view_data(v: View) -> tuple:
         cloud = view_cloud(v, s.voxel_size, s.cloud_stride, s.max_depth)

@@ -35,6 +35,20 @@ def gravity_overrides(gravity: str | None, camera_pose: Path | None) -> dict:
     return out
 
 
+def start_early_features(views, config) -> None:
+    """Begin the SIFT of ``views`` on a background thread (``features.start_features``) with the settings
+    registration will use, when it will use them: it runs while registration's imports hold the main thread."""
+    from supportmap.registration.settings import RegistrationSettings as Settings, sift_keywords
+    from supportmap.stages import registration_settings
+
+    settings = registration_settings(config)
+    if settings.use_given_poses or settings.backend == "colmap" or not isinstance(views, list):
+        return
+    from supportmap.registration.features import start_features
+
+    start_features(views, **sift_keywords(Settings.from_keywords(backend=settings.backend, **settings.keywords)))
+
+
 def run_register(seq_path: Path, out: Path, backend: str | None = None, config: Path | None = None,
                  gravity: str | None = None, camera_pose: Path | None = None, frames: dict | None = None,
                  rerun: Path | None = None, resume: bool = False) -> dict:
@@ -63,8 +77,15 @@ def run_register(seq_path: Path, out: Path, backend: str | None = None, config: 
         overrides.setdefault("registration", {}).update(gravity_overrides(gravity, camera_pose))
     cfg = load_config(config, **overrides)
     seq = _load(seq_path, frames)
-    runner = Runner.for_config(cfg, cache_dir_for(out), resume=resume, until="registration")
-    run = register(seq, cfg, runner)
+    if not resume:   # a resumed registration may need no features at all
+        start_early_features(seq.views, cfg)
+    try:
+        runner = Runner.for_config(cfg, cache_dir_for(out), resume=resume, until="registration")
+        run = register(seq, cfg, runner)
+    finally:
+        from supportmap.registration.features import drop_early_features
+
+        drop_early_features()
     report, fused = write_registration(out, run, cfg)
     if rerun is not None:
         write_register_recording(rerun, run.screened_views, run.registered.poses, fused)
