@@ -11,6 +11,13 @@ import logging
 import os
 import sys
 
+# One BLAS thread per Python thread, unless the environment says otherwise (read when numpy loads, so before
+# any import below): the stages bring their own threads (registration.workers, pipeline.workers, two by
+# default on the 2-core machines this runs on), and OpenBLAS's pool of a thread per core beside each of them
+# oversubscribes the cores and spins. `supportmap register` on 12 7-Scenes frames: process CPU 6.4 -> 5.6 s
+# (median of 3 alternating runs), poses byte-identical.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import typer
 
 from supportmap import __version__
