@@ -208,3 +208,40 @@ def test_pipeline_runs_the_step_when_configured(tmp_path):
     assert len(ids) <= len(runs[False].region_ids)
     for rel in runs[True].support["global"]:
         assert rel["supported"] in ids and rel["supporter"] in ids
+
+
+def _bench():
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("bench_cross_view",
+                                                  Path(__file__).parents[1] / "tools" / "bench_cross_view.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _scored(single: int, objects: int, aware: int, matched: int = 10) -> dict:
+    """One scene's stored score as tools/bench_cross_view.py keeps it (mapping share, Silberman counts)."""
+    counts = {"num_match": matched, "correct_agnostic": aware, "correct_aware": aware, "num_missing": 0}
+    return {"mapping": {"n_objects": objects, "single": single / objects},
+            "support": {"counts": counts, "baseline_counts": dict(counts, correct_aware=0),
+                        "prf": {"tp": 0, "n_true": 1, "n_pred": 1}}}
+
+
+def test_leave_one_domain_out_choice_never_sees_the_held_out_domain():
+    """The bench's LODO choice pools the other domains only: a setting that wins by far on one domain alone
+    is chosen for the others but not when that domain is held out; ties go to the earlier (simpler) setting
+    and are broken by type-aware accuracy."""
+    bench = _bench()
+    scored = {("off", "a"): [_scored(5, 10, 5)], ("off", "b"): [_scored(5, 10, 5)], ("off", "c"): [_scored(5, 10, 5)],
+              ("on", "a"): [_scored(9, 10, 5)], ("on", "b"): [_scored(4, 10, 5)], ("on", "c"): [_scored(4, 10, 5)]}
+    names = ["off", "on"]
+    assert bench.choose_setting(scored, names, ["a", "b"])[0] == "on"      # 14 against 10 objects
+    assert bench.choose_setting(scored, names, ["b", "c"])[0] == "off"     # a held out: 8 against 10
+    best, t = bench.choose_setting(scored, names, ["b", "c"])
+    assert t["single"] == 10 and t["objects"] == 20 and t["one_region"] == 0.5
+    tie = {("off", "a"): [_scored(5, 10, 5)], ("on", "a"): [_scored(5, 10, 5)]}
+    assert bench.choose_setting(tie, names, ["a"])[0] == "off"
+    tie[("on", "a")] = [_scored(5, 10, 7)]
+    assert bench.choose_setting(tie, names, ["a"])[0] == "on"

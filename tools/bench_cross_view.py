@@ -1,90 +1,102 @@
 """Measure segmentation across views: objects with exactly one global region, with and without the step.
 
     .venv/bin/python tools/bench_cross_view.py --data ROOT [--domains printed,geometry] [--scenes 4] \
-        [--set cut=1] [--given-poses] [--cache DIR] [--out result.json]
+        [--set cut=1] [--given-poses] [--cache DIR] [--store DIR] [--out result.json]
+    .venv/bin/python tools/bench_cross_view.py --lodo --tune TROOT --data RROOT [--scenes 4] \
+        [--cache DIR] [--store DIR] [--out lodo.json]
 
 ROOT holds one folder per generator domain (``supportmap synth --domain D --out ROOT/D``, docs/domains.md).
-Every scene runs through the pipeline twice with its own segmentation (``--regions segment``): as it is,
-and with ``multiview.cross_view.consistent_segments`` inserted after the per-view segmentation and before
-the region table (the per-view stage is wrapped here, ``supportmap/pipeline.py`` is not edited). The
-support relations of each view are inferred again on the new regions, as the pipeline will do.
+Every scene runs through the pipeline with its own segmentation (``--regions segment``), without and with
+``segmentation.cross_view`` (``multiview.cross_view.consistent_segments`` between the per-view segmentation
+and the region table, the changed views' support inferred again: ``pipeline.cross_view_stage``). Threshold
+variants (``--set``, the ``SETTINGS`` of --lodo) reach the step through ``consistent_segments``' settings.
 
 Scores (``evaluation.scene.evaluate_result``, as ``supportmap evaluate``): "one region", the share of the
 objects seen in two or more views that exactly one global region is assigned to (pooled over scenes:
 ``mapping.single`` weighted by the scene's object count); type-aware support accuracy and the trivial
 baseline beside it (Silberman totals, ``evaluation.batch``); the step's wall time per view.
-With --cache, registration and per-view stages are stored there and reused by both runs and later runs.
+
+--lodo: the leave-one-domain-out choice of docs/domains.md among ``SETTINGS``. Every setting runs on the tune
+seeds (TROOT: printed 5000, geometry 5100, sparse 5200, stereo 5300) and the report seeds (RROOT: 6000+ and
+mixed 6400). For each held-out domain d of printed, geometry, sparse, stereo the setting best on the tune
+scenes of the other three (pooled one-region count, then pooled type-aware accuracy; ties keep the earlier,
+simpler setting) is reported on d's report seed, beside "off" and the trivial baseline. Mixed is report only:
+it gets the setting chosen on all four tune domains. The overall pick is the setting best on the held-out
+report figures of the settings chosen (the docs say which it is).
+
+With --cache, registration and per-view stages are stored there and reused by every run; with --store, each
+(scene, setting) score is stored as one JSON file and reused when the setting is unchanged (runs can be split
+over processes).
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
+import hashlib
 import json
 import time
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
-from supportmap import pipeline
 from supportmap.datasets.native import read_sequence
-from supportmap.datasets.types import StructureClass, View
 from supportmap.evaluation.batch import _support_totals, make_config
 from supportmap.evaluation.scene import evaluate_result, scene_truth
-from supportmap.multiview.cross_view import CrossViewSettings, consistent_segments
+from supportmap.multiview import cross_view
+from supportmap.multiview.cross_view import CrossViewSettings
 
 DOMAINS = ("printed", "geometry", "sparse", "stereo", "mixed")
+TUNABLE = ("printed", "geometry", "sparse", "stereo")
+
+# the settings --lodo chooses among (None = the step off); dicts of CrossViewSettings fields
+SETTINGS: dict[str, dict | None] = {
+    "off": None,
+    "merge": {"cut": False},
+    "merge+cut": {"cut": True},
+    "merge, 2 votes": {"cut": False, "min_votes": 2},
+    "merge+cut, strict cut": {"cut": True, "cut_seen_share": 0.4, "cut_share": 0.3},
+}
 
 
-def view_support(view: View, labels: np.ndarray, config) -> tuple[dict, list]:
-    """Structure classes and support relations (local ids) of one view's regions, as ``pipeline.compute_view``."""
-    up = view.pose[:3, :3].T @ np.array([0.0, 0.0, 1.0])
-    infer_view_support = pipeline._stage("supportmap.inference.support", "infer_view_support")
-    model, structure_model = pipeline._stage("supportmap.inference.support", "load_models")(config.inference.models)
-    vs = infer_view_support(dataclasses.replace(view, labels=None), labels, method=config.inference.method, up=up,
-                            model=model, structure_model=structure_model, max_points=config.inference.max_points)
-    return {int(k): StructureClass(c).value for k, c in vs.classes.items()}, sorted(set(vs.relations))
-
-
-@contextlib.contextmanager
-def cross_view_step(settings: CrossViewSettings, seconds: list[float]) -> Iterator[None]:
-    """The pipeline with ``consistent_segments`` between the per-view labels and the region table."""
-    original = pipeline._per_view
-
-    def per_view(vws, ids, config, cache, tick):
-        labels, _, _ = original(vws, ids, config, cache, tick)
-        t0 = time.perf_counter()
-        labels = consistent_segments(vws, labels, settings)
-        seconds.append((time.perf_counter() - t0) / max(len(vws), 1))
-        out = [view_support(v, lab, config) for v, lab in zip(vws, labels)]
-        return labels, [o[0] for o in out], [o[1] for o in out]
-
-    pipeline._per_view = per_view
-    try:
-        yield
-    finally:
-        pipeline._per_view = original
-
-
-def score_scene(scene: Path, config, settings: CrossViewSettings | None, cache: Path | None,
-                seconds: list[float]) -> dict:
-    """One scene's evaluation (``evaluate_result``), with the step when ``settings`` is given."""
+def score_scene(scene: Path, config, settings: dict | None, cache: Path | None) -> dict:
+    """One scene's scores (``evaluate_result``'s mapping and support counts), with the step when
+    ``settings`` is given (a dict of CrossViewSettings fields), and the step's wall seconds per view."""
     seq = read_sequence(scene)
     truth = scene_truth(seq)
-    step = cross_view_step(settings, seconds) if settings is not None else contextlib.nullcontext()
-    with step:
-        res = pipeline.run_pipeline(seq, config, cache_dir=cache)
-    return evaluate_result(seq, res, truth=truth)
+    seconds: list[float] = []
+    original = cross_view.consistent_segments
+    if settings is not None:
+        full = dataclasses.asdict(CrossViewSettings.of(settings))
+        config = config.model_copy(deep=True)
+        config.segmentation.cross_view = True
+        config.segmentation.cross_view_cut = bool(full["cut"])
+
+        def timed(views, labels, _ignored=None):
+            t0 = time.perf_counter()
+            out = original(views, labels, full)
+            seconds.append((time.perf_counter() - t0) / max(len(views), 1))
+            return out
+
+        cross_view.consistent_segments = timed   # pipeline.cross_view_stage imports it at call time
+    try:
+        from supportmap.pipeline import run_pipeline
+
+        res = run_pipeline(seq, config, cache_dir=cache)
+    finally:
+        cross_view.consistent_segments = original
+    e = evaluate_result(seq, res, truth=truth)
+    return {"mapping": {k: e["mapping"][k] for k in ("n_objects", "single")},
+            "support": {k: e["support"][k] for k in ("counts", "baseline_counts", "prf")},
+            "seconds_per_view": float(np.mean(seconds)) if seconds else None}
 
 
 def totals(evals: list[dict]) -> dict:
-    """Pooled one-region share, support accuracy and baseline over scenes."""
+    """Pooled one-region share (and count), support accuracy and baseline over scenes."""
     n = sum(e["mapping"]["n_objects"] for e in evals)
-    single = sum(e["mapping"]["single"] * e["mapping"]["n_objects"] for e in evals if e["mapping"]["n_objects"])
+    single = sum(round(e["mapping"]["single"] * e["mapping"]["n_objects"]) for e in evals if e["mapping"]["n_objects"])
     sup = _support_totals(evals)
-    return {"scenes": len(evals), "objects": n, "one_region": single / n if n else float("nan"),
+    return {"scenes": len(evals), "objects": n, "single": single, "one_region": single / n if n else float("nan"),
             "aware": sup["aware"], "baseline_aware": sup["baseline_aware"], "agnostic": sup["agnostic"]}
 
 
@@ -97,52 +109,160 @@ def parse_settings(items: list[str]) -> dict:
     return out
 
 
+def _scenes(root: Path, domain: str, n: int) -> list[Path]:
+    return sorted(p.parent for p in (root / domain).glob("*/camera.json"))[:n]
+
+
+def scores(root: Path, domain: str, n: int, config, settings: dict | None, cache: Path | None,
+           store: Path | None, tag: str) -> list[dict]:
+    """Per-scene scores of ``settings`` on the first ``n`` scenes of ``root/domain`` (stored ones reused)."""
+    full = None if settings is None else dataclasses.asdict(CrossViewSettings.of(settings))
+    key = hashlib.sha256(json.dumps([full, config.pipeline.use_given_poses], sort_keys=True).encode()).hexdigest()[:12]
+    out = []
+    for scene in _scenes(root, domain, n):
+        path = store / tag / domain / f"{scene.name}-{key}.json" if store else None
+        if path is not None and path.exists():
+            out.append(json.loads(path.read_text()))
+            continue
+        c = cache / tag / domain / scene.name if cache else None
+        rec = score_scene(scene, config, settings, c)
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(rec, default=float))
+        out.append(rec)
+    return out
+
+
+def _better(a: dict, b: dict | None) -> bool:
+    """``a`` beats ``b`` on the LODO measure: more objects with one region, then type-aware accuracy."""
+    if b is None:
+        return True
+    if a["single"] * b["objects"] != b["single"] * a["objects"]:
+        return a["single"] * b["objects"] > b["single"] * a["objects"]
+    return a["aware"] > b["aware"]
+
+
+def choose_setting(scored: dict, names: list[str], domains: list[str]) -> tuple[str, dict]:
+    """The setting of ``names`` best on ``domains`` pooled (``scored[name, domain]``: per-scene scores) by
+    ``_better``, with its pooled totals; a tie keeps the earlier name (the simpler setting)."""
+    best, best_t = None, None
+    for name in names:
+        t = totals([e for d in domains for e in scored[name, d]])
+        if _better(t, best_t):
+            best, best_t = name, t
+    return best, best_t
+
+
+def lodo(args, config) -> dict:
+    """The leave-one-domain-out matrix (module docstring)."""
+    names = list(SETTINGS)
+    if args.only:
+        names = [n for n in names if n in args.only.split("|")]
+    tune, report = {}, {}
+    order = [d for d in args.domains.split(",") if d] if args.splits else list(DOMAINS)   # order of filling --store
+    for split in (args.splits or "tune,report").split(","):
+        if split == "tune":
+            tune = {(s, d): scores(args.tune, d, args.scenes, config, SETTINGS[s], args.cache, args.store, "tune")
+                    for d in order if d in TUNABLE for s in names}
+        else:
+            report = {(s, d): scores(args.data, d, args.scenes, config, SETTINGS[s], args.cache, args.store, "report")
+                      for d in order if d in DOMAINS for s in names}
+        print(f"{split} seeds done", flush=True)
+    if args.only or args.splits:
+        return {}
+    out = {"settings": {s: SETTINGS[s] for s in names}, "tune": {}, "held_out": {}}
+    for s in names:
+        out["tune"][s] = {d: totals(tune[s, d]) for d in TUNABLE}
+    print("\nTune seeds (5000+), every setting:\n")
+    print("| setting | " + " | ".join(f"{d} one region | {d} type-aware" for d in TUNABLE) + " |")
+    print("|---|" + "---|---|" * len(TUNABLE))
+    for s in names:
+        row = out["tune"][s]
+        print(f"| {s} | " + " | ".join(f"{row[d]['one_region']:.3f} | {row[d]['aware']:.3f}" for d in TUNABLE) + " |")
+    print("\nLeave one domain out: chosen on the tune seeds of the other domains, measured on the held-out report seed\n")
+    print("| held out | chosen | tune one region (others) | objects | one region off | chosen | type-aware off "
+          "| chosen | baseline off | chosen |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for held in DOMAINS:
+        best, best_t = choose_setting(tune, names, [d for d in TUNABLE if d != held])
+        off, chosen = totals(report["off", held]), totals(report[best, held])
+        out["held_out"][held] = {"chosen": best, "tune": best_t, "off": off, "report": chosen,
+                                 "all": {s: totals(report[s, held]) for s in names}}
+        print(f"| {held} | {best} | {best_t['one_region']:.3f} | {chosen['objects']} | {off['one_region']:.3f} | "
+              f"{chosen['one_region']:.3f} | {off['aware']:.3f} | {chosen['aware']:.3f} | "
+              f"{off['baseline_aware']:.3f} | {chosen['baseline_aware']:.3f} |")
+    held = list(TUNABLE)
+    chosen_set = sorted({out["held_out"][d]["chosen"] for d in held}, key=names.index)
+    pick, _ = choose_setting(report, chosen_set, held)
+    lo = totals([e for d in held for e in report[out["held_out"][d]["chosen"], d]])
+    off_all = totals([e for d in held for e in report["off", d]])
+    out["lodo_pooled"], out["off_pooled"], out["pick"] = lo, off_all, pick
+    print(f"| four held out, pooled | | | {lo['objects']} | {off_all['one_region']:.3f} | {lo['one_region']:.3f} | "
+          f"{off_all['aware']:.3f} | {lo['aware']:.3f} | {off_all['baseline_aware']:.3f} | {lo['baseline_aware']:.3f} |")
+    print(f"\nsettings chosen: {chosen_set}; best on the held-out domains overall: {pick}")
+    print("\nEvery setting on the report seeds (for reference, nothing chosen on them):\n")
+    print("| setting | " + " | ".join(f"{d} one region | {d} type-aware" for d in DOMAINS) + " |")
+    print("|---|" + "---|---|" * len(DOMAINS))
+    for s in names:
+        row = {d: totals(report[s, d]) for d in DOMAINS}
+        print(f"| {s} | " + " | ".join(f"{row[d]['one_region']:.3f} | {row[d]['aware']:.3f}" for d in DOMAINS) + " |")
+    secs = [e["seconds_per_view"] for v in report.values() for e in v if e["seconds_per_view"]]
+    out["ms_per_view"] = 1000.0 * float(np.mean(secs)) if secs else None
+    print(f"\ncross-view step: {out['ms_per_view']:.0f} ms per view (wall, mean over the report runs)")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--data", type=Path, required=True, help="folder with one subfolder of scenes per domain")
+    ap.add_argument("--data", type=Path, required=True, help="folder with one subfolder of scenes per domain "
+                    "(with --lodo: the report seeds)")
+    ap.add_argument("--tune", type=Path, help="with --lodo: the tune seeds' folder, one subfolder per domain")
+    ap.add_argument("--lodo", action="store_true", help="the leave-one-domain-out choice among SETTINGS")
+    ap.add_argument("--only", help="with --lodo: run only these settings ('|'-separated names; fills --store)")
+    ap.add_argument("--splits", help="with --lodo: run only these splits in this order (tune,report; fills --store)")
     ap.add_argument("--domains", default=",".join(DOMAINS))
     ap.add_argument("--scenes", type=int, default=4, help="scenes per domain (the first ones)")
     ap.add_argument("--set", action="append", default=[], help="cross-view setting key=value (repeatable)")
     ap.add_argument("--given-poses", action="store_true", help="use the scenes' poses instead of registering")
     ap.add_argument("--cache", type=Path, help="cache folder for registration and per-view stages")
+    ap.add_argument("--store", type=Path, help="folder of per-scene scores, reused by later runs")
     ap.add_argument("--no-before", action="store_true", help="skip the run without the step")
-    ap.add_argument("--before", type=Path, help="take the runs without the step from this earlier --out file")
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
-    settings = CrossViewSettings.of(parse_settings(args.set))
-    earlier = json.loads(args.before.read_text())["domains"] if args.before else {}
     config = make_config({"regions": "segment", "given_poses": args.given_poses})
-    rows, report = [], {"settings": dataclasses.asdict(settings), "given_poses": args.given_poses, "domains": {}}
-    seconds: list[float] = []
-    for domain in [d for d in args.domains.split(",") if d]:
-        scenes = sorted(p.parent for p in (args.data / domain).glob("*/camera.json"))[:args.scenes]
-        before, after = [], []
-        for scene in scenes:
-            cache = args.cache / domain / scene.name if args.cache else None
-            if not (args.no_before or domain in earlier):
-                before.append(score_scene(scene, config, None, cache, seconds=[]))
-            after.append(score_scene(scene, config, settings, cache, seconds))
-        b, a = (totals(before) if before else earlier.get(domain, {}).get("before")), totals(after)
-        report["domains"][domain] = {"before": b, "after": a}
-        rows.append((domain, a["scenes"], a["objects"], b, a))
-        print(f"{domain}: done", flush=True)
-    all_b = [r for r in rows if r[3]]
-    print("\n| domain | scenes | objects | one region before | after | type-aware before | after "
-          "| baseline before | after |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for domain, ns, no, b, a in rows:
-        fb = (lambda k: f"{b[k]:.3f}") if b else (lambda k: "-")
-        print(f"| {domain} | {ns} | {no} | {fb('one_region')} | {a['one_region']:.3f} | {fb('aware')} | "
-              f"{a['aware']:.3f} | {fb('baseline_aware')} | {a['baseline_aware']:.3f} |")
-    if rows:
-        n = sum(r[2] for r in rows)
-        pool = lambda key, k: sum(r[key][k] * r[2] for r in rows if r[key]) / n  # noqa: E731
-        print(f"| all (object-weighted) | {sum(r[1] for r in rows)} | {n} | "
-              f"{pool(3, 'one_region') if all_b else float('nan'):.3f} | {pool(4, 'one_region'):.3f} | | | | |")
-    ms = 1000.0 * float(np.mean(seconds)) if seconds else float("nan")
-    print(f"\ncross-view step: {ms:.0f} ms per view (wall, mean over scenes)")
-    report["ms_per_view"] = ms
-    if args.out:
+    if args.lodo:
+        if args.tune is None:
+            ap.error("--lodo needs --tune (the tune seeds' folder)")
+        report = lodo(args, config)
+    else:
+        settings = parse_settings(args.set)
+        report = {"settings": dataclasses.asdict(CrossViewSettings.of(settings)), "given_poses": args.given_poses,
+                  "domains": {}}
+        rows = []
+        for domain in [d for d in args.domains.split(",") if d]:
+            before = None if args.no_before else totals(
+                scores(args.data, domain, args.scenes, config, None, args.cache, args.store, "data"))
+            recs = scores(args.data, domain, args.scenes, config, settings, args.cache, args.store, "data")
+            after = totals(recs)
+            report["domains"][domain] = {"before": before, "after": after,
+                                         "ms_per_view": 1000.0 * float(np.mean([r["seconds_per_view"] for r in recs]))}
+            rows.append((domain, before, after))
+            print(f"{domain}: done", flush=True)
+        print("\n| domain | scenes | objects | one region before | after | type-aware before | after "
+              "| baseline before | after |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for domain, b, a in rows:
+            fb = (lambda k: f"{b[k]:.3f}") if b else (lambda k: "-")
+            print(f"| {domain} | {a['scenes']} | {a['objects']} | {fb('one_region')} | {a['one_region']:.3f} | "
+                  f"{fb('aware')} | {a['aware']:.3f} | {fb('baseline_aware')} | {a['baseline_aware']:.3f} |")
+        if rows:
+            n = sum(a["objects"] for _, _, a in rows)
+            sb = sum(b["single"] for _, b, _ in rows if b) / n if all(b for _, b, _ in rows) else float("nan")
+            print(f"| all (object-weighted) | {sum(a['scenes'] for _, _, a in rows)} | {n} | {sb:.3f} | "
+                  f"{sum(a['single'] for _, _, a in rows) / n:.3f} | | | | |")
+            ms = float(np.mean([report["domains"][d]["ms_per_view"] for d, _, _ in rows]))
+            print(f"\ncross-view step: {ms:.0f} ms per view (wall, mean over domains)")
+    if args.out and report:
         args.out.write_text(json.dumps(report, indent=1, default=float))
 
 
