@@ -4,6 +4,7 @@
         [--set cut=1] [--given-poses] [--cache DIR] [--store DIR] [--out result.json]
     .venv/bin/python tools/bench_cross_view.py --lodo --tune TROOT --data RROOT [--scenes 4] \
         [--cache DIR] [--store DIR] [--out lodo.json]
+    .venv/bin/python tools/bench_cross_view.py --failures --data TROOT [--domains printed] [--cache DIR]
 
 ROOT holds one folder per generator domain (``supportmap synth --domain D --out ROOT/D``, docs/domains.md).
 Every scene runs through the pipeline with its own segmentation (``--regions segment``), without and with
@@ -23,6 +24,10 @@ scenes of the other three (pooled one-region count, then pooled type-aware accur
 simpler setting) is reported on d's report seed, beside "off" and the trivial baseline. Mixed is report only:
 it gets the setting chosen on all four tune domains. The overall pick is the setting best on the held-out
 report figures of the settings chosen (the docs say which it is).
+
+--failures lists, under the configured default, the objects without exactly one global region and why
+(``failures``: swallowed by another object's region, cut inside a view, or one region per view but
+different ones across views), with counts per domain, furniture/support surfaces apart from props.
 
 With --cache, registration and per-view stages are stored there and reused by every run; with --store, each
 (scene, setting) score is stored as one JSON file and reused when the setting is unchanged (runs can be split
@@ -133,6 +138,41 @@ def scores(root: Path, domain: str, n: int, config, settings: dict | None, cache
     return out
 
 
+def failures(seq, res, names: dict[int, str]) -> list[dict]:
+    """Objects (seen in two or more views) without exactly one global region, and why: "swallowed" (no region
+    of their own; ``by``: the owner of the region holding most of them), "split in view" (one view holds
+    two of their regions over a tenth of their pixels each) or "split across views" (one region per view,
+    different ones across views)."""
+    from supportmap.evaluation import metrics
+    from supportmap.evaluation.scene import multi_view_objects
+
+    gt = [seq.views[int(i)].labels for i in res.view_ids]
+    pred = [np.asarray(r) for r in res.regions]
+    ov = metrics.region_overlap(pred, gt)
+    owner = ov.pred_ids[np.argmax(ov.intersection, axis=1)]
+    labelled = ov.intersection.sum(axis=1) > 0
+    out = []
+    for o in multi_view_objects(gt):
+        mine = set(ov.gt_ids[(owner == o) & labelled].tolist())
+        if len(mine) == 1:
+            continue
+        rec = {"object": int(o), "name": names.get(int(o), "?"), "regions": len(mine)}
+        if not mine:
+            col = list(ov.pred_ids).index(o)
+            holder = int(np.argmax(ov.intersection[:, col]))
+            rec.update(kind="swallowed", by=names.get(int(owner[holder]), str(int(owner[holder]))))
+        else:
+            within = 0
+            for p, t in zip(pred, gt):
+                px = p[t == o]
+                if px.size >= 50:
+                    ids, cnt = np.unique(px, return_counts=True)
+                    within = max(within, sum(1 for i, c in zip(ids, cnt) if int(i) in mine and c > 0.1 * px.size))
+            rec["kind"] = "split in view" if within >= 2 else "split across views"
+        out.append(rec)
+    return out
+
+
 def _better(a: dict, b: dict | None) -> bool:
     """``a`` beats ``b`` on the LODO measure: more objects with one region, then type-aware accuracy."""
     if b is None:
@@ -179,7 +219,8 @@ def lodo(args, config) -> dict:
     for s in names:
         row = out["tune"][s]
         print(f"| {s} | " + " | ".join(f"{row[d]['one_region']:.3f} | {row[d]['aware']:.3f}" for d in TUNABLE) + " |")
-    print("\nLeave one domain out: chosen on the tune seeds of the other domains, measured on the held-out report seed\n")
+    print("\nLeave one domain out: chosen on the tune seeds of the other domains, measured on the held-out "
+          "report seed\n")
     print("| held out | chosen | tune one region (others) | objects | one region off | chosen | type-aware off "
           "| chosen | baseline off | chosen |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -198,7 +239,8 @@ def lodo(args, config) -> dict:
     off_all = totals([e for d in held for e in report["off", d]])
     out["lodo_pooled"], out["off_pooled"], out["pick"] = lo, off_all, pick
     print(f"| four held out, pooled | | | {lo['objects']} | {off_all['one_region']:.3f} | {lo['one_region']:.3f} | "
-          f"{off_all['aware']:.3f} | {lo['aware']:.3f} | {off_all['baseline_aware']:.3f} | {lo['baseline_aware']:.3f} |")
+          f"{off_all['aware']:.3f} | {lo['aware']:.3f} | {off_all['baseline_aware']:.3f} | "
+          f"{lo['baseline_aware']:.3f} |")
     print(f"\nsettings chosen: {chosen_set}; best on the held-out domains overall: {pick}")
     print("\nEvery setting on the report seeds (for reference, nothing chosen on them):\n")
     print("| setting | " + " | ".join(f"{d} one region | {d} type-aware" for d in DOMAINS) + " |")
@@ -218,6 +260,8 @@ def main() -> None:
                     "(with --lodo: the report seeds)")
     ap.add_argument("--tune", type=Path, help="with --lodo: the tune seeds' folder, one subfolder per domain")
     ap.add_argument("--lodo", action="store_true", help="the leave-one-domain-out choice among SETTINGS")
+    ap.add_argument("--failures", action="store_true", help="list the objects without exactly one global region "
+                    "under the configured default, and why (swallowed, split in a view, split across views)")
     ap.add_argument("--only", help="with --lodo: run only these settings ('|'-separated names; fills --store)")
     ap.add_argument("--splits", help="with --lodo: run only these splits in this order (tune,report; fills --store)")
     ap.add_argument("--domains", default=",".join(DOMAINS))
@@ -230,6 +274,27 @@ def main() -> None:
     ap.add_argument("--out", type=Path)
     args = ap.parse_args()
     config = make_config({"regions": "segment", "given_poses": args.given_poses})
+    if args.failures:
+        from collections import Counter
+
+        from supportmap.pipeline import run_pipeline
+
+        cfg = config.model_copy(deep=True)   # the configured default (segmentation.cross_view as it is)
+        kinds: Counter = Counter()
+        for domain in [d for d in args.domains.split(",") if d]:
+            for scene in _scenes(args.data, domain, args.scenes):
+                seq = read_sequence(scene)
+                objects = json.loads((scene / "scene.json").read_text())["objects"]
+                names = {int(o["id"]): o.get("name", "?") for o in objects}
+                cache = args.cache / "data" / domain / scene.name if args.cache else None
+                res = run_pipeline(seq, cfg, cache_dir=cache)
+                for f in failures(seq, res, names):
+                    structure = any(w in f["name"] for w in ("floor", "wall", "table", "shelf", "chair", "cupboard"))
+                    kinds[domain, "structure" if structure else "prop", f["kind"]] += 1
+                    print(domain, scene.name, f, flush=True)
+        for key, n in sorted(kinds.items()):
+            print(*key, n)
+        return
     if args.lodo:
         if args.tune is None:
             ap.error("--lodo needs --tune (the tune seeds' folder)")
