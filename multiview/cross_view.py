@@ -9,13 +9,13 @@ between them. Every fourth pixel is lifted to the world and projected into the n
 1. merge: two adjacent regions of a view whose shared boundary there is smooth (neither step nor crease,
    and not too noisy to tell) merge when another view sees both on one piece and one smooth surface,
    and no view sees a step, a crease or two pieces between them (the colour cuts of a printed box);
-2. cut (``cut=True``; off by default, docs/cross_view.md): a region whose points fall, in another view
-   that sees a fair share of them, on two or more pieces of that view is cut into those parts (two
-   touching boxes flush in one view, apart in another); pixels that view does not see go to the
-   nearest part.
+2. cut (``cut=True``; off by default, not chosen leave-one-domain-out, docs/cross_view.md): a region
+   whose points fall, in another view that sees a fair share of them, on two or more pieces of that view
+   is cut into those parts (two touching boxes flush in one view, apart in another); pixels that view
+   does not see go to the nearest part.
 
 Local ids are renumbered 1..n per view (0 stays "none"), so the region table starts from regions that
-agree across views. About 50 ms of CPU per view (6 views, 640x480, 4 neighbours each); docs/cross_view.md.
+agree across views. About 40-65 ms of CPU per view (6 views, 640x480, 4 neighbours each); docs/cross_view.md.
 """
 
 from __future__ import annotations
@@ -32,7 +32,8 @@ from supportmap.datasets.types import View
 
 @dataclass(frozen=True)
 class CrossViewSettings:
-    """Thresholds of ``consistent_segments`` (defaults chosen on the tune seeds, docs/cross_view.md)."""
+    """Thresholds of ``consistent_segments`` (drawn up on the tune seeds; merge without cut chosen
+    leave-one-domain-out among five settings, docs/cross_view.md)."""
 
     factor: int = 2                 # the geometry is worked out on blocks of factor x factor pixels
     sample_stride: int = 2          # every this many coarse pixels a point is lifted and projected
@@ -46,7 +47,7 @@ class CrossViewSettings:
     hole_px: int = 3                # holes up to twice this wide are bridged by the step test
     crease_px: int = 3              # pixel offset of the normals and of the crease test
     min_samples: int = 8            # lifted points of a region a view must see to vote or to cut
-    cut: bool = False               # run the cut step: off, as it lost 2 objects of 216 on the tune seeds
+    cut: bool = False               # run the cut step: off, not chosen leave-one-domain-out (docs/cross_view.md)
     cut_seen_share: float = 0.2     # a view cuts a region only when it sees this share of its points
     cut_share: float = 0.2          # each part of a cut holds at least this share of the region's seen points
     min_pairs: int = 6              # coarse boundary pixel pairs two regions need to count as adjacent

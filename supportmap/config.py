@@ -130,14 +130,16 @@ class SegmentationConfig(_Section):
     chroma: float = Field(14.0, description="colour-edge threshold, CIE a*b* distance (ΔE 10-15 is clearly "
                           "visible); 0 = geometry only")
     factor: int = Field(2, description="work at 1/factor resolution (speed)")
-    cross_view: bool = Field(False, description="segmentation across views (multiview/cross_view.py): regions merged "
-                             "where other registered views see one smooth surface and none a step or crease. Report "
-                             "seeds 6000+ of the five domains (4 scenes x 6 views each): objects with exactly one global "
-                             "region 0.460 -> 0.495 (printed 0.324 -> 0.441), type-aware printed 0.671 -> 0.737, sparse "
-                             "0.797 -> 0.783; tune seeds 5000+ 0.509 -> 0.509. Off until measured leave-one-domain-out "
-                             "(docs/cross_view.md)")
+    cross_view: bool = Field(True, description="segmentation across views (multiview/cross_view.py): regions merged "
+                             "where other registered views see one smooth surface and none a step or crease (merge "
+                             "only; the leave-one-domain-out choice of tools/bench_cross_view.py --lodo among off, "
+                             "merge, merge+cut and two threshold variants). Held-out report seeds 6000+ (4 scenes x 6 "
+                             "views per domain, each chosen on the other domains' tune seeds), pooled over printed, "
+                             "geometry, sparse and stereo: objects with exactly one global region 0.472 -> 0.489, "
+                             "type-aware 0.761 -> 0.776 (trivial baseline 0.625 -> 0.636); docs/cross_view.md")
     cross_view_cut: bool = Field(False, description="with cross_view, also cut a region where another view sees its "
-                                 "parts on separate surfaces (lost 2 of 216 objects on the tune seeds)")
+                                 "parts on separate surfaces (not chosen leave-one-domain-out: lost objects on the "
+                                 "tune seeds of printed and stereo; docs/cross_view.md)")
     flat_height: float = Field(0.004, description="parts of a support plane standing out of it by more than "
                                "this (m) are segmented as flat items (magazines 7-9 mm); 0 = off "
                                "(docs/segmentation.md)")
