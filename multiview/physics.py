@@ -25,12 +25,16 @@ import numpy as np
 from supportmap.datasets.synthetic.physics import free_poses
 from supportmap.datasets.types import SupportType, View
 from supportmap.multiview.fusion import FusedRelation, FusedSupport
-from supportmap.multiview.physics_model import FRAGMENT_LEVEL, FRAGMENT_THICK, build_model, cut_overlaps, model_xml
+from supportmap.multiview.physics_model import (
+    FRAGMENT_LEVEL, FRAGMENT_THICK, JOIN_CONVEX, JOIN_TOUCH, build_model, cut_overlaps, model_xml, pair_evidence,
+)
 from supportmap.multiview.physics_sim import SimModel, deep_overlaps, inside, settle, surface_groups
 
 log = logging.getLogger(__name__)
 
 VERTICAL_COS = float(np.cos(np.radians(45.0)))  # as the generator's truth.py: contact normal within 45 deg = below
+LEVEL_STEP = 0.015   # metres: a prop whose top is this close to the bottom of a prop standing on a table is level
+                     # with the table (a piece of it classed as a prop): no "below" is added between the two
 MAX_REPAIR_ROUNDS = 3
 
 
@@ -101,6 +105,49 @@ def _coplanar_piece(a: int, b: int, shapes: dict) -> bool:
     return any(abs(t - sa.top_z) <= FRAGMENT_LEVEL for t in tops)
 
 
+def _level_with_table(a: int, b: int, on_static: dict[int, set[int]], shapes: dict) -> bool:
+    """True when prop ``a`` stands on a static surface and prop ``b``'s top is level with ``a``'s bottom: ``b`` is
+    level with that surface (a piece of the table the segmentation classed as a prop, a sheet lying on it),
+    and "b holds a up" adds nothing physics can tell from the table itself (the completed shapes of both reach
+    the table; which of them holds ``a`` is the shapes', not the views')."""
+    return a in on_static and abs(shapes[b].top_z - shapes[a].bottom_z) <= LEVEL_STEP
+
+
+def _looks_one(model, a: int, b: int) -> bool:
+    """True when two props touch along their boundary and their union is about as convex as they are apart
+    (physics_model.pair_evidence): the evidence of fragments of one object, if too weak to join them."""
+    sa, sb = model.bodies.get(a), model.bodies.get(b)
+    pa, pb = model.body_points(a), model.body_points(b)
+    if sa is None or sb is None or sa.hull is None or sb.hull is None or pa is None or pb is None:
+        return False
+    ev = pair_evidence(pa, pb, sa.hull, sb.hull)
+    return ev["touch"] >= JOIN_TOUCH and ev["convex"] <= JOIN_CONVEX
+
+
+def _group_graph(relations: list[FusedRelation], joined: dict[int, int]) -> list[FusedRelation]:
+    """The relations the orders are computed from: each relation of a fragment joined into a body stands for the
+    body, so it is given to every fragment of it (what rests on one fragment is removed before any of them is
+    picked, and every fragment leaves before what holds the body up); a relation between two fragments is given
+    to the fragment held up against each of the others."""
+    if not joined:
+        return list(relations)
+    members: dict[int, list[int]] = {}
+    for g, body in joined.items():
+        members.setdefault(body, [body]).append(g)
+    group = lambda x: members.get(joined.get(x, x), [x])   # noqa: E731 - a one-line lookup
+    out, seen = [], set()
+    for r in relations:
+        one = joined.get(r.supported, r.supported) == joined.get(r.supporter, r.supporter)
+        # between two fragments: the one held up goes before each of the others (a wrong join costs no step)
+        for a in ([r.supported] if one else group(r.supported)):
+            for b in group(r.supporter):
+                key = (a, b, r.type)
+                if a != b and key not in seen:
+                    seen.add(key)
+                    out.append(r if (a, b) == (r.supported, r.supporter) else FusedRelation(a, b, r.type, r.frequency))
+    return out
+
+
 def _entry(r: FusedRelation | tuple, verdict: str) -> dict:
     if isinstance(r, FusedRelation):
         return {"supported": int(r.supported), "supporter": int(r.supporter), "type": r.type.label,
@@ -134,7 +181,9 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
     """
     classes = {int(r["id"]): str(r.get("class", "prop")) for r in support_regions}
     containment = {(r.supported, r.supporter) for r in fused.relations if r.type == SupportType.CONTAINMENT}
-    model = build_model(views, regions, classes, containment, density, friction, timestep, robust=robust)
+    model = build_model(views, regions, classes, containment, density, friction, timestep, robust=robust,
+                        relations=[(r.supported, r.supporter, r.type.label, r.frequency) for r in fused.relations])
+    body = lambda x: model.joined.get(x, x)   # noqa: E731 - a region's body: itself, or the body it was joined into
     try:
         m = SimModel(model, move_tol, turn_tol_deg, test_seconds)
     except ValueError as exc:   # MuJoCo refused the model
@@ -193,6 +242,12 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
                           f"(props {sorted(unstable)} and more)", model.xml)
     unstable = sorted(unstable)
     moved = {k: v for k, v in moved.items() if k not in unstable}
+    if model.joined:
+        bodies = {}
+        for g, j in sorted(model.joined.items()):
+            bodies.setdefault(j, [j]).append(g)
+        warnings.append("physics check: fragments of one object joined into one body: " +
+                        ", ".join(f"{sorted(v)} as {k}" for k, v in sorted(bodies.items())))
     if unstable:
         warnings.append(f"physics check: props {unstable} cannot rest as reconstructed (they move more than "
                         f"{1000 * max_adjust:.0f} mm or turn more than {rest_turn_deg:g} degrees); held fixed, "
@@ -237,13 +292,13 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
     relations, kept = [], []
     inferred_pairs = set()
     for r in fused.relations:
-        inferred_pairs |= {(r.supported, r.supporter), (r.supporter, r.supported)}
-        if (r.supported in unstable or r.supporter in unstable or r.supported not in free
-                or not {r.supported, r.supporter} <= known
-                or (min(r.supported, r.supporter), max(r.supported, r.supporter)) in set(model.exclude)):
+        a, b = body(r.supported), body(r.supporter)
+        inferred_pairs |= {(a, b), (b, a)}
+        if (a == b or a in unstable or b in unstable or a not in free or not {a, b} <= known
+                or (min(a, b), max(a, b)) in set(model.exclude)):   # a == b: two fragments of one body
             relations.append(_entry(r, "untested"))
             kept.append(r)
-        elif physics_says(r.supported, r.supporter) is not None:
+        elif physics_says(a, b) is not None:
             relations.append(_entry(r, "confirmed"))
             kept.append(r)
         elif r.frequency >= keep_frequency * n_views:
@@ -251,6 +306,13 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
             kept.append(r)
         else:
             relations.append(_entry(r, "rejected"))
+    # props physics sees standing on a static surface (a table, a shelf, the floor)
+    surfaces = [g for g in known if m.shapes[g].cls != "prop"]
+    on_static: dict[int, set[int]] = {}
+    for a in free:
+        for s_ in surfaces:
+            if (min(a, s_), max(a, s_)) in touch and physics_says(a, s_) == SupportType.BELOW:
+                on_static.setdefault(a, set()).update({s_, *groups.get(s_, ())})
     added = []
     for (lo, hi) in sorted(touch):
         for a, b in ((lo, hi), (hi, lo)):
@@ -259,21 +321,39 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
             t = physics_says(a, b)
             if robust and _coplanar_piece(a, b, m.shapes):
                 continue   # a piece of its supporter's top (a table fragment), not something resting on it
-            if t is not None and (b not in free or physics_says(b, a) is None):
-                added.append((a, b, t))
+            if t is None or (b in free and physics_says(b, a) is not None):
+                continue
+            if robust and t == SupportType.BELOW and b not in free and b in on_static.get(a, ()):
+                continue   # another piece of a surface it stands on (a split table, the floor): nothing new
+            if robust and t == SupportType.BELOW and b in free and _level_with_table(a, b, on_static, m.shapes):
+                continue   # a prop level with the table it stands on: the table's, or too thin to tell
+            if robust and b in free and _looks_one(model, a, b):
+                continue   # touching along a boundary, convex together: pieces of one object more likely
+            added.append((a, b, t))
     relations += [_entry(x, "added") for x in added]
     verified = FusedSupport(kept + [FusedRelation(a, b, t, 0) for a, b, t in added], list(fused.log), fused.n_views)
     changed = len(kept) != len(fused.relations) or bool(added)
-    # 4. orders: recomputed from the verified graph, replayed, repaired
-    base = make_orders(verified) if changed else orders
+    # 4. orders: recomputed from the verified graph (a joined body's relations given to each of its fragments),
+    #    replayed on the bodies, repaired
+    regroup = changed or bool(model.joined)
+
+    def order_graph(rels: list[FusedRelation]) -> FusedSupport:
+        return FusedSupport(_group_graph(rels, model.joined), list(fused.log), fused.n_views)
+
+    base = make_orders(order_graph(verified.relations)) if regroup else orders
     contents = {}
     for r in verified.relations:
-        if r.type == SupportType.CONTAINMENT:
-            contents.setdefault(r.supporter, []).append(r.supported)
+        if r.type == SupportType.CONTAINMENT and body(r.supported) != body(r.supporter):
+            contents.setdefault(body(r.supporter), []).append(body(r.supported))
     memo: dict[tuple, dict[int, int]] = {}
 
     def replay(o: dict) -> dict[int, int]:
-        key = (int(o["target"]), tuple(int(x) for x in o["order"]))
+        target = body(int(o["target"]))
+        steps = []
+        for x in o["order"]:
+            if body(int(x)) != target and body(int(x)) not in steps:
+                steps.append(body(int(x)))
+        key = (target, tuple(steps))
         if key not in memo:
             if not o["order"]:
                 memo[key] = {d: key[0] for d in m.moved_by(key[0]) if d not in inside(key[0], contents)}
@@ -283,13 +363,14 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
 
     # an order that takes away a prop held fixed cannot be replayed: what rested on or under it was never free
     replayable = known - set(unstable)
-    checkable = [o for o in base if int(o["target"]) in free and all(int(x) in replayable for x in o["order"])]
+    checkable = [o for o in base
+                 if body(int(o["target"])) in free and all(body(int(x)) in replayable for x in o["order"])]
     first = {int(o["target"]): replay(o) for o in checkable}
-    final, graph, extra = base, verified, []
+    final, extra = base, []
     for _ in range(MAX_REPAIR_ROUNDS):
         new = []
         for o in final:
-            if int(o["target"]) in free and all(int(x) in replayable for x in o["order"]):
+            if body(int(o["target"])) in free and all(body(int(x)) in replayable for x in o["order"]):
                 for d, x in replay(o).items():
                     rel = FusedRelation(int(d), int(x), SupportType.BELOW, 0)
                     if rel not in extra and rel not in new:
@@ -297,12 +378,11 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
         if not new:
             break
         extra += new
-        graph = FusedSupport(verified.relations + extra, list(fused.log), fused.n_views)
-        final = make_orders(graph)
+        final = make_orders(order_graph(verified.relations + extra))
     start = {int(o["target"]): [int(x) for x in o["order"]] for o in base}
     for o in final:
         t = int(o["target"])
-        checked = t in first and all(int(x) in replayable for x in o["order"])
+        checked = t in first and all(body(int(x)) in replayable for x in o["order"])
         still = sorted(replay(o)) if checked else []
         if still:
             warnings.append(f"physics check: the order for {t} still disturbs {still} after repair")

@@ -49,6 +49,15 @@ SLAB_SHARE = 0.25        # ... under this share of them is what the prop stands 
 FRAGMENT_THICK = 0.015   # metres: a "prop" no thicker than this (2nd-98th percentile of z) ...
 FRAGMENT_LEVEL = 0.006   # metres: ... whose top is this close to a static level's top ...
 FRAGMENT_REACH = 0.02    # metres: ... and whose footprint lies within this of that level's slab is part of it
+JOIN_CONTACT = 0.008     # metres: points of two props this close touch (a boundary seen in the views)
+JOIN_TOUCH = 0.05        # fragments of one object: this share of the smaller one's points touch the larger ...
+JOIN_CONVEX = 1.1        # ... the hull of the two completed shapes at most this times their volumes summed ...
+JOIN_INSIDE = 0.8        # ... and the smaller lies within the larger's footprint (this share of its points) ...
+JOIN_BOUNDARY = 0.2      # ... or this share of its points touch the larger (a long shared boundary)
+JOIN_GROW = 0.005        # metres: the footprint grown by this for "within"
+JOIN_STEP = 0.015        # metres: an inferred "on top" between them with tops this close is a fragment's
+JOIN_STRONG = 3          # views: an inferred relation between them in this many views keeps them apart, and so
+                         # does an inferred "on top" in any view with a step between their tops over JOIN_STEP
 
 
 @dataclass
@@ -86,6 +95,12 @@ class ReconstructionModel:
     merged: dict[int, int] = field(default_factory=dict)   # table fragment classed as a prop -> its static surface
     points: dict[int, np.ndarray] = field(default_factory=dict)   # the trimmed world points of each region
     exclude: list[tuple[int, int]] = field(default_factory=list)   # pairs that do not collide (deep overlaps)
+    joined: dict[int, int] = field(default_factory=dict)   # a fragment of a joined body -> the body's id
+
+    def body_points(self, gid: int) -> np.ndarray | None:
+        """The points of body ``gid``: its region's, with those of the fragments joined into it."""
+        parts = [p for g, p in self.points.items() if g == gid or self.joined.get(g) == gid]
+        return np.concatenate(parts) if parts else None
 
     @property
     def props(self) -> list[int]:
@@ -346,14 +361,111 @@ def _prop_shape(gid: int, p: np.ndarray, z0: float | None) -> BodyShape:
     return BodyShape(gid, "prop", True, hull=_hull_points(q), top_z=float(q[:, 2].max()), bottom_z=float(q[:, 2].min()))
 
 
+def _volume(v: np.ndarray | None) -> float:
+    try:
+        return float(ConvexHull(v).volume) if v is not None and len(v) >= 4 else 0.0
+    except (QhullError, ValueError):
+        return 0.0
+
+
+def pair_evidence(pa: np.ndarray, pb: np.ndarray, ha: np.ndarray, hb: np.ndarray) -> dict:
+    """What says two props are fragments of one object, the smaller (fewer points) against the larger: the share
+    of its points touching the larger's (within JOIN_CONTACT), the share within the larger's footprint (grown by
+    JOIN_GROW), and how convex their union is (the hull of both completed shapes over their volumes summed: 1 or
+    less when one fills the other's gaps or overlaps it, more when the union bridges a gap)."""
+    small, large = (pa, pb) if len(pa) <= len(pb) else (pb, pa)
+    q = _thin(small, 1000)
+    d = cKDTree(_thin(large, 3000)).query(q, k=1, distance_upper_bound=JOIN_CONTACT)[0]
+    touch = float(np.mean(np.isfinite(d)))
+    inside = float(np.mean(_in_polygon(q[:, :2], _footprint(large), -JOIN_GROW)))
+    both = _volume(ha) + _volume(hb)
+    union = _volume(np.concatenate([ha, hb]))
+    lo, top = np.percentile(large[:, 2], [2, 98])
+    within = float(np.mean((q[:, 2] <= top + JOIN_STEP) & (q[:, 2] >= lo - JOIN_STEP)))
+    step = float(abs(np.percentile(small[:, 2], 98) - top))
+    return {"touch": touch, "inside": inside, "convex": union / both if both > 0 else float("inf"),
+            "within": within, "step": step}
+
+
+def _fragments_of_one(ev: dict, rels: list[tuple[str, int, float]]) -> bool:
+    """The joining rule: touching, about as convex together as apart, the smaller within the larger's footprint or
+    along a long shared boundary, and no inferred relation between them that says otherwise (one seen in
+    JOIN_STRONG views or more, or "on top" in any view with a step between their tops over JOIN_STEP)."""
+    if ev["touch"] < JOIN_TOUCH or ev["convex"] > JOIN_CONVEX:
+        return False
+    if ev["inside"] < JOIN_INSIDE and ev["touch"] < JOIN_BOUNDARY:
+        return False
+    return all(freq < JOIN_STRONG and (kind != "below" or step <= JOIN_STEP) for kind, freq, step in rels)
+
+
+def join_fragments(bodies: dict[int, BodyShape], pts: dict[int, np.ndarray],
+                   relations: list[tuple[int, int, str, int]] = ()) -> dict[int, int]:
+    """Props the evidence says are fragments of one object (pair_evidence, _fragments_of_one) joined into one rigid
+    body: {fragment: the body's id (its fragment with most points)}; the body's shape is the hull of the
+    fragments' completed shapes. The segmentation splits a printed object into several regions; as separate
+    bodies they rest on one another, cannot rest (a sliver on a face) or are tested as support between
+    themselves. Groups grow pair by pair (most touching first) while the union stays convex; containers and
+    their contents are never joined."""
+    cand = sorted(g for g, b in bodies.items() if b.free and b.hull is not None and not b.container and g in pts)
+    rel: dict[tuple[int, int], list[tuple[str, int, float]]] = {}
+    for a, b, kind, freq in relations:
+        if a in bodies and b in bodies:
+            step = abs(bodies[a].top_z - bodies[b].top_z)
+            rel.setdefault((min(a, b), max(a, b)), []).append((kind, int(freq), step))
+    pairs = []
+    for i, a in enumerate(cand):
+        lo_a, hi_a = bodies[a].hull.min(axis=0), bodies[a].hull.max(axis=0)
+        for b in cand[i + 1:]:
+            lo_b, hi_b = bodies[b].hull.min(axis=0), bodies[b].hull.max(axis=0)
+            if np.any(lo_a > hi_b + JOIN_CONTACT) or np.any(lo_b > hi_a + JOIN_CONTACT):
+                continue   # their boxes apart: no contact
+            if any(kind == "containment" for kind, _, _ in rel.get((a, b), ())):
+                continue
+            ev = pair_evidence(pts[a], pts[b], bodies[a].hull, bodies[b].hull)
+            if _fragments_of_one(ev, rel.get((a, b), [])):
+                pairs.append((-ev["touch"], a, b))
+    group = {g: {g} for g in cand}
+    hull = {g: bodies[g].hull for g in cand}
+    for _, a, b in sorted(pairs):
+        ga, gb = group[a], group[b]
+        if ga is gb:
+            continue
+        ra, rb = min(ga), min(gb)
+        union = _hull_points(np.concatenate([hull[ra], hull[rb]]))
+        if union is None or _volume(union) > JOIN_CONVEX * (_volume(hull[ra]) + _volume(hull[rb])):
+            continue   # the groups together are not one convex object
+        joined = ga | gb
+        for g in joined:
+            group[g] = joined
+        hull[min(joined)] = union
+    out = {}
+    for g in cand:
+        members = group[g]
+        if len(members) < 2:
+            continue
+        rep = max(members, key=lambda x: (len(pts[x]), -x))
+        out[g] = rep
+    for rep in set(out.values()):
+        members = [g for g, r in out.items() if r == rep]
+        shape = bodies[rep]
+        shape.hull = hull[min(members)]
+        shape.top_z, shape.bottom_z = float(shape.hull[:, 2].max()), float(shape.hull[:, 2].min())
+        for g in members:
+            if g != rep:
+                del bodies[g]
+    return {g: r for g, r in out.items() if g != r}
+
+
 def build_model(views: list[View], regions: list[np.ndarray], classes: dict[int, str],
                 containment: set[tuple[int, int]] = frozenset(), density: float = 400.0, friction: float = 1.0,
-                timestep: float = 0.002, min_points: int = 30, robust: bool = True) -> ReconstructionModel:
+                timestep: float = 0.002, min_points: int = 30, robust: bool = True,
+                relations: list[tuple[int, int, str, int]] = (), join: bool = True) -> ReconstructionModel:
     """The reconstruction as rigid bodies: static support surfaces, props as completed convex hulls.
 
     ``robust``: made robust to the segmentation's errors (a prop's points below the table it stands on and its
     small detached pieces left out, table fragments classed as props made static pieces of their table);
-    False = the first model (one hull per region's points).
+    False = the first model (one hull per region's points). ``join`` (with ``robust``): fragments of one object
+    joined into one body (join_fragments; ``relations``: the inferred (supported, supporter, type, frequency)).
     """
     raw, gids = region_points(views, regions)
     pts: dict[int, np.ndarray] = {}
@@ -403,8 +515,9 @@ def build_model(views: list[View], regions: list[np.ndarray], classes: dict[int,
         if shape.hull is None and not shape.boxes and shape.plane_z is None:
             del bodies[g]
             skipped.append(g)
+    joined = join_fragments(bodies, pts, list(relations)) if robust and join else {}
     xml = model_xml(bodies, density, friction, timestep)
-    return ReconstructionModel(bodies, xml, sorted(skipped), merged=merged, points=pts)
+    return ReconstructionModel(bodies, xml, sorted(skipped), merged=merged, points=pts, joined=joined)
 
 
 def _fragment_slab(p: np.ndarray, surface: BodyShape) -> tuple[np.ndarray, np.ndarray, float]:
@@ -519,7 +632,7 @@ def cut_overlaps(model: ReconstructionModel, pairs: list[tuple[int, int]]) -> li
                 or a not in model.points or b not in model.points):
             left.append((a, b))
             continue
-        n, t, wrong = separating_plane(model.points[a], model.points[b])
+        n, t, wrong = separating_plane(model.body_points(a), model.body_points(b))
         if wrong > CUT_WRONG:
             left.append((a, b))
             continue

@@ -1,15 +1,19 @@
 """The physics check's model made robust to the segmentation's errors (multiview/physics_model.py): detached
 pieces left out of a prop's points, table fragments made static, overlapping hulls cut apart at the plane
-between their points; and the check's grouping of fragments with their table (multiview/physics.py)."""
+between their points, fragments of one object joined into one body; and the check's grouping of fragments with
+their table and of a joined body's relations (multiview/physics.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from supportmap.multiview.physics import _coplanar_piece, _with_fragments
+from supportmap.datasets.types import SupportType
+from supportmap.multiview.fusion import FusedRelation
+from supportmap.multiview.physics import _coplanar_piece, _group_graph, _with_fragments
 from supportmap.multiview.physics_model import (
-    BodyShape, ReconstructionModel, clip_hull, cut_overlaps, main_part, separating_plane, surface_fragment,
+    BodyShape, ReconstructionModel, clip_hull, cut_overlaps, join_fragments, main_part, separating_plane,
+    surface_fragment,
 )
 
 
@@ -99,3 +103,43 @@ def test_points_below_the_table_a_prop_stands_on_are_left_out():
     assert out[:, 2].min() >= 0.745 and len(out) >= len(box)
     under = _box([0.2, 0.1, 0.55], [0.3, 0.2, 0.70], seed=2)   # a box under the table keeps its points
     assert len(above_support(under, {4: _table()})) == len(under)
+
+
+def _props(**pts) -> tuple[dict[int, BodyShape], dict[int, np.ndarray]]:
+    """Bodies (hull = the points) and points of props given as p<id>=points."""
+    points = {int(k[1:]): v for k, v in pts.items()}
+    bodies = {g: BodyShape(g, "prop", True, hull=p.copy(), top_z=float(p[:, 2].max()), bottom_z=float(p[:, 2].min()))
+              for g, p in points.items()}
+    return bodies, points
+
+
+def test_a_top_face_segmented_apart_is_joined_into_its_object():
+    body = _box([0.0, 0.0, 0.75], [0.1, 0.1, 0.83])
+    face = _box([0.0, 0.0, 0.83], [0.1, 0.1, 0.84], n=300, seed=1)   # its top face, a region of its own
+    bodies, points = _props(p10=body, p11=face)
+    joined = join_fragments(bodies, points, [(11, 10, "below", 2)])   # inferred "on top" with a 1 cm step
+    assert joined == {11: 10}
+    assert sorted(bodies) == [10]
+    assert bodies[10].top_z == pytest.approx(face[:, 2].max()) and bodies[10].bottom_z == pytest.approx(0.75, abs=1e-3)
+
+
+def test_a_box_on_another_is_not_joined():
+    lower = _box([0.0, 0.0, 0.75], [0.1, 0.1, 0.85])
+    upper = _box([0.02, 0.02, 0.85], [0.08, 0.08, 0.92], seed=1)   # smaller: together they are not convex
+    bodies, points = _props(p10=lower, p11=upper)
+    assert join_fragments(bodies, points) == {} and sorted(bodies) == [10, 11]
+    same = _box([0.0, 0.0, 0.85], [0.1, 0.1, 0.95], seed=2)   # as wide: convex together, but seen on top of it
+    bodies, points = _props(p10=lower, p11=same)
+    assert join_fragments(bodies, points, [(11, 10, "below", 1)]) == {}
+    far = _box([0.3, 0.0, 0.75], [0.4, 0.1, 0.85], seed=3)   # apart on the table
+    bodies, points = _props(p10=lower, p12=far)
+    assert join_fragments(bodies, points) == {}
+
+
+def test_a_joined_body_s_relations_go_to_each_of_its_fragments():
+    below = SupportType.BELOW
+    rels = [FusedRelation(12, 11, below, 3), FusedRelation(10, 4, below, 5), FusedRelation(11, 10, below, 2)]
+    out = {(r.supported, r.supporter) for r in _group_graph(rels, {11: 10})}
+    # what rests on fragment 11 rests on 10 too; 11 stands on the table with 10; 11 before 10 when 10 is picked
+    assert out == {(12, 11), (12, 10), (10, 4), (11, 4), (11, 10)}
+    assert {(r.supported, r.supporter) for r in _group_graph(rels, {})} == {(12, 11), (10, 4), (11, 10)}

@@ -11,13 +11,15 @@ cached between the two), and each result is scored as ``supportmap eval`` scores
 the graph), and the generator's own simulator replaying each order ("picked undisturbed", counted
 over the targets whose true order is non-empty), beside the trivial baseline (every prop on the
 table from below, every order empty). Relations the check added are judged against the scene's
-physics ground truth (type-aware); cost is the check's CPU seconds per scene.
+physics ground truth (type-aware); cost is the check's CPU seconds per scene. The totals also count the
+fragments the check joined into one body (from its warnings).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -141,6 +143,9 @@ def summarise(rows: list[dict]) -> dict:
     out["verdicts"] = verdicts
     out["unavailable"] = sum(not r["with"]["check"].get("available", False) for r in rows)
     out["repaired_orders"] = sum(r["with"]["check"].get("orders_repaired", 0) for r in rows)
+    groups = [g for r in rows for w in r["with"].get("warnings", []) if "joined into one body" in w
+              for g in re.findall(r"\[([0-9, ]+)\] as", w)]
+    out["joined"] = {"bodies": len(groups), "fragments": sum(len(g.split(",")) for g in groups)}
     cpu = sorted(r["with"]["check_cpu"] for r in rows)
     out["check_cpu_s"] = {"mean": sum(cpu) / len(cpu), "median": cpu[len(cpu) // 2], "max": cpu[-1]}
     out["check_wall_s_mean"] = sum(r["with"]["check_wall"] for r in rows) / len(rows)
