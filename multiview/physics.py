@@ -26,15 +26,13 @@ from supportmap.datasets.synthetic.physics import free_poses
 from supportmap.datasets.types import SupportType, View
 from supportmap.multiview.fusion import FusedRelation, FusedSupport
 from supportmap.multiview.physics_model import (
-    FRAGMENT_LEVEL, FRAGMENT_THICK, JOIN_CONVEX, JOIN_TOUCH, build_model, cut_overlaps, model_xml, pair_evidence,
+    FRAGMENT_LEVEL, FRAGMENT_THICK, build_model, cut_overlaps, model_xml,
 )
 from supportmap.multiview.physics_sim import SimModel, deep_overlaps, inside, settle, surface_groups
 
 log = logging.getLogger(__name__)
 
 VERTICAL_COS = float(np.cos(np.radians(45.0)))  # as the generator's truth.py: contact normal within 45 deg = below
-LEVEL_STEP = 0.015   # metres: a prop whose top is this close to the bottom of a prop standing on a table is level
-                     # with the table (a piece of it classed as a prop): no "below" is added between the two
 MAX_REPAIR_ROUNDS = 3
 
 
@@ -103,25 +101,6 @@ def _coplanar_piece(a: int, b: int, shapes: dict) -> bool:
         return False
     tops = [float(c[2] + h[2]) for c, h, _ in sb.boxes] if not sb.free else [sb.top_z]
     return any(abs(t - sa.top_z) <= FRAGMENT_LEVEL for t in tops)
-
-
-def _level_with_table(a: int, b: int, on_static: dict[int, set[int]], shapes: dict) -> bool:
-    """True when prop ``a`` stands on a static surface and prop ``b``'s top is level with ``a``'s bottom: ``b`` is
-    level with that surface (a piece of the table the segmentation classed as a prop, a sheet lying on it),
-    and "b holds a up" adds nothing physics can tell from the table itself (the completed shapes of both reach
-    the table; which of them holds ``a`` is the shapes', not the views')."""
-    return a in on_static and abs(shapes[b].top_z - shapes[a].bottom_z) <= LEVEL_STEP
-
-
-def _looks_one(model, a: int, b: int) -> bool:
-    """True when two props touch along their boundary and their union is about as convex as they are apart
-    (physics_model.pair_evidence): the evidence of fragments of one object, if too weak to join them."""
-    sa, sb = model.bodies.get(a), model.bodies.get(b)
-    pa, pb = model.body_points(a), model.body_points(b)
-    if sa is None or sb is None or sa.hull is None or sb.hull is None or pa is None or pb is None:
-        return False
-    ev = pair_evidence(pa, pb, sa.hull, sb.hull)
-    return ev["touch"] >= JOIN_TOUCH and ev["convex"] <= JOIN_CONVEX
 
 
 def _group_graph(relations: list[FusedRelation], joined: dict[int, int]) -> list[FusedRelation]:
@@ -325,10 +304,6 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
                 continue
             if robust and t == SupportType.BELOW and b not in free and b in on_static.get(a, ()):
                 continue   # another piece of a surface it stands on (a split table, the floor): nothing new
-            if robust and t == SupportType.BELOW and b in free and _level_with_table(a, b, on_static, m.shapes):
-                continue   # a prop level with the table it stands on: the table's, or too thin to tell
-            if robust and b in free and _looks_one(model, a, b):
-                continue   # touching along a boundary, convex together: pieces of one object more likely
             added.append((a, b, t))
     relations += [_entry(x, "added") for x in added]
     verified = FusedSupport(kept + [FusedRelation(a, b, t, 0) for a, b, t in added], list(fused.log), fused.n_views)
