@@ -285,13 +285,6 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
             kept.append(r)
         else:
             relations.append(_entry(r, "rejected"))
-    # props physics sees standing on a static surface (a table, a shelf, the floor)
-    surfaces = [g for g in known if m.shapes[g].cls != "prop"]
-    on_static: dict[int, set[int]] = {}
-    for a in free:
-        for s_ in surfaces:
-            if (min(a, s_), max(a, s_)) in touch and physics_says(a, s_) == SupportType.BELOW:
-                on_static.setdefault(a, set()).update({s_, *groups.get(s_, ())})
     added = []
     for (lo, hi) in sorted(touch):
         for a, b in ((lo, hi), (hi, lo)):
@@ -302,8 +295,6 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
                 continue   # a piece of its supporter's top (a table fragment), not something resting on it
             if t is None or (b in free and physics_says(b, a) is not None):
                 continue
-            if robust and t == SupportType.BELOW and b not in free and b in on_static.get(a, ()):
-                continue   # another piece of a surface it stands on (a split table, the floor): nothing new
             added.append((a, b, t))
     relations += [_entry(x, "added") for x in added]
     verified = FusedSupport(kept + [FusedRelation(a, b, t, 0) for a, b, t in added], list(fused.log), fused.n_views)
