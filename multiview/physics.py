@@ -25,7 +25,9 @@ import numpy as np
 from supportmap.datasets.synthetic.physics import free_poses
 from supportmap.datasets.types import SupportType, View
 from supportmap.multiview.fusion import FusedRelation, FusedSupport
-from supportmap.multiview.physics_model import FRAGMENT_LEVEL, FRAGMENT_THICK, build_model, cut_overlaps, model_xml
+from supportmap.multiview.physics_model import (
+    FRAGMENT_LEVEL, FRAGMENT_THICK, build_model, cut_overlaps, model_xml,
+)
 from supportmap.multiview.physics_sim import SimModel, deep_overlaps, inside, settle, surface_groups
 
 log = logging.getLogger(__name__)
@@ -101,6 +103,30 @@ def _coplanar_piece(a: int, b: int, shapes: dict) -> bool:
     return any(abs(t - sa.top_z) <= FRAGMENT_LEVEL for t in tops)
 
 
+def _group_graph(relations: list[FusedRelation], joined: dict[int, int]) -> list[FusedRelation]:
+    """The relations the orders are computed from: each relation of a fragment joined into a body stands for the
+    body, so it is given to every fragment of it (what rests on one fragment is removed before any of them is
+    picked, and every fragment leaves before what holds the body up); a relation between two fragments is given
+    to the fragment held up against each of the others."""
+    if not joined:
+        return list(relations)
+    members: dict[int, list[int]] = {}
+    for g, body in joined.items():
+        members.setdefault(body, [body]).append(g)
+    group = lambda x: members.get(joined.get(x, x), [x])   # noqa: E731 - a one-line lookup
+    out, seen = [], set()
+    for r in relations:
+        one = joined.get(r.supported, r.supported) == joined.get(r.supporter, r.supporter)
+        # between two fragments: the one held up goes before each of the others (a wrong join costs no step)
+        for a in ([r.supported] if one else group(r.supported)):
+            for b in group(r.supporter):
+                key = (a, b, r.type)
+                if a != b and key not in seen:
+                    seen.add(key)
+                    out.append(r if (a, b) == (r.supported, r.supporter) else FusedRelation(a, b, r.type, r.frequency))
+    return out
+
+
 def _entry(r: FusedRelation | tuple, verdict: str) -> dict:
     if isinstance(r, FusedRelation):
         return {"supported": int(r.supported), "supporter": int(r.supporter), "type": r.type.label,
@@ -134,7 +160,9 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
     """
     classes = {int(r["id"]): str(r.get("class", "prop")) for r in support_regions}
     containment = {(r.supported, r.supporter) for r in fused.relations if r.type == SupportType.CONTAINMENT}
-    model = build_model(views, regions, classes, containment, density, friction, timestep, robust=robust)
+    model = build_model(views, regions, classes, containment, density, friction, timestep, robust=robust,
+                        relations=[(r.supported, r.supporter, r.type.label, r.frequency) for r in fused.relations])
+    body = lambda x: model.joined.get(x, x)   # noqa: E731 - a region's body: itself, or the body it was joined into
     try:
         m = SimModel(model, move_tol, turn_tol_deg, test_seconds)
     except ValueError as exc:   # MuJoCo refused the model
@@ -193,6 +221,12 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
                           f"(props {sorted(unstable)} and more)", model.xml)
     unstable = sorted(unstable)
     moved = {k: v for k, v in moved.items() if k not in unstable}
+    if model.joined:
+        bodies = {}
+        for g, j in sorted(model.joined.items()):
+            bodies.setdefault(j, [j]).append(g)
+        warnings.append("physics check: fragments of one object joined into one body: " +
+                        ", ".join(f"{sorted(v)} as {k}" for k, v in sorted(bodies.items())))
     if unstable:
         warnings.append(f"physics check: props {unstable} cannot rest as reconstructed (they move more than "
                         f"{1000 * max_adjust:.0f} mm or turn more than {rest_turn_deg:g} degrees); held fixed, "
@@ -237,13 +271,13 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
     relations, kept = [], []
     inferred_pairs = set()
     for r in fused.relations:
-        inferred_pairs |= {(r.supported, r.supporter), (r.supporter, r.supported)}
-        if (r.supported in unstable or r.supporter in unstable or r.supported not in free
-                or not {r.supported, r.supporter} <= known
-                or (min(r.supported, r.supporter), max(r.supported, r.supporter)) in set(model.exclude)):
+        a, b = body(r.supported), body(r.supporter)
+        inferred_pairs |= {(a, b), (b, a)}
+        if (a == b or a in unstable or b in unstable or a not in free or not {a, b} <= known
+                or (min(a, b), max(a, b)) in set(model.exclude)):   # a == b: two fragments of one body
             relations.append(_entry(r, "untested"))
             kept.append(r)
-        elif physics_says(r.supported, r.supporter) is not None:
+        elif physics_says(a, b) is not None:
             relations.append(_entry(r, "confirmed"))
             kept.append(r)
         elif r.frequency >= keep_frequency * n_views:
@@ -259,21 +293,33 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
             t = physics_says(a, b)
             if robust and _coplanar_piece(a, b, m.shapes):
                 continue   # a piece of its supporter's top (a table fragment), not something resting on it
-            if t is not None and (b not in free or physics_says(b, a) is None):
-                added.append((a, b, t))
+            if t is None or (b in free and physics_says(b, a) is not None):
+                continue
+            added.append((a, b, t))
     relations += [_entry(x, "added") for x in added]
     verified = FusedSupport(kept + [FusedRelation(a, b, t, 0) for a, b, t in added], list(fused.log), fused.n_views)
     changed = len(kept) != len(fused.relations) or bool(added)
-    # 4. orders: recomputed from the verified graph, replayed, repaired
-    base = make_orders(verified) if changed else orders
+    # 4. orders: recomputed from the verified graph (a joined body's relations given to each of its fragments),
+    #    replayed on the bodies, repaired
+    regroup = changed or bool(model.joined)
+
+    def order_graph(rels: list[FusedRelation]) -> FusedSupport:
+        return FusedSupport(_group_graph(rels, model.joined), list(fused.log), fused.n_views)
+
+    base = make_orders(order_graph(verified.relations)) if regroup else orders
     contents = {}
     for r in verified.relations:
-        if r.type == SupportType.CONTAINMENT:
-            contents.setdefault(r.supporter, []).append(r.supported)
+        if r.type == SupportType.CONTAINMENT and body(r.supported) != body(r.supporter):
+            contents.setdefault(body(r.supporter), []).append(body(r.supported))
     memo: dict[tuple, dict[int, int]] = {}
 
     def replay(o: dict) -> dict[int, int]:
-        key = (int(o["target"]), tuple(int(x) for x in o["order"]))
+        target = body(int(o["target"]))
+        steps = []
+        for x in o["order"]:
+            if body(int(x)) != target and body(int(x)) not in steps:
+                steps.append(body(int(x)))
+        key = (target, tuple(steps))
         if key not in memo:
             if not o["order"]:
                 memo[key] = {d: key[0] for d in m.moved_by(key[0]) if d not in inside(key[0], contents)}
@@ -283,13 +329,14 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
 
     # an order that takes away a prop held fixed cannot be replayed: what rested on or under it was never free
     replayable = known - set(unstable)
-    checkable = [o for o in base if int(o["target"]) in free and all(int(x) in replayable for x in o["order"])]
+    checkable = [o for o in base
+                 if body(int(o["target"])) in free and all(body(int(x)) in replayable for x in o["order"])]
     first = {int(o["target"]): replay(o) for o in checkable}
-    final, graph, extra = base, verified, []
+    final, extra = base, []
     for _ in range(MAX_REPAIR_ROUNDS):
         new = []
         for o in final:
-            if int(o["target"]) in free and all(int(x) in replayable for x in o["order"]):
+            if body(int(o["target"])) in free and all(body(int(x)) in replayable for x in o["order"]):
                 for d, x in replay(o).items():
                     rel = FusedRelation(int(d), int(x), SupportType.BELOW, 0)
                     if rel not in extra and rel not in new:
@@ -297,12 +344,11 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
         if not new:
             break
         extra += new
-        graph = FusedSupport(verified.relations + extra, list(fused.log), fused.n_views)
-        final = make_orders(graph)
+        final = make_orders(order_graph(verified.relations + extra))
     start = {int(o["target"]): [int(x) for x in o["order"]] for o in base}
     for o in final:
         t = int(o["target"])
-        checked = t in first and all(int(x) in replayable for x in o["order"])
+        checked = t in first and all(body(int(x)) in replayable for x in o["order"])
         still = sorted(replay(o)) if checked else []
         if still:
             warnings.append(f"physics check: the order for {t} still disturbs {still} after repair")
