@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from supportmap.datasets.types import View
 from supportmap.registration.features import ViewFeatures, match_features
 from supportmap.registration.fusion import grid_world_points
-from supportmap.registration.pairwise import PairReport
+from supportmap.registration.pairwise import PairReport, free_space_violation, overlap_fraction
 from supportmap.registration.ransac import ransac_rigid
 
 
@@ -154,3 +156,90 @@ def match_agreement(feats_i: ViewFeatures, feats_j: ViewFeatures, transform: np.
     moved = feats_j.points[m[:, 0]] @ transform[:3, :3].T + transform[:3, 3]
     near = np.linalg.norm(moved - feats_i.points[m[:, 1]], axis=1) < distance
     return int(near.sum()), len(m)
+
+
+@dataclass
+class ViewFit:
+    """How one view's depth agrees with every other kept view's at the final poses."""
+
+    overlap: dict[int, float]     # other view -> share of this view's points on its surface (both ways, the larger)
+    violation: dict[int, float]   # other view -> share of co-visible points in the other's free space (the larger way)
+
+    def partners(self, min_overlap: float) -> list[int]:
+        """The other views it shares at least ``min_overlap`` of its surface with."""
+        return [j for j, f in sorted(self.overlap.items(), key=lambda kv: -kv[1]) if f >= min_overlap]
+
+
+def view_fits(views: list[View], poses: dict[int, np.ndarray], points: dict[int, np.ndarray] | None = None,
+              margin: float = 0.015, sample: int = 1500, min_covisible: int = 50) -> dict[int, ViewFit]:
+    """``ViewFit`` of every view in ``poses`` against every other: the per-view check after the global poses.
+
+    A view placed a few centimetres off lands beside the others' surfaces (overlap falls) and in front
+    of them (free-space violation rises) in the views it shares the scene with. ``points``: camera-frame
+    points per view (sampled here from ``grid_surface`` otherwise); pairs with fewer than ``min_covisible``
+    co-visible points carry no violation.
+    """
+    pts = {}
+    for v in poses:
+        p = grid_surface(views[v])[0] if points is None else points[v]
+        pts[v] = p[:: max(1, len(p) // sample)]
+    fits = {v: ViewFit({}, {}) for v in poses}
+    order = sorted(poses)
+    for a in order:
+        for b in order:
+            if b <= a:
+                continue
+            rel = np.linalg.inv(poses[a]) @ poses[b]
+            inv = np.linalg.inv(rel)
+            b_in_a = pts[b] @ rel[:3, :3].T + rel[:3, 3]
+            a_in_b = pts[a] @ inv[:3, :3].T + inv[:3, 3]
+            f = max(overlap_fraction(views[a], b_in_a, margin), overlap_fraction(views[b], a_in_b, margin))
+            va, na = free_space_violation(views[a], b_in_a, margin)
+            vb, nb = free_space_violation(views[b], a_in_b, margin)
+            v = max(va if na >= min_covisible else 0.0, vb if nb >= min_covisible else 0.0)
+            for x, y in ((a, b), (b, a)):
+                fits[x].overlap[y] = f
+                fits[x].violation[y] = v
+    return fits
+
+
+def misplaced_views(views: list[View], poses: dict[int, np.ndarray], keep: set[int] | None = None,
+                    min_overlap: float = 0.2, max_violation: float = 0.15,
+                    fits: dict[int, ViewFit] | None = None) -> dict[int, str]:
+    """The views the per-view check leaves out, each with the measured reason; the others keep their poses.
+
+    A view is held when some other kept view shares ``min_overlap`` of its surface at the final poses with
+    at most ``max_violation`` of the co-visible points in free space; a view whose depth contradicts
+    another's (more than ``max_violation`` in free space) is misplaced. One view is left out at a time,
+    the one with most contradicting partners (then the least overlap), and the rest judged again without
+    it; ``keep`` (the reference) is never left out, its partner is. ``fits``: ``view_fits`` when known.
+    """
+    fits = view_fits(views, poses) if fits is None else fits
+    alive = set(poses)
+    out: dict[int, str] = {}
+    while len(alive) > 1:
+        judged = {}
+        for k in alive:
+            f = fits[k]
+            others = [j for j in alive if j != k]
+            bad = [j for j in others if f.violation[j] > max_violation]
+            held = [j for j in others if f.overlap[j] >= min_overlap and f.violation[j] <= max_violation]
+            best = max(others, key=lambda j: f.overlap[j])
+            if bad:
+                worst = max(bad, key=lambda j: f.violation[j])
+                judged[k] = (len(bad), -f.overlap[best],
+                             f"its depth contradicts view {views[worst].name or worst}'s at the final poses "
+                             f"({f.violation[worst]:.0%} of the points they share lie in space the other saw as "
+                             "empty): placed wrong")
+            elif not held:
+                judged[k] = (0, -f.overlap[best],
+                             f"no kept view's depth holds its pose (at most {f.overlap[best]:.0%} of its surface "
+                             f"on view {views[best].name or best}'s, {min_overlap:.0%} needed): too little overlap")
+        # the reference is never left out: of its contradicting partners, the worst goes
+        judged = {k: v for k, v in judged.items() if k not in (keep or set())}
+        if not judged:
+            break
+        k = max(sorted(judged), key=lambda k: judged[k][:2])
+        out[k] = judged[k][2]
+        alive.discard(k)
+    return out

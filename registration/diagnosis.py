@@ -155,6 +155,31 @@ def lost_view_causes(views: list[View], lost: list[int], problems: list[str], cl
     return out
 
 
+def view_cause(views: list[View], k: int, evidence: ViewEvidence | None, pairs: list[PairReport],
+               min_inliers: int, checked: bool = False) -> str:
+    """The measured cause of one lost view, as a clause for its warning ("" when nothing was measured).
+
+    Registration failures: the cause ``lost_view_causes`` finds for the view alone (too few features,
+    too little overlap, ...). A view the per-view check left out (``checked``) had registered pairs: what it
+    brought is given, a few SIFT features or few depth readings being the likely reasons.
+    """
+    if evidence is None:
+        return ""
+    e = evidence
+    if checked:
+        depth = float(np.mean(views[k].depth > 0))
+        few = []
+        if e.n_features[k] < 2 * e.min_features:
+            few.append(f"few SIFT features with depth ({e.n_features[k]}, {e.min_features} needed)")
+        if depth < 0.5:
+            few.append(f"depth missing over {1 - depth:.0%} of the image")
+        return (f" (it has {'; '.join(few)})" if few else
+                f" (it has {e.n_features[k]} SIFT features with depth and depth over {depth:.0%} of the image)")
+    cause = lost_view_causes(views, [k], e.problems, e.cloud_points, e.n_features, pairs, e.min_view_points,
+                             e.min_features, min_inliers)
+    return f": it had {cause[0].split(' had ', 1)[1]}" if cause and " had " in cause[0] else ""
+
+
 def loss_summary(views: list[View], kept: list[int], alone: bool, causes: list[str]) -> str:
     """The first warning of a registration that kept less than half its views.
 
@@ -181,14 +206,17 @@ def registration_warnings(views: list[View], circular: bool, pairs: list[PairRep
                           graph_poses: list[np.ndarray | None], poses: list[np.ndarray | None], *,
                           evidence: ViewEvidence | None, min_inliers: int, wide_angle_deg: float,
                           focal: list[tuple[str, float, int, int]] = (),
-                          colmap_notes: list[str] = ()) -> list[str]:
+                          colmap_notes: list[str] = (), left_out: dict[int, str] | None = None) -> list[str]:
     """Every user-facing warning of a registration, from what it measured, in the order a reader needs them.
 
     ``graph_poses``: the pose graph's poses, before COLMAP filled any gap; ``poses``: the final ones;
     ``evidence``: the views' (None for the colmap backend, which has no pairs); ``focal``:
-    ``consistency.focal_scale_findings``; ``colmap_notes``: what ``colmap.colmap_fill`` added. A
-    registration that keeps less than half its views says so, with the measured cause, first.
+    ``consistency.focal_scale_findings``; ``colmap_notes``: what ``colmap.colmap_fill`` added; ``left_out``:
+    the views the per-view check left out, with its reason. Every view left out is named with its measured
+    cause (``view_cause``). A registration that keeps less than half its views says so, with the measured
+    cause, first.
     """
+    left_out = left_out or {}
     n = len(views)
     out: list[str] = []
     if evidence is not None:
@@ -233,8 +261,12 @@ def registration_warnings(views: list[View], circular: bool, pairs: list[PairRep
     for k in failed:
         if evidence is not None and evidence.problems[k]:
             msg = f"view {_name(views, k)} {evidence.problems[k]}; it is left out of the map"
+        elif k in left_out:
+            msg = (f"view {_name(views, k)} is left out of the map by the per-view check after the global "
+                   f"refinement: {left_out[k]}{view_cause(views, k, evidence, pairs, min_inliers, checked=True)}")
         else:
-            msg = f"view {_name(views, k)} could not be registered and is left out of the map"
+            msg = (f"view {_name(views, k)} could not be registered and is left out of the map"
+                   f"{view_cause(views, k, evidence, pairs, min_inliers)}")
         out.append(msg)
         log.warning(msg)
     kept = [k for k in range(n) if poses[k] is not None]

@@ -181,7 +181,7 @@ def surface_grid(view: View, stride: int = 2, max_depth: float = 2.5, max_step: 
     return SurfaceGrid(pts, nrm, k.fx / stride, k.fy / stride, (k.cx) / stride, (k.cy) / stride)
 
 
-def _lookup(grid: SurfaceGrid, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def lookup_on_rays(grid: SurfaceGrid, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The grid's point and normal on the ray of each of ``p`` (Nx3, its camera frame), and which have one."""
     z = np.where(p[:, 2] > 1e-6, p[:, 2], 1.0)
     u = np.rint(p[:, 0] * grid.fx / z + grid.cx).astype(np.int64)
@@ -226,10 +226,10 @@ def projective_refine(grid_i: SurfaceGrid, grid_j: SurfaceGrid, init: np.ndarray
             # j's points in i, on i's rays: moving point T p_j against i's surface
             a = pj @ trans[:3, :3].T + trans[:3, 3]
             an = nj @ trans[:3, :3].T
-            qa, na, oka = _lookup(grid_i, a)
+            qa, na, oka = lookup_on_rays(grid_i, a)
             # i's points in j, on j's rays: the j surface found there, moved by T, against p_i
             b = pi @ inv[:3, :3].T + inv[:3, 3]
-            qb, nb, okb = _lookup(grid_j, b)
+            qb, nb, okb = lookup_on_rays(grid_j, b)
             mb = qb[okb] @ trans[:3, :3].T + trans[:3, 3]
             mbn = nb[okb] @ trans[:3, :3].T
             moving = np.concatenate([a[oka], mb])

@@ -1,9 +1,10 @@
 """register_sequence: every view into one gravity-aligned frame, as a few named stages.
 
 Per-view preparation (``prepare``) -> candidate pairs and pairwise registration (here) -> fallbacks
-(``fallbacks``) -> refinement (``refine``) -> pose graph with the edge check (``posegraph``) ->
-gravity (here). Each stage is a public function on plain data; ``RegistrationSettings``
-(``settings``) names every number; warnings are written by ``diagnosis.registration_warnings``.
+(``fallbacks``) -> refinement (``refine``) -> pose graph with the edge check (``posegraph``) -> for views
+far apart, the global refinement and per-view check (``refine.refine_global``) -> gravity (here). Each
+stage is a public function on plain data; ``RegistrationSettings`` (``settings``) names every number;
+warnings are written by ``diagnosis.registration_warnings``.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from supportmap.registration.gravity import estimate_gravity, given_gravity
 from supportmap.registration.pairwise import PairReport
 from supportmap.registration.posegraph import pose_graph_poses
 from supportmap.registration.prepare import PreparedViews, prepare_views, register_view_pair
-from supportmap.registration.refine import refine_pairs
+from supportmap.registration.refine import refine_global, refine_pairs, wide_capture
 from supportmap.registration.settings import (BACKENDS, RegistrationSettings, gravity_keywords, pair_keywords,
                                               pose_graph_keywords)
 from supportmap.registration.threads import in_background, parallel_map
@@ -47,10 +48,12 @@ class RegistrationResult:
     gravity: np.ndarray = field(default_factory=lambda: np.eye(4))
     seconds: dict[str, float] = field(default_factory=dict)
     backend: str = "sift-icp"
+    left_out: dict[int, str] = field(default_factory=dict)   # views the per-view check left out: the reason
 
     def as_json(self) -> dict:
         """The per-pair report written as registration.json."""
         return {"backend": self.backend, "failed_views": self.failed_views, "warnings": self.warnings,
+                "left_out": [{"view": k, "reason": why} for k, why in self.left_out.items()],
                 "gravity": np.round(self.gravity, 7).tolist(),
                 "seconds": {k: round(v, 4) for k, v in self.seconds.items()},
                 "failed_pairs": [[p.i, p.j] for p in self.pairs if p.failed],
@@ -163,7 +166,12 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
     ``levelled_views``: captures of at most this many views get the levelled wide-baseline search
     (``levelled.register_pair_levelled``) for the failed neighbours of a circular capture and for views still
     apart; ``wide_refine_deg``: registered pairs turned more than this are made level on both support planes
-    and refined projectively (``levelled.refine_wide_pair``). docs/registration.md has the measurements.
+    and refined projectively (``levelled.refine_wide_pair``). In such captures, when some view is held only by
+    pairs turned more than ``wide_refine_deg``, every view is then aligned on every other view's depth at once
+    (``refine.refine_global``) and each view checked against the others' depth (``consistency.misplaced_views``):
+    a view no other view's depth holds, or one whose depth contradicts another's, is left out by name with the
+    measured cause (``RegistrationResult.left_out``). Fewer than 2 of 2 or more views placed raises
+    RegistrationError with the measured cause. docs/registration.md has the measurements.
     """
     s = RegistrationSettings.from_keywords(backend=backend, **keywords).for_views(views)
     if not views:
@@ -171,7 +179,7 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
     n = len(views)
     seconds: dict[str, float] = {}
     t_start = time.perf_counter()
-    prepared, focal, colmap_notes = None, [], []
+    prepared, focal, colmap_notes, left_out = None, [], [], {}
     if s.backend == "colmap":
         raw = graph = colmap_registration(views, s.seed)
         pairs: list[PairReport] = []
@@ -197,6 +205,10 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
                                             **pose_graph_keywords(s))
         if intrinsics is not None:
             focal, seconds["intrinsics"] = intrinsics.result()
+        # 5a. views far apart: every view aligned on every other at once, then each view checked against the
+        # others' depth; a view no depth holds, or one placed wrong, is left out by name
+        if wide_capture(views, graph, pairs, s.levelled_views, s.wide_refine_deg):
+            graph, left_out = refine_global(views, graph, pairs, seconds)
         # 5b. pycolmap structure-from-motion for the views nothing else registered
         raw = graph
         if s.colmap_fallback and any(p is None for p in graph):
@@ -204,13 +216,19 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
 
             with timing(seconds, "colmap"):
                 raw, colmap_notes = colmap_fill(views, graph, seed=s.seed)
+            raw = [None if k in left_out else p for k, p in enumerate(raw)]   # the check's verdict stands
         judged = prepared.evidence.judged
         if n >= 2 and sum(p is not None for p in raw) < 2 and len(judged) >= 2:
             raise unrelated_error(views, judged, pairs, s.min_inliers)
     warnings = registration_warnings(views, circular, pairs, graph, raw,
                                      evidence=None if prepared is None else prepared.evidence,
                                      min_inliers=s.min_inliers, wide_angle_deg=s.wide_angle_deg, focal=focal,
-                                     colmap_notes=colmap_notes)
+                                     colmap_notes=colmap_notes, left_out=left_out)
+    kept = [k for k in range(n) if raw[k] is not None]
+    if n >= 2 and len(kept) < 2:
+        # one view is no registration: a map needs at least two views placed in one frame
+        raise RegistrationError(f"registration placed fewer than 2 of the {n} views, too few for a map: "
+                                + warnings[0])
     # 6. gravity: the given down vector or camera pose of view 0, else the support plane of the fused cloud
     t = time.perf_counter()
     g = align_gravity(views, raw, **gravity_keywords(s))
@@ -219,7 +237,7 @@ def register_sequence(views: list[View], circular: bool, backend: str = "sift-ic
     poses = [None if p is None else g @ p for p in raw]
     seconds["total"] = time.perf_counter() - t_start
     return RegistrationResult(poses, pairs, [k for k in range(n) if raw[k] is None], warnings, g, seconds,
-                              s.backend)
+                              s.backend, {k: left_out[k] for k in sorted(left_out)})
 
 
 # register_sequence takes **keywords, but shows (and config.RegistrationConfig and the pipeline read) the

@@ -96,12 +96,10 @@ def tiny_views(arc) -> list[View]:
 
 
 def test_two_hundred_tiny_views_do_not_crash_the_global_fallback(tiny_views):
-    res = register_sequence(tiny_views, False, global_fallback=True, gravity=False)   # crashed in FPFH
-    assert len(res.poses) == 200 and len(res.failed_views) == 199 and res.poses[0] is not None
-    assert res.warnings[0].startswith("kept 1 of 200 views"), res.warnings[0]
-    for k in res.failed_views:
-        name = tiny_views[k].name
-        assert any(w.startswith(f"view {name} ") and "left out" in w for w in res.warnings), name
+    # crashed in FPFH; now one view kept of 200 stops with the measured cause, not a one-view "registration"
+    with pytest.raises(RegistrationError, match="fewer than 2 of the 200 views") as err:
+        register_sequence(tiny_views, False, global_fallback=True, gravity=False)
+    assert "kept 1 of 200 views" in str(err.value) and "too few valid depth points" in str(err.value), err.value
 
 
 # ---------------------------------------------------------------- 2. intrinsics refused at load
@@ -166,15 +164,14 @@ def test_real_captures_pass_the_intrinsics_check(shared_data):
 # ---------------------------------------------------------------- 3. the measured cause of lost views
 
 def test_losing_most_views_says_so_first_with_the_measured_cause(tiny_views):
-    res = register_sequence(tiny_views, False, global_fallback=False, gravity=False)
-    kept = [k for k, p in enumerate(res.poses) if p is not None]
-    assert len(kept) == 1
-    first = res.warnings[0]
+    with pytest.raises(RegistrationError) as err:
+        register_sequence(tiny_views, False, global_fallback=False, gravity=False)
+    first = str(err.value).split(", too few for a map: ", 1)[1]
     assert first.startswith("kept 1 of 200 views"), first
     # measured: the 64x48 views give no point to the registration cloud (a 4-pixel grid away from depth edges)
     assert "200 views had too few valid depth points (median 0 in the registration cloud" in first, first
     assert "64x48 pixels" in first
-    assert not any("too far apart" in w for w in res.warnings)
+    assert "too far apart" not in first
 
 
 def test_views_of_other_rooms_are_named_as_too_little_overlap(arc, shared_data):

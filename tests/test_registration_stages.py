@@ -16,7 +16,8 @@ from supportmap.registration.gravity import find_support_plane, rotation_between
 from supportmap.registration.pairwise import PairReport
 from supportmap.registration.posegraph import pose_graph_poses
 from supportmap.registration.prepare import prepare_views
-from supportmap.registration.refine import refine_pairs
+from supportmap.registration.consistency import misplaced_views, view_fits
+from supportmap.registration.refine import joint_refine, refine_pairs
 from supportmap.registration.sequence import align_gravity, candidate_pairs, register_pairs, register_sequence
 from supportmap.registration.settings import RegistrationSettings, pair_keywords
 
@@ -198,8 +199,63 @@ def test_warnings_are_written_from_the_measured_facts(scene):
     assert any(x.startswith("camera intrinsics look wrong: registration residuals are lowest with fx x 1.30")
                for x in w)
     assert f"pair {scene[1].name} -> {scene[2].name} failed: too few RANSAC inliers (3 of 40 matches, 10 needed)" in w
-    assert f"view {scene[2].name} could not be registered and is left out of the map" in w
+    # the lost view's measured cause follows its name: its one pair failed RANSAC
+    assert any(x.startswith(f"view {scene[2].name} could not be registered and is left out of the map: it had "
+                            "too little overlap with the other views") for x in w), w
     assert not any(x.startswith("kept ") for x in w)          # 2 of 3 kept: no loss summary
     w = registration_warnings(scene, False, [lost], [np.eye(4), None, None], [np.eye(4), None, None],
                               evidence=evidence, min_inliers=10, wide_angle_deg=60.0)
     assert w[0].startswith("kept 1 of 3 views"), w[0]
+
+
+def test_warnings_name_a_view_the_per_view_check_left_out_and_why(scene):
+    evidence = ViewEvidence(["", "", ""], [5000] * 3, [500, 500, 40], [0, 1, 2], 100, 30)
+    kept = PairReport(0, 1, transform=truth(scene, 0, 1), failed=False)
+    graph = [np.eye(4), truth(scene, 0, 1), None]
+    why = "its depth contradicts view 000000's at the final poses (40% ...): placed wrong"
+    w = registration_warnings(scene, False, [kept], graph, graph, evidence=evidence, min_inliers=10,
+                              wide_angle_deg=60.0, left_out={2: why})
+    msg = next(x for x in w if x.startswith(f"view {scene[2].name} "))
+    assert "left out of the map by the per-view check" in msg and why in msg, msg
+    assert "few SIFT features with depth (40, 30 needed)" in msg, msg
+
+
+# global refinement and the per-view check (views far apart)
+
+@pytest.fixture(scope="module")
+def wide(tmp_path_factory):
+    """A generated 4-view circle, 90 degrees between views, and its ground-truth poses from view 0."""
+    from supportmap.datasets.synthetic import generate_sequence
+
+    out = generate_sequence(tmp_path_factory.mktemp("wide") / "scene", seed=3, n_views=4, templates=0)
+    views = read_sequence(out).views
+    return views, {k: truth(views, 0, k) for k in range(len(views))}
+
+
+def test_joint_refinement_pulls_a_view_centimetres_off_back(wide):
+    views, poses = wide
+    start = dict(poses)
+    start[3] = poses[3] @ rigid([np.radians(0.7), 0.0, 0.0], [0.0, 0.015, 0.01])   # 0.7 degrees / 1.8 cm off
+    assert error(start[3], poses[3])[1] > 0.015
+    fit = joint_refine(views, start, 0)
+    # measured: view 3 back within 0.15 deg / 1 mm, the others within 0.3 deg / 6 mm (from the truth the
+    # views settle within 0.2 deg / 4 mm of it: the geometric term's floor)
+    assert error(fit.poses[3], poses[3])[0] < 0.4 and error(fit.poses[3], poses[3])[1] < 0.005
+    for k in (1, 2):
+        deg, metres = error(fit.poses[k], poses[k])
+        assert deg < 0.6 and metres < 0.01, (k, deg, metres)
+
+
+def test_per_view_check_leaves_out_a_misplaced_view_and_keeps_the_true_ones(wide):
+    views, poses = wide
+    true_fits = view_fits(views, poses)
+    assert misplaced_views(views, poses, keep={0}, fits=true_fits) == {}
+    assert max(true_fits[3].violation.values()) < 0.15
+    moved = dict(poses)
+    moved[3] = rigid([0.0, 0.0, np.radians(2.0)], [0.03, 0.0, 0.0]) @ poses[3]   # 2 degrees / 3 cm off
+    fits = view_fits(views, moved)
+    # measured: 0.17-0.20 of the points it shares with views 0 and 2 in their free space (tune scenes: 0.4-0.8
+    # at 3-5 cm; at most 0.11 when right)
+    assert sum(v > 0.15 for v in fits[3].violation.values()) >= 2, fits[3]
+    out = misplaced_views(views, moved, keep={0}, fits=fits)
+    assert list(out) == [3] and "placed wrong" in out[3], out

@@ -53,12 +53,30 @@ def test_sparse_domain_scene_registers_within_limits(sparse_scene):
     _within(res, sparse_scene.views)   # measured: max 0.09 deg / 1.4 mm
 
 
+def test_biased_wide_pairs_are_pulled_into_place_by_the_global_refinement(tmp_path):
+    """Tune scene 5 (seed 5200): 5 views, wide SIFT pairs biased by centimetres (before the global
+    refinement: every view kept, worst 0.85 deg / 2.1 cm off)."""
+    from supportmap.datasets.native import read_sequence
+    from supportmap.datasets.synthetic import generate_sequence
+    from supportmap.datasets.synthetic.writer import scene_seed
+
+    seq = read_sequence(generate_sequence(tmp_path / "scene", seed=scene_seed(5200, 5), n_views=8, domain="sparse",
+                                          templates=0))
+    res = register_sequence(seq.views, seq.circular)
+    assert res.failed_views == [] and res.left_out == {}, res.warnings
+    assert "global_refine" in res.seconds and "view_check" in res.seconds
+    _within(res, seq.views)   # measured: max 0.50 deg / 0.71 cm
+
+
 def test_a_view_of_another_scene_is_left_out_by_name(circle4, sparse_scene):
     foreign = dataclasses.replace(sparse_scene.views[0], name="foreign-view")
     views = [*circle4.views[:2], foreign, *circle4.views[2:]]
     res = register_sequence(views, True)
     assert res.failed_views == [2], res.warnings
     assert any("foreign-view" in w and "left out" in w for w in res.warnings), res.warnings
+    # and its measured cause follows its name (measured: its SIFT pairs found no RANSAC inlier)
+    assert any(w.startswith("view foreign-view could not be registered and is left out of the map: it had too "
+                            "little overlap") for w in res.warnings), res.warnings
     kept = [k for k in range(len(views)) if k != 2]
     rot, trans = pose_errors([res.poses[k] for k in kept], [views[k].pose for k in kept])
     assert rot.max() < 1.0 and trans.max() < 0.01, (rot, trans)

@@ -236,23 +236,36 @@ def bench_sparse_set(label: str, seqs: list) -> None:
     """Per method: scenes with every view within 1 deg / 1 cm, median / max ATE, views lost or off, seconds."""
     print(f"\n### {label} ({len(seqs)} scenes)\n")
     print("| method | scenes all views within 1 deg / 1 cm | median ATE cm | max ATE cm | views left out | "
-          "views kept but > 1 deg / 1 cm off | mean s | mean CPU s |\n|---|---|---|---|---|---|---|---|")
+          "views kept but > 1 deg / 1 cm off | views kept > 5 cm off | largest kept view error deg, cm | mean s | "
+          "mean CPU s |\n|---|---|---|---|---|---|---|---|---|---|")
     methods = (("supportmap sift-icp (default)", lambda s: register_sequence(s.views, s.circular).poses),
                ("Open3D RGB-D odometry (hybrid)", lambda s: open3d_odometry(s.views)),
                ("Open3D multiway (FPFH+RANSAC, ICP, pose graph)", lambda s: open3d_multiway(s.views)))
+    failing_by_method = "none"
     for name, fn in methods:
-        ok, ates, lost, off, secs = 0, [], 0, 0, []
-        for seq in seqs:
+        ok, ates, lost, off, far, worst, secs, failing = 0, [], 0, 0, 0, (0.0, 0.0), [], []
+        for k, seq in enumerate(seqs):
             poses, sec = timed(fn, seq)
             gt = [v.pose for v in seq.views]
             secs.append(sec)
-            ok += _poses_ok(poses, gt)
+            good = _poses_ok(poses, gt)
+            ok += good
             ates.append(ate_rmse(poses, gt))
             lost += sum(p is None for p in poses)
             r, t = pose_errors(poses, gt)
             off += int(np.sum((r >= 1.0) | (t >= 0.01)))
+            far += int(np.sum(t > 0.05))
+            worst = (max(worst[0], float(t.max())), max(worst[1], float(r.max())))
+            if not good:
+                left = [i for i, p in enumerate(poses) if p is None]
+                failing.append(f"{k}: max {r.max():.2f} deg / {100 * t.max():.2f} cm" + (f", left out {left}"
+                                                                                       if left else ""))
         print(f"| {name} | {ok} of {len(seqs)} | {100 * np.median(ates):.2f} | {100 * np.max(ates):.2f} | {lost} | "
-              f"{off} | {np.mean([w for w, _ in secs]):.2f} | {np.mean([c for _, c in secs]):.2f} |")
+              f"{off} | {far} | {worst[1]:.2f} / {100 * worst[0]:.2f} | {np.mean([w for w, _ in secs]):.2f} | "
+              f"{np.mean([c for _, c in secs]):.2f} |")
+        if name.startswith("supportmap"):
+            failing_by_method = "; ".join(failing) or "none"
+    print(f"\nsupportmap's scenes not all within 1 deg / 1 cm: {failing_by_method}")
 
 
 def bench_sparse(n_scenes: int, circles: int) -> None:
