@@ -33,7 +33,8 @@ from supportmap.datasets.types import View
 @dataclass(frozen=True)
 class CrossViewSettings:
     """Thresholds of ``consistent_segments`` (drawn up on the tune seeds; merge without cut chosen
-    leave-one-domain-out among five settings, docs/cross_view.md)."""
+    leave-one-domain-out among five settings; the step itself is off by default, since it loses picked
+    orders on held-out scenes, docs/cross_view.md)."""
 
     factor: int = 2                 # the geometry is worked out on blocks of factor x factor pixels
     sample_stride: int = 2          # every this many coarse pixels a point is lifted and projected

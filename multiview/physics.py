@@ -147,7 +147,8 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
                   friction: float = 1.0, settle_seconds: float = 1.0, test_seconds: float = 0.6,
                   move_tol: float = 0.01, turn_tol_deg: float = 5.0, max_adjust: float = 0.005,
                   rest_turn_deg: float = 10.0, keep_frequency: float = 1.0, timestep: float = 0.004,
-                  robust: bool = True, resettle: float = 0.02, resettle_turn_deg: float = 15.0) -> PhysicsCheck:
+                  robust: bool = True, resettle: float = 0.02, resettle_turn_deg: float = 15.0,
+                  join_fragments: bool = False) -> PhysicsCheck:
     """The physics check of one reconstruction (support.json ``regions`` give the classes).
 
     ``make_orders(graph)`` returns order.json entries for a support graph (the pipeline's own order
@@ -157,11 +158,14 @@ def check_support(views: list[View], regions: list[np.ndarray], support_regions:
     plane between their points instead of kept from colliding; no relation added for a thin piece lying in its
     supporter's top) and lets props that cannot rest within ``max_adjust`` / ``rest_turn_deg`` re-settle within
     ``resettle`` metres / ``resettle_turn_deg`` before they are held fixed; False = the first check.
+    ``join_fragments`` (with ``robust``): props that look like fragments of one object become one body
+    (physics_model.join_fragments); off by default, since it lost on untuned scenes (docs/physics.md).
     """
     classes = {int(r["id"]): str(r.get("class", "prop")) for r in support_regions}
     containment = {(r.supported, r.supporter) for r in fused.relations if r.type == SupportType.CONTAINMENT}
+    inferred = [(r.supported, r.supporter, r.type.label, r.frequency) for r in fused.relations]
     model = build_model(views, regions, classes, containment, density, friction, timestep, robust=robust,
-                        relations=[(r.supported, r.supporter, r.type.label, r.frequency) for r in fused.relations])
+                        relations=inferred, join=join_fragments)
     body = lambda x: model.joined.get(x, x)   # noqa: E731 - a region's body: itself, or the body it was joined into
     try:
         m = SimModel(model, move_tol, turn_tol_deg, test_seconds)

@@ -130,13 +130,15 @@ class SegmentationConfig(_Section):
     chroma: float = Field(14.0, description="colour-edge threshold, CIE a*b* distance (ΔE 10-15 is clearly "
                           "visible); 0 = geometry only")
     factor: int = Field(2, description="work at 1/factor resolution (speed)")
-    cross_view: bool = Field(True, description="segmentation across views (multiview/cross_view.py): regions merged "
+    cross_view: bool = Field(False, description="segmentation across views (multiview/cross_view.py): regions merged "
                              "where other registered views see one smooth surface and none a step or crease (merge "
                              "only; the leave-one-domain-out choice of tools/bench_cross_view.py --lodo among off, "
                              "merge, merge+cut and two threshold variants). Held-out report seeds 6000+ (4 scenes x 6 "
-                             "views per domain, each chosen on the other domains' tune seeds), pooled over printed, "
-                             "geometry, sparse and stereo: objects with exactly one global region 0.472 -> 0.489, "
-                             "type-aware 0.761 -> 0.776 (trivial baseline 0.625 -> 0.636); docs/cross_view.md")
+                             "views per domain), pooled over printed, geometry, sparse and stereo: objects with exactly "
+                             "one global region 0.472 -> 0.489, type-aware 0.761 -> 0.776 (trivial baseline 0.625 -> "
+                             "0.636); but targets with something to remove picked undisturbed fall on held-out base "
+                             "seed 9400 (84.6 -> 71.8%) and printed seed 6000 (39.5 -> 18.4%), so it stays off; "
+                             "docs/cross_view.md")
     cross_view_cut: bool = Field(False, description="with cross_view, also cut a region where another view sees its "
                                  "parts on separate surfaces (not chosen leave-one-domain-out: lost objects on the "
                                  "tune seeds of printed and stereo; docs/cross_view.md)")
@@ -375,6 +377,10 @@ class VerifyConfig(_Section):
     resettle: float = Field(0.02, ge=0, description="a prop that cannot rest as reconstructed is lowered/moved by up "
                             "to this (m) to rest before it is held fixed")
     resettle_turn_deg: float = Field(15.0, ge=0, description="... and turned by up to this while re-settling")
+    join_fragments: bool = Field(False, description="join props the evidence says are fragments of one object into "
+                                 "one rigid body (physics_model.join_fragments; with robust); off: on untuned scenes "
+                                 "it picked fewer targets undisturbed (base 9400 89.7 -> 82.1%, printed 6000 "
+                                 "39.5 -> 36.8%, docs/physics.md)")
 
 
 class Config(_Section):

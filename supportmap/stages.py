@@ -435,4 +435,5 @@ def verify_keywords(config: Config) -> dict:
     return dict(density=v.density, friction=v.friction, settle_seconds=v.settle_seconds,
                 test_seconds=v.test_seconds, move_tol=v.move_tol, turn_tol_deg=v.turn_tol_deg,
                 max_adjust=v.max_adjust, rest_turn_deg=v.rest_turn_deg, keep_frequency=v.keep_frequency,
-                timestep=v.timestep, robust=v.robust, resettle=v.resettle, resettle_turn_deg=v.resettle_turn_deg)
+                timestep=v.timestep, robust=v.robust, resettle=v.resettle, resettle_turn_deg=v.resettle_turn_deg,
+                join_fragments=v.join_fragments)

@@ -26,13 +26,22 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 
-def _config(regions: str, verify: bool, given_poses: bool):
+def _config(regions: str, verify: bool, given_poses: bool, sets: tuple[str, ...] = ()):
+    """The run's config; ``sets``: extra ``section.key=value`` settings (YAML values), e.g. segmentation.cross_view=false."""
+    import yaml
+
     from supportmap.config import load_config
 
     over = {"segmentation": {"regions": regions}, "output": {"overlays": False, "report": False, "map": False},
             "verify": {"physics": verify}}
     if given_poses:
         over["pipeline"] = {"use_given_poses": True}
+    for item in sets:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not sep or not dot:
+            raise SystemExit(f"--set {item!r}: expected section.key=value")
+        over.setdefault(section, {})[name] = yaml.safe_load(value)
     return load_config(**over)
 
 
@@ -72,7 +81,8 @@ def _first_check() -> None:
         physics.check_support = functools.partial(physics.check_support, robust=False)
 
 
-def bench_scene(scene: str, regions: str, given_poses: bool, cache: str | None, first: bool = False) -> dict:
+def bench_scene(scene: str, regions: str, given_poses: bool, cache: str | None, first: bool = False,
+                sets: tuple[str, ...] = ()) -> dict:
     """Both runs of one scene, scored."""
     import dataclasses
 
@@ -91,7 +101,7 @@ def bench_scene(scene: str, regions: str, given_poses: bool, cache: str | None, 
     cache_dir = Path(cache) / f"{Path(scene).name}-{regions}" if cache else None
     out = {"scene": scene, "regions": regions}
     for verify in (False, True):
-        res = run_pipeline(seq, _config(regions, verify, given_poses), cache_dir=cache_dir)
+        res = run_pipeline(seq, _config(regions, verify, given_poses, sets), cache_dir=cache_dir)
         scored = dataclasses.replace(res, support={**res.support, "global": [
             r for r in res.support["global"] if r.get("physics") != "rejected"]})
         ev = evaluate_result(seq, scored, truth=truth)
@@ -184,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--markdown", default=None, help="write the with/without table here")
     ap.add_argument("--first-check", action="store_true",
                     help="run the first physics check (check_support robust=False) instead of the robust one")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="a config setting for both runs (repeatable), e.g. segmentation.cross_view=false")
     args = ap.parse_args(argv)
     scenes = sorted(str(p) for p in Path(args.data).iterdir() if (p / "scene.json").is_file())
     t0 = time.perf_counter()
@@ -191,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     with ProcessPoolExecutor(args.workers) as pool:
         rows = list(pool.map(bench_scene, [s for s, _ in jobs], [r for _, r in jobs],
                              [args.given_poses] * len(jobs), [args.cache] * len(jobs),
-                             [args.first_check] * len(jobs)))
+                             [args.first_check] * len(jobs), [tuple(args.set)] * len(jobs)))
     summary = {r: summarise([x for x in rows if x["regions"] == r]) for r in args.regions}
     table = markdown(summary)
     print(json.dumps(summary, indent=1))
