@@ -375,7 +375,37 @@ def scene_to_json(ann: SceneAnnotations) -> dict:
 
 def _read_view_images(cf: Path, df: Path, lf: Path | None,
                       intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """One view's colour, raw depth and (with ``lf``) labels, each checked against camera.json's size."""
+    """One view's colour, raw depth and (with ``lf``) labels, each checked against camera.json's size.
+
+    Decoded images are memoised in the process by path, size and modification time (``READ_MEMO`` views):
+    a grown sequence read again (``run --resume`` in one process, a benchmark's add) decodes only its new
+    views. Copies are returned, so a caller changing an array leaves the memo as read."""
+    key = tuple(_stamp(f) for f in (cf, df, lf)) + ((intr.width, intr.height),)
+    if key not in _READ:
+        _READ[key] = _decode_view_images(cf, df, lf, intr)
+        while len(_READ) > READ_MEMO:
+            _READ.pop(next(iter(_READ)))
+    return tuple(None if a is None else a.copy() for a in _READ[key])
+
+
+READ_MEMO = 32   # views whose decoded images stay in memory (~2.7 MB each at 640x480)
+_READ: dict[tuple, tuple] = {}
+
+
+def _stamp(f: Path | None) -> tuple | None:
+    """A file's path, size and modification time (None fields when it is missing: decoding then says so)."""
+    if f is None:
+        return None
+    try:
+        st = f.stat()
+    except OSError:
+        return (str(f), None, None)
+    return (str(f), st.st_size, st.st_mtime_ns)
+
+
+def _decode_view_images(cf: Path, df: Path, lf: Path | None,
+                        intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``_read_view_images`` without the memo."""
     color = read_color(cf)
     raw = read_depth_u16(df)
     if color.shape[:2] != (intr.height, intr.width):
@@ -448,7 +478,7 @@ def read_sequence(root: str | Path, load_labels: bool = True, views: Iterable[in
     else:
         seq_views = pick_views(len(jobs), decode, views, root)
     if ann is not None and ann.objects and has_labels and views is None:
-        seen = np.unique(np.concatenate([np.unique(v.labels) for v in seq_views]))
+        seen = np.unique(np.concatenate([np.flatnonzero(np.bincount(v.labels.ravel())) for v in seq_views]))
         unknown = sorted(set(seen.tolist()) - ann.ids - {0})
         if unknown:
             log.warning("%s: label ids %s are not among scene.json's objects", label_dir, unknown[:10])
