@@ -6,6 +6,7 @@ import json
 import logging
 import math
 import shutil
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable, Iterable
@@ -381,15 +382,20 @@ def _read_view_images(cf: Path, df: Path, lf: Path | None,
     a grown sequence read again (``run --resume`` in one process, a benchmark's add) decodes only its new
     views. Copies are returned, so a caller changing an array leaves the memo as read."""
     key = tuple(_stamp(f) for f in (cf, df, lf)) + ((intr.width, intr.height),)
-    if key not in _READ:
-        _READ[key] = _decode_view_images(cf, df, lf, intr)
-        while len(_READ) > READ_MEMO:
+    with _READ_LOCK:
+        images = _READ.pop(key, None)
+    images = images or _decode_view_images(cf, df, lf, intr)
+    with _READ_LOCK:   # read_sequence decodes in threads
+        if READ_MEMO > 0:
+            _READ[key] = images   # most recently used last
+        while len(_READ) > max(READ_MEMO, 0):
             _READ.pop(next(iter(_READ)))
-    return tuple(None if a is None else a.copy() for a in _READ[key])
+    return tuple(None if a is None else a.copy() for a in images)
 
 
 READ_MEMO = 32   # views whose decoded images stay in memory (~2.7 MB each at 640x480)
 _READ: dict[tuple, tuple] = {}
+_READ_LOCK = threading.Lock()
 
 
 def _stamp(f: Path | None) -> tuple | None:

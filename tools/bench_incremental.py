@@ -56,13 +56,16 @@ def main() -> None:
     ap.add_argument("--outputs", action="store_true", help="also build the map, overlays and report (off: the "
                     "result's data only)")
     ap.add_argument("--in-process", action="store_true", help="keep what the process holds in memory between "
-                    "the two runs (prepared views, T_R's memo), as `supportmap watch` does (off: as a new "
-                    "`run --resume` process, from the run's cache only)")
+                    "the two runs (prepared views, T_R's memo, decoded images), as `supportmap watch` does (off: "
+                    "as a new `run --resume` process, from the run's cache only)")
+    ap.add_argument("--no-read-memo", action="store_true", help="decode every view's images on each read "
+                    "(read_sequence's in-process memo off), to compare")
     ap.add_argument("--keep", type=Path, default=None, help="folder for the scenes (default: a temporary one)")
     args = ap.parse_args()
 
     from supportmap import incremental
     from supportmap.config import load_config
+    from supportmap.datasets import native
     from supportmap.datasets.native import read_sequence
     from supportmap.datasets.synthetic import generate_sequence
     from supportmap.multiview.region_table import MEMO
@@ -72,7 +75,9 @@ def main() -> None:
     cfg = load_config(segmentation={"regions": args.regions}, **out_cfg)
     root = args.keep or Path(tempfile.mkdtemp(prefix="bench_incremental_"))
     n = args.views
-    adds, regs, maps, equal = [], [], [], []
+    if args.no_read_memo:
+        native.READ_MEMO = 0
+    adds, regs, maps, reads, equal = [], [], [], [], []
     for s in range(args.scenes):
         seed = args.seed + s
         full = root / f"scene_{seed}"
@@ -98,8 +103,11 @@ def main() -> None:
         if not args.in_process:   # as a new `run --resume` process: nothing prepared or memoised in memory
             incremental._PREPARED.clear()
             MEMO.clear()
+            native._READ.clear()
         t = time.perf_counter()
-        res = run_pipeline(read_sequence(grow), cfg, cache_dir=cache)
+        grown = read_sequence(grow)
+        reads.append(time.perf_counter() - t)
+        res = run_pipeline(grown, cfg, cache_dir=cache)
         adds.append(time.perf_counter() - t)
         regs.append(res.timings.get("registration", 0.0))
         maps.append(res.timings.get("mapping", 0.0))
@@ -108,12 +116,14 @@ def main() -> None:
         a, b = _answer(res, seq), _answer(scratch, seq)
         same = a == b
         equal.append(same)
-        print(f"seed {seed}: add {adds[-1]:.2f} s (registration {regs[-1]:.2f} s, region table {maps[-1]:.2f} s, "
+        print(f"seed {seed}: add {adds[-1]:.2f} s (reading {reads[-1]:.2f} s, registration {regs[-1]:.2f} s, "
+              f"region table {maps[-1]:.2f} s, "
               f"per view {res.timings.get('per_view', 0.0):.2f} s), views {len(res.view_ids)}/{n} "
               f"(from scratch {len(scratch.view_ids)}), relations {'equal' if a[0] == b[0] else 'differ'}, "
               f"orders {'equal' if a[1] == b[1] else 'differ'}", flush=True)
     print(f"{sum(equal)}/{len(equal)} scenes equal to a from-scratch run ({sum(equal) / len(equal):.0%}); "
-          f"add: median {statistics.median(adds):.2f} s, max {max(adds):.2f} s; registration median "
+          f"add: median {statistics.median(adds):.2f} s, max {max(adds):.2f} s; reading median "
+          f"{statistics.median(reads):.2f} s; registration median "
           f"{statistics.median(regs):.2f} s; region table median {statistics.median(maps):.2f} s")
 
 
