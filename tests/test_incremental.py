@@ -184,3 +184,28 @@ def test_unregistrable_new_view_is_named(work, circular_scene, monkeypatch):
     res = read_results(work / "out")
     assert res.view_ids == list(range(N - 1))
     assert any(f"view {name} could not be registered" in w for w in res.warnings), res.warnings
+
+
+def test_grown_sequence_read_again_decodes_only_the_new_view(work, circular_scene, monkeypatch):
+    """read_sequence's in-process memo: the views read before are not decoded again, a rewritten file is,
+    and a changed array of one read does not reach the next read."""
+    from supportmap.datasets import native
+
+    monkeypatch.setattr(native, "_READ", {})
+    decoded = []
+    original = native._decode_view_images
+    monkeypatch.setattr(native, "_decode_view_images", lambda cf, *a: decoded.append(cf.stem) or original(cf, *a))
+    seq = work / "seq"
+    first = read_sequence(seq)
+    assert len(decoded) == N - 1
+    first.views[0].color[:] = 0
+    _copy_view(circular_scene, seq, N - 1)
+    decoded.clear()
+    again = read_sequence(seq)
+    assert decoded == [f"{N - 1:06d}"]
+    assert again.views[0].color.any()
+    shutil.copy(circular_scene / "depth" / f"{N - 1:06d}.png", seq / "depth" / f"{0:06d}.png")   # view 0 rewritten
+    decoded.clear()
+    third = read_sequence(seq)
+    assert decoded == [f"{0:06d}"]
+    np.testing.assert_array_equal(third.views[0].depth, again.views[N - 1].depth)
