@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -378,7 +379,7 @@ def _read_view_images(cf: Path, df: Path, lf: Path | None,
                       intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """One view's colour, raw depth and (with ``lf``) labels, each checked against camera.json's size.
 
-    Decoded images are memoised in the process by path, size and modification time (``READ_MEMO`` views):
+    Decoded images are memoised in the process by path and file content (``READ_MEMO`` views):
     a grown sequence read again (``run --resume`` in one process, a benchmark's add) decodes only its new
     views. Copies are returned, so a caller changing an array leaves the memo as read."""
     key = tuple(_stamp(f) for f in (cf, df, lf)) + ((intr.width, intr.height),)
@@ -399,14 +400,16 @@ _READ_LOCK = threading.Lock()
 
 
 def _stamp(f: Path | None) -> tuple | None:
-    """A file's path, size and modification time (None fields when it is missing: decoding then says so)."""
+    """A file's path and a digest of its bytes (None when it is missing: decoding then says so). Reading the
+    bytes costs a small part of decoding them; size and modification time alone would miss a file rewritten
+    in place with the same size within the file system's clock tick."""
     if f is None:
         return None
     try:
-        st = f.stat()
+        data = f.read_bytes()
     except OSError:
-        return (str(f), None, None)
-    return (str(f), st.st_size, st.st_mtime_ns)
+        return (str(f), None)
+    return (str(f), hashlib.blake2b(data, digest_size=16).digest())
 
 
 def _decode_view_images(cf: Path, df: Path, lf: Path | None,
