@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
 import shutil
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable, Iterable
@@ -375,7 +377,44 @@ def scene_to_json(ann: SceneAnnotations) -> dict:
 
 def _read_view_images(cf: Path, df: Path, lf: Path | None,
                       intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """One view's colour, raw depth and (with ``lf``) labels, each checked against camera.json's size."""
+    """One view's colour, raw depth and (with ``lf``) labels, each checked against camera.json's size.
+
+    Decoded images are memoised in the process by path and file content (``READ_MEMO`` views):
+    a grown sequence read again (``run --resume`` in one process, a benchmark's add) decodes only its new
+    views. Copies are returned, so a caller changing an array leaves the memo as read."""
+    key = tuple(_stamp(f) for f in (cf, df, lf)) + ((intr.width, intr.height),)
+    with _READ_LOCK:
+        images = _READ.pop(key, None)
+    images = images or _decode_view_images(cf, df, lf, intr)
+    with _READ_LOCK:   # read_sequence decodes in threads
+        if READ_MEMO > 0:
+            _READ[key] = images   # most recently used last
+        while len(_READ) > max(READ_MEMO, 0):
+            _READ.pop(next(iter(_READ)))
+    return tuple(None if a is None else a.copy() for a in images)
+
+
+READ_MEMO = 32   # views whose decoded images stay in memory (~2.7 MB each at 640x480)
+_READ: dict[tuple, tuple] = {}
+_READ_LOCK = threading.Lock()
+
+
+def _stamp(f: Path | None) -> tuple | None:
+    """A file's path and a digest of its bytes (None when it is missing: decoding then says so). Reading the
+    bytes costs a small part of decoding them; size and modification time alone would miss a file rewritten
+    in place with the same size within the file system's clock tick."""
+    if f is None:
+        return None
+    try:
+        data = f.read_bytes()
+    except OSError:
+        return (str(f), None)
+    return (str(f), hashlib.blake2b(data, digest_size=16).digest())
+
+
+def _decode_view_images(cf: Path, df: Path, lf: Path | None,
+                        intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``_read_view_images`` without the memo."""
     color = read_color(cf)
     raw = read_depth_u16(df)
     if color.shape[:2] != (intr.height, intr.width):
@@ -448,7 +487,7 @@ def read_sequence(root: str | Path, load_labels: bool = True, views: Iterable[in
     else:
         seq_views = pick_views(len(jobs), decode, views, root)
     if ann is not None and ann.objects and has_labels and views is None:
-        seen = np.unique(np.concatenate([np.unique(v.labels) for v in seq_views]))
+        seen = np.unique(np.concatenate([np.flatnonzero(np.bincount(v.labels.ravel())) for v in seq_views]))
         unknown = sorted(set(seen.tolist()) - ann.ids - {0})
         if unknown:
             log.warning("%s: label ids %s are not among scene.json's objects", label_dir, unknown[:10])
