@@ -68,15 +68,46 @@ class Timer:
         self.cpu[stage] = self.cpu.get(stage, 0.0) + cpu
 
 
+_PACKAGES = ("supportmap", "supportmap.registration", "supportmap.inference", "supportmap.multiview",
+             "supportmap.datasets")
+_CODE: list[str] = []
+
+
+def code_digest() -> str:
+    """A digest of supportmap's own code and shipped models (every .py, .npz and .json file of its packages),
+    computed once per process: a cache entry written by other code is a miss, so an upgraded or edited
+    supportmap never reuses outputs the old code computed (a key holds inputs and settings, not the code)."""
+    if not _CODE:
+        import importlib.util
+
+        h = hashlib.sha256()
+        for name in _PACKAGES:
+            spec = importlib.util.find_spec(name)
+            for root in (spec.submodule_search_locations or []) if spec else []:
+                root = Path(root)
+                files = [f for ext in ("py", "npz", "json") for f in root.rglob(f"*.{ext}")
+                         if "__pycache__" not in f.parts]
+                for f in sorted(files):
+                    h.update(f"{name}/{f.relative_to(root).as_posix()}\0".encode())
+                    h.update(f.read_bytes())
+        _CODE.append(h.hexdigest()[:16])
+    return _CODE[0]
+
+
 class Cache:
     """Stage outputs as ``<key>.npz`` (arrays) + ``<key>.json`` (plain data); never pickle.
 
     The json holds the entry's plain data beside a sha256 of the npz bytes and of its own data, so a
     truncated, altered or half-written entry fails its checksum and is a miss (recomputed and replaced),
-    with a warning naming the file; ``warnings`` collects those for the run's Results.
+    with a warning naming the file; ``warnings`` collects those for the run's Results. It also holds
+    ``code_digest()``: an entry written by other code (another version of supportmap, or an edited one)
+    is a quiet miss, recomputed and replaced.
     """
 
     FORMAT = 2  # entries written before checksums (format 1) are misses
+
+    class StaleEntry(Exception):
+        """A cache entry written by other code (a miss, without a warning)."""
 
     class EntryError(Exception):
         """A cache entry that cannot be used (it becomes a miss)."""
@@ -90,6 +121,7 @@ class Cache:
         self.read = read
         self.hits = 0
         self.misses = 0
+        self.stale = 0   # misses whose entry was written by other code
         self.warnings: list[str] = []   # the folder is made by the first store: a run refused early leaves none
 
     def load(self, key: str, arrays: tuple[str, ...] = (), keys: tuple[str, ...] = ()
@@ -106,6 +138,8 @@ class Cache:
             elif npz.is_file():
                 try:
                     entry = Cache._read_entry(npz, js, arrays, keys)
+                except Cache.StaleEntry:
+                    self.stale += 1
                 except Cache.EntryError as exc:
                     self._warn(exc.path, exc.problem)
                 except Exception as exc:  # noqa: BLE001 - whatever a damaged file raises, the entry is a miss
@@ -144,6 +178,8 @@ class Cache:
             raise Cache.EntryError(js, f"not valid JSON ({exc})") from None
         if not isinstance(meta, dict) or meta.get("format") != Cache.FORMAT or not isinstance(meta.get("info"), dict):
             raise Cache.EntryError(js, "not a cache entry of this version")
+        if meta.get("code") != code_digest():
+            raise Cache.StaleEntry(js)
         info = meta["info"]
         if meta.get("info_sha256") != Cache._info_digest(info):
             raise Cache.EntryError(js, "checksum mismatch (the entry was altered)")
@@ -180,7 +216,7 @@ class Cache:
         data = buf.getvalue()
         info = json.loads(json.dumps(info))  # as it will read back (int keys become strings), for the checksum
         meta = {"format": Cache.FORMAT, "npz_sha256": hashlib.sha256(data).hexdigest(),
-                "info_sha256": Cache._info_digest(info), "info": info}
+                "info_sha256": Cache._info_digest(info), "code": code_digest(), "info": info}
         tmp = self.root / f".{key}.{os.getpid()}.{threading.get_ident()}.npz"
         tmp.write_bytes(data)
         os.replace(tmp, self.root / f"{key}.npz")

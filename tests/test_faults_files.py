@@ -24,7 +24,7 @@ from supportmap.config import load_config
 from supportmap.datasets.errors import DataFormatError
 from supportmap.datasets.native import parse_scene, read_poses, read_scene, read_sequence
 from supportmap.pipeline import run_pipeline
-from supportmap.stages import Cache
+from supportmap.stages import Cache, code_digest
 
 
 @pytest.fixture(scope="module")
@@ -325,3 +325,22 @@ def test_eval_physics_not_available_without_simulation_files(scene, tmp_path):
     assert "physics" not in out["summary"] and out["summary"]["physics_unavailable"] == ["real"]
     text = markdown_report([out])
     assert "physics replay | n/a for 1 scene without simulation files" in text and "0.0 (0/" not in text
+
+
+def test_a_cache_entry_written_by_other_code_is_a_quiet_miss(tmp_path):
+    """An entry's key holds its inputs and settings, not the code: an entry written by another version of
+    supportmap (its code digest differs) is recomputed, without a warning, and the fresh one is used."""
+    labels = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    Cache(tmp_path).store("k", {"labels": labels}, {"n": 1})
+    js = tmp_path / "k.json"
+    entry = json.loads(js.read_text())
+    assert entry["code"] == code_digest() and len(entry["code"]) == 16
+    entry["code"] = "0" * 16                                   # written by other code
+    js.write_text(json.dumps(entry))
+    cache = Cache(tmp_path)
+    assert cache.load("k", arrays=("labels",)) is None
+    assert (cache.misses, cache.stale, cache.warnings) == (1, 1, [])
+    assert list(cache.entries("k")) == []                      # nor offered to an incremental run
+    cache.store("k", {"labels": labels}, {"n": 1})
+    got = Cache(tmp_path).load("k", arrays=("labels",))
+    assert got is not None and np.array_equal(got[0]["labels"], labels)
