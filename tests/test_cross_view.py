@@ -245,3 +245,30 @@ def test_leave_one_domain_out_choice_never_sees_the_held_out_domain():
     assert bench.choose_setting(tie, names, ["a"])[0] == "off"
     tie[("on", "a")] = [_scored(5, 10, 7)]
     assert bench.choose_setting(tie, names, ["a"])[0] == "on"
+
+
+def test_failures_tell_fragments_from_a_split_across_views():
+    """bench_cross_view --failures: an object held by one global region in every view, beside a small region
+    of its own (a table's leg), is "fragments"; one held by different large regions in two views is "split
+    across views"; two large regions in one view is "split in view"."""
+    from types import SimpleNamespace
+
+    bench = _bench()
+    gt = np.zeros((40, 40), np.int32)
+    gt[:, :20] = 3                                   # the table
+    gt[:, 20:] = 5                                   # a box
+    frag = np.where(gt == 3, 1, 2)
+    frag[:6, 30:40] = 9                              # 60 px of the box on a region of their own in view 0
+    seq = SimpleNamespace(views=[SimpleNamespace(labels=gt), SimpleNamespace(labels=gt)])
+
+    def kinds(regions: list[np.ndarray]) -> dict:
+        res = SimpleNamespace(view_ids=[0, 1], regions=regions)
+        return {f["object"]: f for f in bench.failures(seq, res, {3: "table", 5: "box"})}
+
+    got = kinds([frag, np.where(gt == 3, 1, 2)])
+    assert set(got) == {5} and got[5]["kind"] == "fragments" and got[5]["fragment_px"] == 60
+    got = kinds([np.where(gt == 3, 1, 2), np.where(gt == 3, 1, 7)])
+    assert got[5]["kind"] == "split across views"
+    half = np.where(gt == 3, 1, 2)
+    half[20:, 20:] = 8                               # the box in two large pieces in view 0
+    assert kinds([half, np.where(gt == 3, 1, 2)])[5]["kind"] == "split in view"

@@ -141,8 +141,10 @@ def scores(root: Path, domain: str, n: int, config, settings: dict | None, cache
 def failures(seq, res, names: dict[int, str]) -> list[dict]:
     """Objects (seen in two or more views) without exactly one global region, and why: "swallowed" (no region
     of their own; ``by``: the owner of the region holding most of them), "split in view" (one view holds
-    two of their regions over a tenth of their pixels each) or "split across views" (one region per view,
-    different ones across views)."""
+    two of their regions over a tenth of their pixels each), "fragments" (one global region holds the object in
+    every view, beside small regions of its own, none over a tenth of its pixels in any view: table legs and
+    apron, floor slivers; ``fragment_px``: their pixels over all views) or "split across views" (one large
+    region per view, different ones across views)."""
     from supportmap.evaluation import metrics
     from supportmap.evaluation.scene import multi_view_objects
 
@@ -163,12 +165,24 @@ def failures(seq, res, names: dict[int, str]) -> list[dict]:
             rec.update(kind="swallowed", by=names.get(int(owner[holder]), str(int(owner[holder]))))
         else:
             within = 0
+            large: set[int] = set()   # its regions that hold over a tenth of its pixels in some view
+            small_px = 0              # pixels of its regions that never do
             for p, t in zip(pred, gt):
                 px = p[t == o]
                 if px.size >= 50:
                     ids, cnt = np.unique(px, return_counts=True)
-                    within = max(within, sum(1 for i, c in zip(ids, cnt) if int(i) in mine and c > 0.1 * px.size))
-            rec["kind"] = "split in view" if within >= 2 else "split across views"
+                    big = {int(i) for i, c in zip(ids, cnt) if int(i) in mine and c > 0.1 * px.size}
+                    within = max(within, len(big))
+                    large |= big
+            for p, t in zip(pred, gt):
+                px = p[t == o]
+                small_px += int(sum(np.count_nonzero(px == i) for i in mine - large))
+            if within >= 2:
+                rec["kind"] = "split in view"
+            elif len(large) == 1:   # one global region everywhere, plus fragments of their own
+                rec.update(kind="fragments", fragment_px=small_px)
+            else:
+                rec["kind"] = "split across views"
         out.append(rec)
     return out
 
@@ -261,7 +275,7 @@ def main() -> None:
     ap.add_argument("--tune", type=Path, help="with --lodo: the tune seeds' folder, one subfolder per domain")
     ap.add_argument("--lodo", action="store_true", help="the leave-one-domain-out choice among SETTINGS")
     ap.add_argument("--failures", action="store_true", help="list the objects without exactly one global region "
-                    "under the configured default, and why (swallowed, split in a view, split across views)")
+                    "under the configured default, and why (swallowed, split in a view, fragments of their own beside one region, split across views)")
     ap.add_argument("--only", help="with --lodo: run only these settings ('|'-separated names; fills --store)")
     ap.add_argument("--splits", help="with --lodo: run only these splits in this order (tune,report; fills --store)")
     ap.add_argument("--domains", default=",".join(DOMAINS))
