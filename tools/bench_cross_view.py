@@ -275,7 +275,8 @@ def main() -> None:
     ap.add_argument("--tune", type=Path, help="with --lodo: the tune seeds' folder, one subfolder per domain")
     ap.add_argument("--lodo", action="store_true", help="the leave-one-domain-out choice among SETTINGS")
     ap.add_argument("--failures", action="store_true", help="list the objects without exactly one global region "
-                    "under the configured default, and why (swallowed, split in a view, fragments of their own beside one region, split across views)")
+                    "under the configured default, and why (swallowed, split in a view, fragments of their own "
+                    "beside one region, split across views)")
     ap.add_argument("--only", help="with --lodo: run only these settings ('|'-separated names; fills --store)")
     ap.add_argument("--splits", help="with --lodo: run only these splits in this order (tune,report; fills --store)")
     ap.add_argument("--domains", default=",".join(DOMAINS))
