@@ -349,3 +349,41 @@ def arrange(name: str, ids: PropIds, rng: np.random.Generator, x: float, y: floa
         return shelf(ids, rng, x, y, z, k)
     return {"two_supporters": two_supporters, "two_level": two_level, "leaning": leaning, "occlusion": occlusion,
             "single": single}[name](ids, rng, x, y, z)
+
+
+def slot_layout(rng: np.random.Generator, n_props: int | tuple[int, int] | None, first: str,
+                catalogue: tuple[list[str], list[list[int]], np.ndarray], place) -> SceneLayout:
+    """A room and 4-14 props (or ``n_props``, at least 2) filling the table's slots: ``first`` in the first slot,
+    then arrangements drawn from ``catalogue`` (names, their sizes in props, weights) as far as the props left
+    allow; ``place(name, ids, rng, x, y, table_height, k)`` builds an arrangement of k props at (x, y)."""
+    if n_props is None:
+        n_props = (4, 14)
+    target = int(rng.integers(n_props[0], n_props[1] + 1)) if isinstance(n_props, tuple) else int(n_props)
+    target = max(2, min(target, MAX_PER_SLOT * len(SLOT_X) * len(SLOT_Y)))
+    table_h = float(rng.uniform(0.7, 0.76))
+    bodies = room(rng, table_h, int(rng.integers(1, 3)), bool(rng.random() < 0.7))
+    ids = PropIds(rng)
+    slots = [(sx, sy) for sy in SLOT_Y for sx in SLOT_X]
+    order = rng.permutation(len(slots))
+    names, sizes, weights = catalogue
+    remaining, used = target, []
+    for n, s in enumerate(order):
+        if remaining <= 0:
+            break
+        capacity_after = MAX_PER_SLOT * (len(slots) - n - 1)
+        if n == 0:
+            name = first
+        else:
+            ok = [i for i, ks in enumerate(sizes) if any(k <= remaining for k in ks)]
+            p = weights[ok] / weights[ok].sum()
+            name = names[ok[int(rng.choice(len(ok), p=p))]]
+        ks = sizes[names.index(name)]
+        fits = [k for k in ks if k <= remaining] or [min(ks)]
+        k = max(fits) if remaining - max(fits) >= capacity_after else int(rng.choice(fits))
+        x = slots[s][0] + float(rng.uniform(-0.02, 0.02))
+        y = slots[s][1] + float(rng.uniform(-0.015, 0.015))
+        made = place(name, ids, rng, x, y, table_h, k)
+        bodies += made
+        remaining -= sum(1 for b in made if b.free)
+        used.append(f"stack{k}" if name == "stack" else name)
+    return SceneLayout(bodies, used, (0.0, 0.0, table_h + 0.08), table_h)

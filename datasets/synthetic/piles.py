@@ -16,8 +16,7 @@ import numpy as np
 
 from supportmap.datasets.synthetic.bodies import Body, Geom, SceneLayout, axis_angle_quat
 from supportmap.datasets.synthetic.layout import (
-    ARRANGEMENTS, ARRANGEMENT_WEIGHTS, GAP, MAX_PER_SLOT, SLOT_X, SLOT_Y, arrange, box_geom, PropIds, prop_body, arrangement_sizes,
-    room,
+    ARRANGEMENTS, ARRANGEMENT_WEIGHTS, GAP, PropIds, arrange, arrangement_sizes, box_geom, prop_body, slot_layout,
 )
 
 GEOMETRY_MOVE_TOL = 0.005  # metres: a 7 mm magazine pulled from under a book drops it 7 mm
@@ -107,7 +106,7 @@ _PLACE = {"flat_pile": flat_pile, "flat_on_box": flat_on_box, "flat_single": fla
           "tight_stack": tight_stack}
 
 
-def _catalogue() -> tuple[list[str], list[list[int]], np.ndarray]:
+def geometry_catalogue() -> tuple[list[str], list[list[int]], np.ndarray]:
     names, sizes, weights = [], [], []
     for name, (ks, w) in GEOMETRY_ARRANGEMENTS.items():
         names.append(name)
@@ -122,36 +121,12 @@ def _catalogue() -> tuple[list[str], list[list[int]], np.ndarray]:
     return names, sizes, np.asarray(weights)
 
 
+def place_geometry(name: str, ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float,
+                   k: int) -> list[Body]:
+    """One of the geometry domain's arrangements (flat piles, twins, ...) or a thesis arrangement, of k props."""
+    return _PLACE[name](ids, rng, x, y, z, k) if name in _PLACE else arrange(name, ids, rng, x, y, z, k)
+
+
 def geometry_layout(rng: np.random.Generator, n_props: int | tuple[int, int] | None = None) -> SceneLayout:
     """A room and 4-14 props (or ``n_props``, at least 2), a flat pile first, then geometry and thesis arrangements."""
-    if n_props is None:
-        n_props = (4, 14)
-    target = int(rng.integers(n_props[0], n_props[1] + 1)) if isinstance(n_props, tuple) else int(n_props)
-    target = max(2, min(target, MAX_PER_SLOT * len(SLOT_X) * len(SLOT_Y)))
-    table_h = float(rng.uniform(0.7, 0.76))
-    bodies = room(rng, table_h, int(rng.integers(1, 3)), bool(rng.random() < 0.7))
-    ids = PropIds(rng)
-    slots = [(sx, sy) for sy in SLOT_Y for sx in SLOT_X]
-    order = rng.permutation(len(slots))
-    names, sizes, weights = _catalogue()
-    remaining, used = target, []
-    for n, s in enumerate(order):
-        if remaining <= 0:
-            break
-        capacity_after = MAX_PER_SLOT * (len(slots) - n - 1)
-        if n == 0:
-            name = "flat_pile"
-        else:
-            ok = [i for i, ks in enumerate(sizes) if any(k <= remaining for k in ks)]
-            p = weights[ok] / weights[ok].sum()
-            name = names[ok[int(rng.choice(len(ok), p=p))]]
-        fits = [k for k in sizes[names.index(name)] if k <= remaining] or [min(sizes[names.index(name)])]
-        k = max(fits) if remaining - max(fits) >= capacity_after else int(rng.choice(fits))
-        x = slots[s][0] + float(rng.uniform(-0.02, 0.02))
-        y = slots[s][1] + float(rng.uniform(-0.015, 0.015))
-        made = _PLACE[name](ids, rng, x, y, table_h, k) if name in _PLACE else arrange(name, ids, rng, x, y,
-                                                                                        table_h, k)
-        bodies += made
-        remaining -= sum(1 for b in made if b.free)
-        used.append(f"stack{k}" if name == "stack" else name)
-    return SceneLayout(bodies, used, (0.0, 0.0, table_h + 0.08), table_h)
+    return slot_layout(rng, n_props, "flat_pile", geometry_catalogue(), place_geometry)

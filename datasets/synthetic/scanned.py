@@ -36,9 +36,10 @@ import numpy as np
 from supportmap.datasets.errors import SupportMapError
 from supportmap.datasets.synthetic.bodies import Body, Geom, SceneLayout, axis_angle_quat, quat_mul, quat_to_rot
 from supportmap.datasets.synthetic.layout import (
-    ARRANGEMENTS, ARRANGEMENT_WEIGHTS, GAP, MAX_PER_SLOT, SLOT_X, SLOT_Y, PropIds, arrange, arrangement_sizes,
-    basket_geoms, box_geom, prop_body, room,
+    ARRANGEMENTS, ARRANGEMENT_WEIGHTS, GAP, PropIds, arrange, arrangement_sizes, basket_geoms, box_geom, prop_body,
+    slot_layout,
 )
+from supportmap.datasets.synthetic.piles import geometry_catalogue, place_geometry
 
 INSTALL_HINT = "pip install --no-deps 'robosuite==1.5.2'"
 SOURCE = "robosuite 1.5.2 (MIT): models/assets/objects/meshes, models/assets/textures"
@@ -335,8 +336,6 @@ def _catalogue(geometry: bool) -> tuple[list[str], list[list[int]], np.ndarray]:
         sizes.append(ks)
         weights.append(w)
     if geometry:
-        from supportmap.datasets.synthetic.piles import _catalogue as geometry_catalogue
-
         other = list(zip(*geometry_catalogue()))
     else:
         other = [(n, arrangement_sizes(n), w) for n, w in zip(ARRANGEMENTS, ARRANGEMENT_WEIGHTS) if n != "shelf"]
@@ -352,41 +351,12 @@ def scanned_layout(rng: np.random.Generator, n_props: int | tuple[int, int] | No
                    geometry: bool = False) -> SceneLayout:
     """A room and 4-14 props (or ``n_props``, at least 2): scanned arrangements first, the others mixed in."""
     assets_root()  # a clear error before anything is drawn
-    if n_props is None:
-        n_props = (4, 14)
-    target = int(rng.integers(n_props[0], n_props[1] + 1)) if isinstance(n_props, tuple) else int(n_props)
-    target = max(2, min(target, MAX_PER_SLOT * len(SLOT_X) * len(SLOT_Y)))
-    table_h = float(rng.uniform(0.7, 0.76))
-    bodies = room(rng, table_h, int(rng.integers(1, 3)), bool(rng.random() < 0.7))
-    ids = PropIds(rng)
-    slots = [(sx, sy) for sy in SLOT_Y for sx in SLOT_X]
-    order = rng.permutation(len(slots))
-    names, sizes, weights = _catalogue(geometry)
-    remaining, used = target, []
-    for n, s in enumerate(order):
-        if remaining <= 0:
-            break
-        capacity_after = MAX_PER_SLOT * (len(slots) - n - 1)
-        if n == 0:
-            name = "scanned_on_box"
-        else:
-            ok = [i for i, ks in enumerate(sizes) if any(k <= remaining for k in ks)]
-            p = weights[ok] / weights[ok].sum()
-            name = names[ok[int(rng.choice(len(ok), p=p))]]
-        ks = sizes[names.index(name)]
-        fits = [k for k in ks if k <= remaining] or [min(ks)]
-        k = max(fits) if remaining - max(fits) >= capacity_after else int(rng.choice(fits))
-        x = slots[s][0] + float(rng.uniform(-0.02, 0.02))
-        y = slots[s][1] + float(rng.uniform(-0.015, 0.015))
-        if name in SCANNED_ARRANGEMENTS:
-            made = SCANNED_ARRANGEMENTS[name][0](ids, rng, x, y, table_h, k)
-        elif geometry and name not in ARRANGEMENTS:
-            from supportmap.datasets.synthetic.piles import _PLACE
 
-            made = _PLACE[name](ids, rng, x, y, table_h, k)
-        else:
-            made = arrange(name, ids, rng, x, y, table_h, k)
-        bodies += made
-        remaining -= sum(1 for b in made if b.free)
-        used.append(f"stack{k}" if name == "stack" else name)
-    return SceneLayout(bodies, used, (0.0, 0.0, table_h + 0.08), table_h)
+    def place(name: str, ids: PropIds, rng: np.random.Generator, x: float, y: float, z: float, k: int) -> list[Body]:
+        if name in SCANNED_ARRANGEMENTS:
+            return SCANNED_ARRANGEMENTS[name][0](ids, rng, x, y, z, k)
+        if geometry and name not in ARRANGEMENTS:
+            return place_geometry(name, ids, rng, x, y, z, k)
+        return arrange(name, ids, rng, x, y, z, k)
+
+    return slot_layout(rng, n_props, "scanned_on_box", _catalogue(geometry), place)
